@@ -1,0 +1,485 @@
+//! `facecompose`: builds, inspects and renders model bundles for the facecompose element.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::json;
+
+use facecompose::engine::annotation::AnnotationFormat;
+use facecompose::engine::model::{Bundle, GENERIC, Identity};
+use facecompose::engine::scheme::Component;
+use facecompose::engine::train::{IdentitySamples, Progress, train};
+use facecompose::trainer::eval::{normalized_error, reconstruct, summarize};
+use facecompose::trainer::manifest::{Skipped, expand, read_landmarks, read_manifest, read_set};
+use facecompose::trainer::render::render_all;
+
+#[derive(Parser)]
+#[command(
+    name = "facecompose",
+    version,
+    about = "Model bundles for the facecompose element"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train a bundle from a TOML manifest of annotated images grouped by identity.
+    Build {
+        manifest: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Stop at the first bad image or annotation instead of skipping it.
+        #[arg(long)]
+        strict: bool,
+        /// Print the summary as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Show what a bundle holds.
+    Inspect {
+        bundle: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Draw each identity's mean shape and texture, and the generic shape modes, as PNGs.
+    Render {
+        bundle: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Measure a bundle on annotated data.
+    Eval {
+        #[command(subcommand)]
+        what: Eval,
+    },
+}
+
+#[derive(Subcommand)]
+enum Eval {
+    /// Shape-model reconstruction error of every landmark file in DIR.
+    Shape {
+        bundle: PathBuf,
+        dir: PathBuf,
+        /// Whose shape model (default: generic).
+        #[arg(long, default_value = GENERIC)]
+        identity: String,
+        /// How the landmark files are read.
+        #[arg(long, value_enum, default_value = "pts")]
+        annotation: AnnotationArg,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum AnnotationArg {
+    Pts,
+    Asf,
+    Ljson,
+    Fgnet68,
+}
+
+impl From<AnnotationArg> for AnnotationFormat {
+    fn from(a: AnnotationArg) -> Self {
+        match a {
+            AnnotationArg::Pts => AnnotationFormat::Pts,
+            AnnotationArg::Asf => AnnotationFormat::Asf,
+            AnnotationArg::Ljson => AnnotationFormat::Ljson,
+            AnnotationArg::Fgnet68 => AnnotationFormat::Fgnet68,
+        }
+    }
+}
+
+/// Progress bars on stderr (hidden when it is not a terminal).
+struct Bars {
+    bar: Mutex<Option<ProgressBar>>,
+}
+
+impl Progress for Bars {
+    fn stage(&self, name: &str, total: u64) {
+        let mut bar = self.bar.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(b) = bar.take() {
+            b.finish();
+        }
+        let b = ProgressBar::new(total).with_message(name.to_string());
+        b.set_style(
+            ProgressStyle::with_template("{msg:40} [{bar:30}] {pos}/{len} {elapsed}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        *bar = Some(b);
+    }
+    fn advance(&self, n: u64) {
+        if let Some(b) = self.bar.lock().unwrap_or_else(|e| e.into_inner()).as_ref() {
+            b.inc(n);
+        }
+    }
+}
+
+impl Bars {
+    fn done(&self) {
+        if let Some(b) = self.bar.lock().unwrap_or_else(|e| e.into_inner()).take() {
+            b.finish_and_clear();
+        }
+    }
+}
+
+fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool) -> Result<()> {
+    let start = Instant::now();
+    let loaded = read_manifest(manifest)?;
+    let bars = Bars {
+        bar: Mutex::new(None),
+    };
+    let mut skipped: Vec<Skipped> = Vec::new();
+    let generic = match &loaded.manifest.generic {
+        Some(set) => {
+            let (s, k) = read_set(&loaded, set, strict, &bars)?;
+            skipped.extend(k);
+            if s.is_empty() {
+                bail!("{}: no usable [generic] image", manifest.display());
+            }
+            Some(s)
+        }
+        None => None,
+    };
+    let mut identities = Vec::new();
+    for id in &loaded.manifest.identities {
+        let (samples, k) = read_set(&loaded, &id.set, strict, &bars)?;
+        skipped.extend(k);
+        if samples.is_empty() {
+            bail!(
+                "{}: identity '{}' has no usable image",
+                manifest.display(),
+                id.name
+            );
+        }
+        identities.push(IdentitySamples {
+            name: id.name.clone(),
+            samples,
+        });
+    }
+    let used = generic.as_ref().map_or(0, Vec::len)
+        + identities.iter().map(|i| i.samples.len()).sum::<usize>();
+    let (bundle, report) = train(
+        &loaded.scheme,
+        generic,
+        identities,
+        &loaded.manifest.options,
+        &bars,
+    )?;
+    bars.done();
+    bundle
+        .save(output)
+        .with_context(|| format!("cannot write {}", output.display()))?;
+    let size = std::fs::metadata(output).map(|m| m.len()).unwrap_or(0);
+    let seconds = start.elapsed().as_secs_f64();
+    let frame = &bundle.generic.texture_frame;
+    let summary = json!({
+        "bundle": output,
+        "scheme": bundle.scheme.name,
+        "images_used": used,
+        "images_skipped": skipped.len(),
+        "skipped": skipped,
+        "reference_frame": {"width": frame.width, "height": frame.height, "pixels": frame.len(), "levels": bundle.levels},
+        "generic": report.generic,
+        "identities": report.identities,
+        "seconds": seconds,
+        "file_bytes": size,
+    });
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+        return Ok(());
+    }
+    println!(
+        "built {} in {seconds:.1} s ({:.1} MiB)",
+        output.display(),
+        size as f64 / 1048576.0
+    );
+    println!(
+        "scheme {}, {} identities + generic, {used} images used, {} skipped",
+        bundle.scheme.name,
+        bundle.identities.len(),
+        skipped.len()
+    );
+    for s in &skipped {
+        println!("  skipped {}: {}", s.image.display(), s.reason);
+    }
+    println!(
+        "reference frame {}x{} ({} pixels) at level 0, {} levels, {} triangles",
+        frame.width,
+        frame.height,
+        frame.len(),
+        bundle.levels,
+        bundle.mesh.triangles.len()
+    );
+    println!(
+        "{:<16} {:>6} {:>4} {:>14} {:>20}  components (eigen-shapes)",
+        "identity", "images", "aam", "shape (var)", "appearance (var)"
+    );
+    for r in std::iter::once(&report.generic).chain(&report.identities) {
+        let app: Vec<String> = r
+            .appearance_components
+            .iter()
+            .zip(&r.appearance_variance)
+            .map(|(n, v)| format!("{n} ({v:.2})"))
+            .collect();
+        let comps: Vec<String> = r
+            .component_eigen_shapes
+            .iter()
+            .map(|(c, n)| {
+                if *n == 0 {
+                    format!("{c}: generic")
+                } else {
+                    format!("{c}: {n}")
+                }
+            })
+            .collect();
+        let shape = if r.has_aam {
+            format!("{} ({:.3})", r.shape_components, r.shape_variance)
+        } else {
+            "-".into()
+        };
+        println!(
+            "{:<16} {:>6} {:>4} {:>14} {:>20}  {}",
+            r.name,
+            r.images,
+            if r.has_aam { "yes" } else { "no" },
+            shape,
+            if app.is_empty() {
+                "-".into()
+            } else {
+                app.join(" / ")
+            },
+            comps.join(", ")
+        );
+    }
+    Ok(())
+}
+
+fn identity_json(bundle: &Bundle, id: &Identity) -> serde_json::Value {
+    let components: serde_json::Map<String, serde_json::Value> = Component::ALL
+        .iter()
+        .map(|&c| {
+            let own = id.component(c).basis.is_some();
+            let (b, _) = bundle.component_basis(id, c);
+            (
+                c.name().to_string(),
+                json!({"eigen_shapes": b.ncols(), "own_basis": own, "points": bundle.scheme.component_len(c)}),
+            )
+        })
+        .collect();
+    let aam = id.aam.as_ref().map(|a| {
+        json!({
+            "shape_eigen_shapes": a.shape.pdm.n_components(),
+            "appearance": a.levels.iter().map(|l| json!({
+                "pixels": l.frame.len(), "width": l.frame.width, "height": l.frame.height,
+                "eigen_textures": l.model.n_components()})).collect::<Vec<_>>(),
+        })
+    });
+    json!({
+        "name": id.name,
+        "images": id.images,
+        "has_aam": id.aam.is_some(),
+        "aam": aam,
+        "components": components,
+    })
+}
+
+fn inspect(path: &Path, as_json: bool) -> Result<()> {
+    let bundle = Bundle::load(path)?;
+    let size = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    let doc = json!({
+        "file": path,
+        "file_bytes": size,
+        "format": facecompose::engine::bundle::FORMAT,
+        "format_version": facecompose::engine::bundle::VERSION,
+        "scheme": bundle.scheme.name,
+        "points": bundle.scheme.n_points,
+        "triangles": bundle.mesh.triangles.len(),
+        "frame_scale": bundle.frame_scale,
+        "levels": bundle.levels,
+        "generic": identity_json(&bundle, &bundle.generic),
+        "identities": bundle.identities.iter().map(|i| identity_json(&bundle, i)).collect::<Vec<_>>(),
+        "training": bundle.training,
+    });
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+        return Ok(());
+    }
+    println!(
+        "{}: {} v{}, scheme {} ({} points, {} triangles), {} levels, {:.1} MiB",
+        path.display(),
+        facecompose::engine::bundle::FORMAT,
+        facecompose::engine::bundle::VERSION,
+        bundle.scheme.name,
+        bundle.scheme.n_points,
+        bundle.mesh.triangles.len(),
+        bundle.levels,
+        size as f64 / 1048576.0
+    );
+    for id in std::iter::once(&bundle.generic).chain(&bundle.identities) {
+        let comps: Vec<String> = Component::ALL
+            .iter()
+            .map(|&c| {
+                let (b, _) = bundle.component_basis(id, c);
+                let own = if id.component(c).basis.is_some() {
+                    ""
+                } else {
+                    "*"
+                };
+                format!("{} {}{own}", c.name(), b.ncols())
+            })
+            .collect();
+        let aam = match &id.aam {
+            Some(a) => format!(
+                "AAM: {} eigen-shapes, eigen-textures {:?}",
+                a.shape.pdm.n_components(),
+                a.levels
+                    .iter()
+                    .map(|l| l.model.n_components())
+                    .collect::<Vec<_>>()
+            ),
+            None => "no AAM".into(),
+        };
+        println!(
+            "  {:<16} {:>5} images  {aam}; {}",
+            id.name,
+            id.images,
+            comps.join(", ")
+        );
+    }
+    println!("  (* = uses the generic basis)");
+    Ok(())
+}
+
+/// The size of the image with the same stem as `landmarks`.
+fn image_size_beside(landmarks: &Path) -> Option<(u32, u32)> {
+    ["jpg", "jpeg", "png", "ppm", "bmp"]
+        .iter()
+        .find_map(|ext| image::image_dimensions(landmarks.with_extension(ext)).ok())
+}
+
+fn eval_shape(
+    bundle: &Path,
+    dir: &Path,
+    identity: &str,
+    format: AnnotationFormat,
+    as_json: bool,
+) -> Result<()> {
+    let bundle = Bundle::load(bundle)?;
+    let Some(id) = bundle.identity(identity) else {
+        bail!(
+            "no identity '{identity}' in the bundle (it has: {})",
+            bundle.names().join(", ")
+        );
+    };
+    let Some(aam) = &id.aam else {
+        bail!("identity '{identity}' has no AAM, so no shape model of its own");
+    };
+    let set = facecompose::trainer::manifest::ImageSet {
+        images: vec![format!("*.{}", format.extension())],
+        annotation: Some(format),
+        landmarks: None,
+    };
+    let files = expand(dir, &set, dir)?;
+    let mut errors = Vec::new();
+    let mut bad = 0;
+    for f in &files {
+        // Relative coordinates (`.asf`) need the size of the image beside them.
+        let size = match format {
+            AnnotationFormat::Asf => match image_size_beside(f) {
+                Some(s) => s,
+                None => {
+                    bad += 1;
+                    eprintln!("skipped {}: no image beside it gives its size", f.display());
+                    continue;
+                }
+            },
+            _ => (1, 1),
+        };
+        match read_landmarks(&bundle.scheme, f, format, size) {
+            Ok(truth) => errors.push(normalized_error(
+                &bundle.scheme,
+                &reconstruct(aam, &truth),
+                &truth,
+            )),
+            Err(e) => {
+                bad += 1;
+                eprintln!("skipped {e}");
+            }
+        }
+    }
+    let s = summarize(&errors);
+    if as_json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &json!({"identity": identity, "eigen_shapes": aam.shape.pdm.n_components(), "summary": s, "unreadable": bad})
+            )?
+        );
+    } else {
+        println!(
+            "{} shapes, {} eigen-shapes of '{identity}': reconstruction NME mean {:.4}, median {:.4}, max {:.4} ({} unreadable)",
+            s.shapes,
+            aam.shape.pdm.n_components(),
+            s.nme_mean,
+            s.nme_median,
+            s.nme_max,
+            bad
+        );
+    }
+    Ok(())
+}
+
+fn run() -> Result<()> {
+    match Cli::parse().command {
+        Command::Build {
+            manifest,
+            output,
+            strict,
+            json,
+        } => build(&manifest, &output, strict, json),
+        Command::Inspect { bundle, json } => inspect(&bundle, json),
+        Command::Render { bundle, output } => {
+            let b = Bundle::load(&bundle)?;
+            for p in render_all(&b, &output).map_err(anyhow::Error::msg)? {
+                println!("{}", p.display());
+            }
+            Ok(())
+        }
+        Command::Eval {
+            what:
+                Eval::Shape {
+                    bundle,
+                    dir,
+                    identity,
+                    annotation,
+                    json,
+                },
+        } => eval_shape(&bundle, &dir, &identity, annotation.into(), json),
+    }
+}
+
+fn main() -> ExitCode {
+    // Exit quietly when the reader of stdout goes away (`facecompose inspect B | head`),
+    // as other command-line tools do, instead of failing a write.
+    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,682 @@
+//! The bundle file: one safetensors container (little-endian f32 and u32 arrays behind a
+//! JSON header) holding the scheme, the common reference, the mesh, the generic identity
+//! and the named identities. Reading validates everything, so that a truncated, corrupt
+//! or hostile file is an error that says what is wrong and where.
+//!
+//! Tensors (`P` = `generic` or `identity.K`, L points, rows are eigen-vectors):
+//!
+//! | name | dtype | shape |
+//! |---|---|---|
+//! | `reference` | F32 | L × 2 |
+//! | `mesh` | U32 | T × 3 |
+//! | `P.mean_shape` | F32 | L × 2 |
+//! | `P.mean_texture` | F32 | pixels of the level-0 frame of `P.mean_shape` × 3 |
+//! | `P.shape.basis`, `P.shape.eigenvalues` | F32 | m × 2L, m (AAM only) |
+//! | `P.similarity` | F32 | 4 × 2L (AAM only) |
+//! | `P.appearance.N.{mean,basis,eigenvalues}` | F32 | pixels, M × pixels, M (AAM only) |
+//! | `P.COMPONENT.mean` | F32 | n × 2 |
+//! | `P.COMPONENT.{basis,eigenvalues}` | F32 | k × 2n, k (where the identity has its own) |
+//!
+//! The header's `facecompose` metadata entry is JSON: format name and version, scheme,
+//! point count, components, frame scale, pyramid levels, identity names and image
+//! counts, and the training record.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::fmt;
+use std::path::Path;
+
+use glam::Vec2;
+use nalgebra::{DMatrix, DVector};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+
+use super::frame::ReferenceFrame;
+use super::mesh::{Mesh, signed_area2};
+use super::model::{Aam, AppearanceLevel, Bundle, ComponentAsm, GENERIC, Identity, ShapeModel};
+use super::pca::{LinearModel, orthonormality_error};
+use super::scheme::{Component, Scheme};
+
+/// The file format this build writes and reads.
+pub const FORMAT: &str = "facecompose-bundle";
+pub const VERSION: u32 = 1;
+/// The largest bundle file read.
+pub const MAX_FILE_BYTES: u64 = 1 << 30;
+const MAX_IDENTITIES: usize = 4096;
+const MAX_NAME_LEN: usize = 128;
+/// Tolerance on `BᵀB = I` for stored bases (f32 storage).
+const ORTHONORMAL_TOLERANCE: f32 = 1e-3;
+
+/// Why a bundle could not be read: where in the file, and what.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BundleError {
+    pub at: String,
+    pub what: String,
+}
+
+impl fmt::Display for BundleError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}: {}", self.at, self.what)
+    }
+}
+
+impl std::error::Error for BundleError {}
+
+fn fail<T>(at: impl Into<String>, what: impl Into<String>) -> Result<T, BundleError> {
+    Err(BundleError {
+        at: at.into(),
+        what: what.into(),
+    })
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Header {
+    format: String,
+    version: u32,
+    scheme: String,
+    points: usize,
+    components: Vec<String>,
+    frame_scale: f32,
+    levels: usize,
+    generic: IdentityHeader,
+    identities: Vec<IdentityHeader>,
+    training: serde_json::Value,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct IdentityHeader {
+    name: String,
+    images: u32,
+    has_aam: bool,
+}
+
+// ------------------------------------------------------------------ writing
+
+struct Tensor {
+    dtype: Dtype,
+    shape: Vec<usize>,
+    bytes: Vec<u8>,
+}
+
+fn f32_tensor(shape: Vec<usize>, values: impl IntoIterator<Item = f32>) -> Tensor {
+    Tensor {
+        dtype: Dtype::F32,
+        shape,
+        bytes: values.into_iter().flat_map(f32::to_le_bytes).collect(),
+    }
+}
+
+fn points_tensor(points: &[Vec2]) -> Tensor {
+    f32_tensor(
+        vec![points.len(), 2],
+        points.iter().flat_map(|p| [p.x, p.y]),
+    )
+}
+
+/// Rows of the tensor are the matrix's columns (its eigen-vectors).
+fn basis_tensor(m: &DMatrix<f32>) -> Tensor {
+    f32_tensor(vec![m.ncols(), m.nrows()], m.as_slice().iter().copied())
+}
+
+fn add_linear(t: &mut BTreeMap<String, Tensor>, prefix: &str, m: &LinearModel, with_mean: bool) {
+    if with_mean {
+        t.insert(
+            format!("{prefix}.mean"),
+            f32_tensor(vec![m.dim()], m.mean.iter().copied()),
+        );
+    }
+    t.insert(format!("{prefix}.basis"), basis_tensor(&m.basis));
+    t.insert(
+        format!("{prefix}.eigenvalues"),
+        f32_tensor(vec![m.eigenvalues.len()], m.eigenvalues.iter().copied()),
+    );
+}
+
+fn add_identity(t: &mut BTreeMap<String, Tensor>, p: &str, id: &Identity) {
+    t.insert(format!("{p}.mean_shape"), points_tensor(&id.mean_shape));
+    t.insert(
+        format!("{p}.mean_texture"),
+        f32_tensor(
+            vec![id.texture_frame.len(), 3],
+            id.mean_texture.iter().copied(),
+        ),
+    );
+    if let Some(aam) = &id.aam {
+        add_linear(t, &format!("{p}.shape"), &aam.shape.pdm, false);
+        t.insert(
+            format!("{p}.similarity"),
+            basis_tensor(&aam.shape.similarity),
+        );
+        for (l, level) in aam.levels.iter().enumerate() {
+            add_linear(t, &format!("{p}.appearance.{l}"), &level.model, true);
+        }
+    }
+    for (c, asm) in Component::ALL.iter().zip(&id.components) {
+        let n = asm.mean.len() / 2;
+        t.insert(
+            format!("{p}.{}.mean", c.name()),
+            f32_tensor(vec![n, 2], asm.mean.iter().copied()),
+        );
+        if let Some((b, e)) = &asm.basis {
+            t.insert(format!("{p}.{}.basis", c.name()), basis_tensor(b));
+            t.insert(
+                format!("{p}.{}.eigenvalues", c.name()),
+                f32_tensor(vec![e.len()], e.iter().copied()),
+            );
+        }
+    }
+}
+
+impl Bundle {
+    /// The bundle as file bytes. Deterministic: the same bundle gives the same bytes.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let ih = |id: &Identity| IdentityHeader {
+            name: id.name.clone(),
+            images: id.images,
+            has_aam: id.aam.is_some(),
+        };
+        let header = Header {
+            format: FORMAT.into(),
+            version: VERSION,
+            scheme: self.scheme.name.into(),
+            points: self.scheme.n_points,
+            components: Component::ALL
+                .iter()
+                .map(|c| c.name().to_string())
+                .collect(),
+            frame_scale: self.frame_scale,
+            levels: self.levels,
+            generic: ih(&self.generic),
+            identities: self.identities.iter().map(ih).collect(),
+            training: self.training.clone(),
+        };
+        let mut t = BTreeMap::new();
+        t.insert("reference".to_string(), points_tensor(&self.reference));
+        t.insert(
+            "mesh".to_string(),
+            Tensor {
+                dtype: Dtype::U32,
+                shape: vec![self.mesh.triangles.len(), 3],
+                bytes: self
+                    .mesh
+                    .triangles
+                    .iter()
+                    .flatten()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+            },
+        );
+        add_identity(&mut t, GENERIC, &self.generic);
+        for (k, id) in self.identities.iter().enumerate() {
+            add_identity(&mut t, &format!("identity.{k}"), id);
+        }
+        let views: Vec<(String, TensorView)> = t
+            .iter()
+            .map(|(name, x)| {
+                let view = TensorView::new(x.dtype, x.shape.clone(), &x.bytes)
+                    .expect("tensor bytes match their shape by construction");
+                (name.clone(), view)
+            })
+            .collect();
+        let meta: HashMap<String, String> = [(
+            "facecompose".to_string(),
+            serde_json::to_string(&header).expect("the header serializes"),
+        )]
+        .into();
+        safetensors::serialize(views, &Some(meta)).expect("tensors serialize")
+    }
+
+    pub fn save(&self, path: &Path) -> std::io::Result<()> {
+        let tmp = path.with_extension("partial");
+        std::fs::write(&tmp, self.to_bytes())?;
+        std::fs::rename(&tmp, path)
+    }
+
+    /// Reads and validates a bundle file.
+    pub fn load(path: &Path) -> Result<Bundle, BundleError> {
+        let at = path.display().to_string();
+        let meta = std::fs::metadata(path).map_err(|e| BundleError {
+            at: at.clone(),
+            what: format!("cannot read: {e}"),
+        })?;
+        if meta.len() > MAX_FILE_BYTES {
+            return fail(
+                at,
+                format!(
+                    "{} bytes is larger than any bundle ({MAX_FILE_BYTES})",
+                    meta.len()
+                ),
+            );
+        }
+        let bytes = std::fs::read(path).map_err(|e| BundleError {
+            at: at.clone(),
+            what: format!("cannot read: {e}"),
+        })?;
+        Bundle::from_bytes(&bytes).map_err(|e| BundleError {
+            at: format!("{at}: {}", e.at),
+            what: e.what,
+        })
+    }
+
+    /// Parses and validates bundle bytes.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Bundle, BundleError> {
+        Reader::new(bytes)?.bundle()
+    }
+}
+
+// ------------------------------------------------------------------ reading
+
+struct Reader<'a> {
+    st: SafeTensors<'a>,
+    header: Header,
+    scheme: Scheme,
+    used: HashSet<String>,
+}
+
+fn check_finite(name: &str, v: &[f32]) -> Result<(), BundleError> {
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        return fail(name, format!("value {i} is not finite ({})", v[i]));
+    }
+    Ok(())
+}
+
+fn check_name(name: &str, at: &str) -> Result<(), BundleError> {
+    if name.is_empty() || name.len() > MAX_NAME_LEN {
+        return fail(
+            at,
+            format!("identity name must be 1 to {MAX_NAME_LEN} bytes"),
+        );
+    }
+    if name.chars().any(|c| c.is_control() || c == ',') {
+        return fail(
+            at,
+            format!("identity name {name:?} has a control character or comma"),
+        );
+    }
+    Ok(())
+}
+
+impl<'a> Reader<'a> {
+    fn new(bytes: &'a [u8]) -> Result<Self, BundleError> {
+        let st = SafeTensors::deserialize(bytes)
+            .or_else(|e| fail("container", format!("not a valid safetensors file: {e:?}")))?;
+        let (_, meta) = SafeTensors::read_metadata(bytes)
+            .or_else(|e| fail("container", format!("not a valid safetensors file: {e:?}")))?;
+        let Some(text) = meta.metadata().as_ref().and_then(|m| m.get("facecompose")) else {
+            return fail(
+                "header",
+                "no 'facecompose' metadata: not a facecompose bundle",
+            );
+        };
+        let header: Header = serde_json::from_str(text)
+            .or_else(|e| fail("header", format!("invalid bundle header: {e}")))?;
+        if header.format != FORMAT {
+            return fail(
+                "header",
+                format!("format is '{}', expected '{FORMAT}'", header.format),
+            );
+        }
+        if header.version != VERSION {
+            return fail(
+                "header",
+                format!(
+                    "format version {} is not supported (this build reads {VERSION})",
+                    header.version
+                ),
+            );
+        }
+        let Some(scheme) = Scheme::by_name(&header.scheme) else {
+            return fail(
+                "header",
+                format!(
+                    "unknown scheme '{}' (known: {})",
+                    header.scheme,
+                    Scheme::NAMES.join(", ")
+                ),
+            );
+        };
+        if header.points != scheme.n_points {
+            return fail(
+                "header",
+                format!(
+                    "{} points, but scheme {} has {}",
+                    header.points, scheme.name, scheme.n_points
+                ),
+            );
+        }
+        let names: Vec<&str> = Component::ALL.iter().map(|c| c.name()).collect();
+        if header.components != names {
+            return fail(
+                "header",
+                format!("components {:?}, expected {names:?}", header.components),
+            );
+        }
+        if !(1..=5).contains(&header.levels) {
+            return fail(
+                "header",
+                format!("{} pyramid levels (1 to 5 are valid)", header.levels),
+            );
+        }
+        if !(header.frame_scale.is_finite() && header.frame_scale > 0.0 && header.frame_scale < 1e4)
+        {
+            return fail(
+                "header",
+                format!("frame scale {} is not valid", header.frame_scale),
+            );
+        }
+        if header.identities.len() > MAX_IDENTITIES {
+            return fail(
+                "header",
+                format!(
+                    "{} identities (at most {MAX_IDENTITIES})",
+                    header.identities.len()
+                ),
+            );
+        }
+        if !header.generic.has_aam || header.generic.name != GENERIC {
+            return fail(
+                "header",
+                "the generic identity must be named 'generic' and have an AAM",
+            );
+        }
+        let mut seen = HashSet::new();
+        for (k, id) in header.identities.iter().enumerate() {
+            let at = format!("header: identity {k}");
+            check_name(&id.name, &at)?;
+            if id.name == GENERIC || id.name == "auto" {
+                return fail(at, format!("'{}' is reserved", id.name));
+            }
+            if !seen.insert(id.name.clone()) {
+                return fail(at, format!("identity name '{}' appears twice", id.name));
+            }
+        }
+        Ok(Reader {
+            st,
+            header,
+            scheme,
+            used: HashSet::new(),
+        })
+    }
+
+    fn tensor(
+        &mut self,
+        name: &str,
+        dtype: Dtype,
+        shape: &[Option<usize>],
+    ) -> Result<(Vec<usize>, &'a [u8]), BundleError> {
+        let view = self
+            .st
+            .tensor(name)
+            .or_else(|_| fail(name, "missing from the bundle"))?;
+        if view.dtype() != dtype {
+            return fail(
+                name,
+                format!("dtype {:?}, expected {dtype:?}", view.dtype()),
+            );
+        }
+        let got = view.shape().to_vec();
+        let ok = got.len() == shape.len()
+            && got
+                .iter()
+                .zip(shape)
+                .all(|(g, s)| s.is_none_or(|s| s == *g));
+        if !ok {
+            let want: Vec<String> = shape
+                .iter()
+                .map(|s| s.map_or("*".into(), |v| v.to_string()))
+                .collect();
+            return fail(
+                name,
+                format!("shape {got:?}, expected [{}]", want.join(", ")),
+            );
+        }
+        self.used.insert(name.to_string());
+        Ok((got, view.data()))
+    }
+
+    fn f32s(
+        &mut self,
+        name: &str,
+        shape: &[Option<usize>],
+    ) -> Result<(Vec<usize>, Vec<f32>), BundleError> {
+        let (shape, data) = self.tensor(name, Dtype::F32, shape)?;
+        let v: Vec<f32> = data
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        check_finite(name, &v)?;
+        Ok((shape, v))
+    }
+
+    fn points(&mut self, name: &str, n: usize) -> Result<Vec<Vec2>, BundleError> {
+        let (_, v) = self.f32s(name, &[Some(n), Some(2)])?;
+        Ok(v.chunks_exact(2).map(|c| Vec2::new(c[0], c[1])).collect())
+    }
+
+    /// A basis (rows in the file, columns in memory) of vectors of length `dim`, checked
+    /// orthonormal, with its eigenvalues checked non-negative.
+    fn basis(
+        &mut self,
+        prefix: &str,
+        dim: usize,
+        max: usize,
+    ) -> Result<(DMatrix<f32>, Vec<f32>), BundleError> {
+        let name = format!("{prefix}.basis");
+        let (shape, v) = self.f32s(&name, &[None, Some(dim)])?;
+        let k = shape[0];
+        if k > max {
+            return fail(
+                &name,
+                format!("{k} eigen-vectors for a dimension of {dim} (at most {max})"),
+            );
+        }
+        let basis = DMatrix::from_column_slice(dim, k, &v);
+        let err = orthonormality_error(&basis);
+        if err > ORTHONORMAL_TOLERANCE {
+            return fail(
+                &name,
+                format!("basis is not orthonormal (|BᵀB − I| = {err:.2e})"),
+            );
+        }
+        let ename = format!("{prefix}.eigenvalues");
+        let (_, e) = self.f32s(&ename, &[Some(k)])?;
+        if let Some(i) = e.iter().position(|&x| x < 0.0) {
+            return fail(&ename, format!("eigenvalue {i} is negative ({})", e[i]));
+        }
+        Ok((basis, e))
+    }
+
+    fn frame(
+        &self,
+        at: &str,
+        shape: &[Vec2],
+        mesh: &Mesh,
+        scale: f32,
+    ) -> Result<ReferenceFrame, BundleError> {
+        ReferenceFrame::new(shape, mesh, scale)
+            .or_else(|e| fail(at, format!("reference frame: {e}")))
+    }
+
+    fn identity(
+        &mut self,
+        p: &str,
+        h_name: &str,
+        images: u32,
+        has_aam: bool,
+        mesh: &Mesh,
+        generic: Option<&Identity>,
+    ) -> Result<Identity, BundleError> {
+        let l = self.scheme.n_points;
+        let mean_shape = self.points(&format!("{p}.mean_shape"), l)?;
+        let texture_frame = self.frame(
+            &format!("{p}.mean_shape"),
+            &mean_shape,
+            mesh,
+            self.header.frame_scale,
+        )?;
+        let (_, mean_texture) = self.f32s(
+            &format!("{p}.mean_texture"),
+            &[Some(texture_frame.len()), Some(3)],
+        )?;
+        let aam = if has_aam {
+            let (basis, eigenvalues) = self.basis(&format!("{p}.shape"), 2 * l, 2 * l)?;
+            let sname = format!("{p}.similarity");
+            let (_, s) = self.f32s(&sname, &[Some(4), Some(2 * l)])?;
+            let similarity = DMatrix::from_column_slice(2 * l, 4, &s);
+            let joint = DMatrix::from_fn(2 * l, 4 + basis.ncols(), |i, j| {
+                if j < 4 {
+                    similarity[(i, j)]
+                } else {
+                    basis[(i, j - 4)]
+                }
+            });
+            let err = orthonormality_error(&joint);
+            if err > ORTHONORMAL_TOLERANCE {
+                return fail(
+                    sname,
+                    format!(
+                        "similarity and shape eigen-shapes are not orthonormal together (|BᵀB − I| = {err:.2e})"
+                    ),
+                );
+            }
+            let mean = DVector::from_iterator(2 * l, mean_shape.iter().flat_map(|q| [q.x, q.y]));
+            let mut levels = Vec::new();
+            for level in 0..self.header.levels {
+                let ap = format!("{p}.appearance.{level}");
+                let scale = self.header.frame_scale / (1u32 << level) as f32;
+                let frame = self.frame(&ap, &mean_shape, mesh, scale)?;
+                let (_, m) = self.f32s(&format!("{ap}.mean"), &[Some(frame.len())])?;
+                let (b, e) = self.basis(&ap, frame.len(), frame.len())?;
+                levels.push(AppearanceLevel {
+                    frame,
+                    model: LinearModel {
+                        mean: DVector::from_vec(m),
+                        basis: b,
+                        eigenvalues: e,
+                    },
+                });
+            }
+            Some(Aam {
+                shape: ShapeModel {
+                    pdm: LinearModel {
+                        mean,
+                        basis,
+                        eigenvalues,
+                    },
+                    similarity,
+                },
+                levels,
+            })
+        } else {
+            None
+        };
+        let mut components = Vec::new();
+        for c in Component::ALL {
+            let n = self.scheme.component_len(c);
+            let cp = format!("{p}.{}", c.name());
+            let (_, mean) = self.f32s(&format!("{cp}.mean"), &[Some(n), Some(2)])?;
+            let has_basis = self.st.tensor(&format!("{cp}.basis")).is_ok();
+            let basis = if has_basis {
+                Some(self.basis(&cp, 2 * n, 2 * n)?)
+            } else if generic.is_none() {
+                return fail(
+                    format!("{cp}.basis"),
+                    "the generic identity needs a basis for every component",
+                );
+            } else {
+                None
+            };
+            components.push(ComponentAsm {
+                mean: DVector::from_vec(mean),
+                basis,
+            });
+        }
+        Ok(Identity {
+            name: h_name.to_string(),
+            images,
+            mean_shape,
+            texture_frame,
+            mean_texture,
+            aam,
+            components,
+        })
+    }
+
+    fn bundle(mut self) -> Result<Bundle, BundleError> {
+        let l = self.scheme.n_points;
+        let reference = self.points("reference", l)?;
+        let (shape, data) = self.tensor("mesh", Dtype::U32, &[None, Some(3)])?;
+        if shape[0] == 0 || shape[0] > 4 * l {
+            return fail("mesh", format!("{} triangles for {l} points", shape[0]));
+        }
+        let triangles: Vec<[u32; 3]> = data
+            .chunks_exact(12)
+            .map(|c| {
+                let u = |k: usize| u32::from_le_bytes([c[k], c[k + 1], c[k + 2], c[k + 3]]);
+                [u(0), u(4), u(8)]
+            })
+            .collect();
+        let mesh = Mesh { triangles };
+        mesh.validate(l).or_else(|e| fail("mesh", e.to_string()))?;
+        for t in 0..mesh.triangles.len() {
+            let [a, b, c] = mesh.corners(t, &reference);
+            if signed_area2(a, b, c) <= 0.0 {
+                return fail(
+                    "mesh",
+                    format!("triangle {t} is folded or degenerate on the reference shape"),
+                );
+            }
+        }
+        let g = &self.header.generic;
+        let (gname, gimages) = (g.name.clone(), g.images);
+        let generic = self.identity(GENERIC, &gname, gimages, true, &mesh, None)?;
+        let heads: Vec<(String, u32, bool)> = self
+            .header
+            .identities
+            .iter()
+            .map(|h| (h.name.clone(), h.images, h.has_aam))
+            .collect();
+        let mut identities = Vec::new();
+        for (k, (name, images, has_aam)) in heads.into_iter().enumerate() {
+            let id = self
+                .identity(
+                    &format!("identity.{k}"),
+                    &name,
+                    images,
+                    has_aam,
+                    &mesh,
+                    Some(&generic),
+                )
+                .map_err(|e| BundleError {
+                    at: format!("identity '{name}' ({})", e.at),
+                    what: e.what,
+                })?;
+            identities.push(id);
+        }
+        let mut extra: Vec<String> = self
+            .st
+            .names()
+            .into_iter()
+            .filter(|n| !self.used.contains(*n))
+            .cloned()
+            .collect();
+        extra.sort();
+        if let Some(name) = extra.first() {
+            return fail(
+                name.as_str(),
+                "unexpected tensor (not part of this bundle's layout)",
+            );
+        }
+        Ok(Bundle {
+            scheme: self.scheme,
+            reference,
+            mesh,
+            frame_scale: self.header.frame_scale,
+            levels: self.header.levels,
+            generic,
+            identities,
+            training: self.header.training,
+        })
+    }
+}

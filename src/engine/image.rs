@@ -1,0 +1,310 @@
+//! Image views: a plane slice with width, height, stride and interleaved channels, the
+//! only image type the engine reads. Owned images and a 2× box pyramid for training.
+
+use thiserror::Error;
+
+#[derive(Debug, Error, PartialEq)]
+pub enum ImageError {
+    #[error(
+        "image buffer of {len} bytes is too small for {width}x{height}, stride {stride}, {channels} channel(s)"
+    )]
+    TooSmall {
+        len: usize,
+        width: usize,
+        height: usize,
+        stride: usize,
+        channels: usize,
+    },
+    #[error("image of {width}x{height} with {channels} channel(s) is empty or malformed")]
+    Malformed {
+        width: usize,
+        height: usize,
+        channels: usize,
+    },
+}
+
+/// A borrowed 8-bit image: `channels` interleaved samples per pixel, rows `stride`
+/// bytes apart.
+#[derive(Clone, Copy, Debug)]
+pub struct ImageView<'a> {
+    data: &'a [u8],
+    pub width: usize,
+    pub height: usize,
+    pub stride: usize,
+    pub channels: usize,
+}
+
+impl<'a> ImageView<'a> {
+    pub fn new(
+        data: &'a [u8],
+        width: usize,
+        height: usize,
+        stride: usize,
+        channels: usize,
+    ) -> Result<Self, ImageError> {
+        if width == 0 || height == 0 || channels == 0 || stride < width * channels {
+            return Err(ImageError::Malformed {
+                width,
+                height,
+                channels,
+            });
+        }
+        let need = stride * (height - 1) + width * channels;
+        if data.len() < need {
+            return Err(ImageError::TooSmall {
+                len: data.len(),
+                width,
+                height,
+                stride,
+                channels,
+            });
+        }
+        Ok(ImageView {
+            data,
+            width,
+            height,
+            stride,
+            channels,
+        })
+    }
+
+    #[inline]
+    pub fn get(&self, x: usize, y: usize, c: usize) -> u8 {
+        self.data[y * self.stride + x * self.channels + c]
+    }
+
+    /// Bilinear sample of every channel at (x, y), pixel centers at integer
+    /// coordinates, clamped to the border. Writes `channels` values to `out`.
+    #[inline]
+    pub fn sample(&self, x: f32, y: f32, out: &mut [f32]) {
+        let maxx = (self.width - 1) as f32;
+        let maxy = (self.height - 1) as f32;
+        let x = if x.is_finite() {
+            x.clamp(0.0, maxx)
+        } else {
+            0.0
+        };
+        let y = if y.is_finite() {
+            y.clamp(0.0, maxy)
+        } else {
+            0.0
+        };
+        let x0 = x.floor() as usize;
+        let y0 = y.floor() as usize;
+        let x1 = (x0 + 1).min(self.width - 1);
+        let y1 = (y0 + 1).min(self.height - 1);
+        let fx = x - x0 as f32;
+        let fy = y - y0 as f32;
+        let r0 = y0 * self.stride;
+        let r1 = y1 * self.stride;
+        let ch = self.channels;
+        for (c, o) in out.iter_mut().enumerate().take(ch) {
+            let p00 = self.data[r0 + x0 * ch + c] as f32;
+            let p10 = self.data[r0 + x1 * ch + c] as f32;
+            let p01 = self.data[r1 + x0 * ch + c] as f32;
+            let p11 = self.data[r1 + x1 * ch + c] as f32;
+            let top = p00 + (p10 - p00) * fx;
+            let bottom = p01 + (p11 - p01) * fx;
+            *o = top + (bottom - top) * fy;
+        }
+    }
+}
+
+/// An owned, tightly packed 8-bit image.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OwnedImage {
+    pub data: Vec<u8>,
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+}
+
+impl OwnedImage {
+    pub fn new(width: usize, height: usize, channels: usize) -> OwnedImage {
+        OwnedImage {
+            data: vec![0; width * height * channels],
+            width,
+            height,
+            channels,
+        }
+    }
+
+    pub fn view(&self) -> ImageView<'_> {
+        ImageView {
+            data: &self.data,
+            width: self.width,
+            height: self.height,
+            stride: self.width * self.channels,
+            channels: self.channels,
+        }
+    }
+
+    /// From an RGB8 image of the `image` crate.
+    pub fn from_rgb(img: &image::RgbImage) -> OwnedImage {
+        OwnedImage {
+            data: img.as_raw().clone(),
+            width: img.width() as usize,
+            height: img.height() as usize,
+            channels: 3,
+        }
+    }
+
+    pub fn to_rgb(&self) -> Option<image::RgbImage> {
+        let data = match self.channels {
+            3 => self.data.clone(),
+            1 => self.data.iter().flat_map(|&v| [v, v, v]).collect(),
+            _ => return None,
+        };
+        image::RgbImage::from_raw(self.width as u32, self.height as u32, data)
+    }
+
+    /// Luma (BT.601) of an RGB image; a copy of a grey one.
+    pub fn to_gray(&self) -> OwnedImage {
+        if self.channels == 1 {
+            return self.clone();
+        }
+        let data = self
+            .data
+            .chunks_exact(self.channels)
+            .map(|p| {
+                let y = 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32;
+                y.round().clamp(0.0, 255.0) as u8
+            })
+            .collect();
+        OwnedImage {
+            data,
+            width: self.width,
+            height: self.height,
+            channels: 1,
+        }
+    }
+
+    /// Half size by 2×2 box averaging (odd trailing rows and columns are dropped).
+    pub fn half(&self) -> OwnedImage {
+        let w = (self.width / 2).max(1);
+        let h = (self.height / 2).max(1);
+        let ch = self.channels;
+        let mut out = OwnedImage::new(w, h, ch);
+        let v = self.view();
+        for y in 0..h {
+            for x in 0..w {
+                let (x0, y0) = (2 * x, 2 * y);
+                let x1 = (x0 + 1).min(self.width - 1);
+                let y1 = (y0 + 1).min(self.height - 1);
+                for c in 0..ch {
+                    let s = v.get(x0, y0, c) as u32
+                        + v.get(x1, y0, c) as u32
+                        + v.get(x0, y1, c) as u32
+                        + v.get(x1, y1, c) as u32;
+                    out.data[(y * w + x) * ch + c] = ((s + 2) / 4) as u8;
+                }
+            }
+        }
+        out
+    }
+}
+
+/// Octaves of an image, each half the size of the one before, for sampling a texture
+/// without aliasing when the face is larger than the reference frame.
+pub struct Pyramid {
+    pub octaves: Vec<OwnedImage>,
+}
+
+impl Pyramid {
+    pub fn new(image: OwnedImage, max_octaves: usize) -> Pyramid {
+        let mut octaves = vec![image];
+        while octaves.len() < max_octaves.max(1) {
+            let last = octaves.last().expect("at least one octave");
+            if last.width < 16 || last.height < 16 {
+                break;
+            }
+            let next = last.half();
+            octaves.push(next);
+        }
+        Pyramid { octaves }
+    }
+
+    /// The octave to sample when the image shape is `ratio` times larger than the
+    /// frame shape, and the factor that maps image coordinates into it.
+    pub fn octave_for(&self, ratio: f32) -> (ImageView<'_>, f32) {
+        let o = if ratio > 1.0 {
+            (ratio.log2().floor() as usize).min(self.octaves.len() - 1)
+        } else {
+            0
+        };
+        (self.octaves[o].view(), 1.0 / (1 << o) as f32)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn view_rejects_short_buffers() {
+        let data = [0u8; 10];
+        assert!(ImageView::new(&data, 4, 3, 4, 1).is_err());
+        assert!(ImageView::new(&data, 0, 3, 4, 1).is_err());
+        assert!(ImageView::new(&data, 2, 2, 4, 1).is_ok());
+    }
+
+    #[test]
+    fn bilinear_interpolates_and_clamps() {
+        let data = [0u8, 100, 200, 255];
+        let v = ImageView::new(&data, 2, 2, 2, 1).unwrap();
+        let mut o = [0.0];
+        v.sample(0.5, 0.0, &mut o);
+        assert!((o[0] - 50.0).abs() < 1e-4);
+        v.sample(-5.0, 9.0, &mut o);
+        assert_eq!(o[0], 200.0);
+        v.sample(f32::NAN, 0.0, &mut o);
+        assert_eq!(o[0], 0.0);
+    }
+}
+
+/// A mutable 8-bit image view, as [`ImageView`].
+#[derive(Debug)]
+pub struct ImageViewMut<'a> {
+    data: &'a mut [u8],
+    pub width: usize,
+    pub height: usize,
+    pub stride: usize,
+    pub channels: usize,
+}
+
+impl<'a> ImageViewMut<'a> {
+    pub fn new(
+        data: &'a mut [u8],
+        width: usize,
+        height: usize,
+        stride: usize,
+        channels: usize,
+    ) -> Result<Self, ImageError> {
+        ImageView::new(data, width, height, stride, channels)?;
+        Ok(ImageViewMut {
+            data,
+            width,
+            height,
+            stride,
+            channels,
+        })
+    }
+
+    #[inline]
+    pub fn pixel_mut(&mut self, x: usize, y: usize) -> &mut [u8] {
+        let o = y * self.stride + x * self.channels;
+        &mut self.data[o..o + self.channels]
+    }
+}
+
+impl OwnedImage {
+    pub fn view_mut(&mut self) -> ImageViewMut<'_> {
+        ImageViewMut {
+            stride: self.width * self.channels,
+            data: &mut self.data,
+            width: self.width,
+            height: self.height,
+            channels: self.channels,
+        }
+    }
+}

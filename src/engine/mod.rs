@@ -1,0 +1,14 @@
+//! The face engine: plain Rust, no GStreamer types. Models, training, geometry and
+//! image warps, shared by the trainer, the benches and the element.
+
+pub mod annotation;
+pub mod bundle;
+pub mod component;
+pub mod frame;
+pub mod image;
+pub mod mesh;
+pub mod model;
+pub mod pca;
+pub mod scheme;
+pub mod shape;
+pub mod train;

@@ -1,0 +1,143 @@
+//! Landmark schemes: how many points a shape has and how they split into the five
+//! facial components of the paper (Sec. III-A, Fig. 1).
+
+use serde::{Deserialize, Serialize};
+
+/// One of the paper's five facial components. Left and right are the subject's own.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Component {
+    LeftEye,
+    RightEye,
+    Nose,
+    Mouth,
+    BareFace,
+}
+
+impl Component {
+    /// All five, in the order the bundle stores them.
+    pub const ALL: [Component; 5] = [
+        Component::LeftEye,
+        Component::RightEye,
+        Component::Nose,
+        Component::Mouth,
+        Component::BareFace,
+    ];
+    /// The four components whose centers the bare-face model places.
+    pub const FEATURES: [Component; 4] = [
+        Component::LeftEye,
+        Component::RightEye,
+        Component::Nose,
+        Component::Mouth,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Component::LeftEye => "left-eye",
+            Component::RightEye => "right-eye",
+            Component::Nose => "nose",
+            Component::Mouth => "mouth",
+            Component::BareFace => "bare-face",
+        }
+    }
+
+    pub fn index(self) -> usize {
+        Component::ALL.iter().position(|&c| c == self).unwrap_or(0)
+    }
+
+    pub fn from_name(name: &str) -> Option<Component> {
+        Component::ALL.into_iter().find(|c| c.name() == name)
+    }
+}
+
+/// A landmark scheme: point count, the points of each component, and the outer eye
+/// corners used to normalize errors by the inter-ocular distance.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Scheme {
+    pub name: &'static str,
+    pub n_points: usize,
+    /// Point indices (0-based) of each component, in [`Component::ALL`] order. For the
+    /// bare face these are the jaw points; its model adds the four feature centers.
+    pub components: [Vec<usize>; 5],
+    /// Outer corner of the subject's right eye, then of the left eye.
+    pub outer_eye_corners: (usize, usize),
+}
+
+fn range(a: usize, b: usize) -> Vec<usize> {
+    (a..=b).collect()
+}
+
+impl Scheme {
+    /// iBUG 68 (300-W), components as in DESIGN.md.
+    pub fn ibug68() -> Scheme {
+        Scheme {
+            name: "ibug68",
+            n_points: 68,
+            components: [
+                [range(22, 26), range(42, 47)].concat(),
+                [range(17, 21), range(36, 41)].concat(),
+                range(27, 35),
+                range(48, 67),
+                range(0, 16),
+            ],
+            outer_eye_corners: (36, 45),
+        }
+    }
+
+    /// IMM 58: jaw 0–12, subject's left eye 13–20, right eye 21–28, left brow 29–33,
+    /// right brow 34–38, mouth 39–46, nose 47–57 (paths 0–6 of the `.asf` files).
+    pub fn imm58() -> Scheme {
+        Scheme {
+            name: "imm58",
+            n_points: 58,
+            components: [
+                [range(13, 20), range(29, 33)].concat(),
+                [range(21, 28), range(34, 38)].concat(),
+                range(47, 57),
+                range(39, 46),
+                range(0, 12),
+            ],
+            outer_eye_corners: (21, 13),
+        }
+    }
+
+    pub fn by_name(name: &str) -> Option<Scheme> {
+        match name {
+            "ibug68" => Some(Scheme::ibug68()),
+            "imm58" => Some(Scheme::imm58()),
+            _ => None,
+        }
+    }
+
+    pub const NAMES: [&'static str; 2] = ["ibug68", "imm58"];
+
+    pub fn points(&self, c: Component) -> &[usize] {
+        &self.components[c.index()]
+    }
+
+    /// Number of 2-D points in the component model of `c` (bare face: jaw + 4 centers).
+    pub fn component_len(&self, c: Component) -> usize {
+        match c {
+            Component::BareFace => self.points(c).len() + Component::FEATURES.len(),
+            _ => self.points(c).len(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn components_are_disjoint_and_cover_every_point() {
+        for scheme in [Scheme::ibug68(), Scheme::imm58()] {
+            let mut seen = vec![0; scheme.n_points];
+            for c in Component::ALL {
+                for &i in scheme.points(c) {
+                    seen[i] += 1;
+                }
+            }
+            assert!(seen.iter().all(|&n| n == 1), "{}: {seen:?}", scheme.name);
+        }
+    }
+}

@@ -1,0 +1,490 @@
+//! Training a bundle from annotated images grouped by identity: Procrustes alignment,
+//! PDMs, AAMs (shape + appearance per pyramid level), component ASMs.
+
+use glam::Vec2;
+use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use super::component::centered_component;
+use super::frame::{FrameError, ReferenceFrame};
+use super::image::{OwnedImage, Pyramid};
+use super::mesh::{Mesh, MeshError};
+use super::model::{Aam, AppearanceLevel, Bundle, ComponentAsm, GENERIC, Identity, ShapeModel};
+use super::pca::{LinearModel, orthonormalize, pca};
+use super::scheme::{Component, Scheme};
+use super::shape::{Similarity, procrustes, to_vector};
+
+/// Training options; the defaults suit faces of 100–300 px.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainOptions {
+    /// Fraction of shape variance the AAM shape models keep.
+    pub shape_variance: f64,
+    /// Fraction of texture variance the appearance models keep.
+    pub appearance_variance: f64,
+    /// Fraction of variance each component ASM keeps.
+    pub component_variance: f64,
+    pub max_shape_components: usize,
+    pub max_appearance_components: usize,
+    /// Width of the reference shape in level-0 frame pixels.
+    pub frame_width: f32,
+    /// Pyramid levels, each half the scale of the one before.
+    pub levels: usize,
+    /// An identity with fewer images has no AAM of its own.
+    pub min_aam_images: usize,
+    /// An identity with fewer images uses the generic component bases.
+    pub min_component_images: usize,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        TrainOptions {
+            shape_variance: 0.98,
+            appearance_variance: 0.95,
+            component_variance: 0.95,
+            max_shape_components: 40,
+            max_appearance_components: 150,
+            frame_width: 90.0,
+            levels: 2,
+            min_aam_images: 5,
+            min_component_images: 3,
+        }
+    }
+}
+
+#[derive(Debug, Error)]
+pub enum TrainError {
+    #[error("no training images")]
+    NoImages,
+    #[error("identity '{0}' has no usable images")]
+    EmptyIdentity(String),
+    #[error("option {name} = {value} is out of range: {why}")]
+    BadOption {
+        name: &'static str,
+        value: String,
+        why: &'static str,
+    },
+    #[error("the reference shape cannot be meshed: {0}")]
+    Mesh(#[from] MeshError),
+    #[error("the reference frame cannot be built: {0}")]
+    Frame(#[from] FrameError),
+}
+
+/// One annotated image.
+#[derive(Clone, Debug)]
+pub struct Sample {
+    /// Landmarks in image pixels, in the bundle's scheme.
+    pub shape: Vec<Vec2>,
+    /// RGB image.
+    pub image: OwnedImage,
+}
+
+/// The images of one named identity.
+pub struct IdentitySamples {
+    pub name: String,
+    pub samples: Vec<Sample>,
+}
+
+/// Stage reporting for a progress display; the engine knows nothing of terminals.
+pub trait Progress: Sync {
+    fn stage(&self, name: &str, total: u64);
+    fn advance(&self, n: u64);
+}
+
+/// Reports nothing.
+pub struct Quiet;
+impl Progress for Quiet {
+    fn stage(&self, _: &str, _: u64) {}
+    fn advance(&self, _: u64) {}
+}
+
+/// What training did, per identity.
+#[derive(Clone, Debug, Serialize)]
+pub struct IdentityReport {
+    pub name: String,
+    pub images: usize,
+    pub has_aam: bool,
+    pub shape_components: usize,
+    pub shape_variance: f64,
+    pub appearance_components: Vec<usize>,
+    pub appearance_variance: Vec<f64>,
+    /// Eigen-shapes per component (0: uses the generic basis).
+    pub component_eigen_shapes: Vec<(String, usize)>,
+}
+
+fn check_options(o: &TrainOptions) -> Result<(), TrainError> {
+    let frac = |name, v: f64| {
+        if v > 0.0 && v <= 1.0 {
+            Ok(())
+        } else {
+            Err(TrainError::BadOption {
+                name,
+                value: v.to_string(),
+                why: "a variance fraction must be in (0, 1]",
+            })
+        }
+    };
+    frac("shape_variance", o.shape_variance)?;
+    frac("appearance_variance", o.appearance_variance)?;
+    frac("component_variance", o.component_variance)?;
+    if !(16.0..=1024.0).contains(&o.frame_width) {
+        return Err(TrainError::BadOption {
+            name: "frame_width",
+            value: o.frame_width.to_string(),
+            why: "must be 16 to 1024 pixels",
+        });
+    }
+    if !(1..=5).contains(&o.levels) {
+        return Err(TrainError::BadOption {
+            name: "levels",
+            value: o.levels.to_string(),
+            why: "must be 1 to 5",
+        });
+    }
+    if o.min_aam_images < 2 || o.min_component_images < 2 {
+        return Err(TrainError::BadOption {
+            name: "min_aam_images / min_component_images",
+            value: format!("{} / {}", o.min_aam_images, o.min_component_images),
+            why: "a basis needs at least 2 images",
+        });
+    }
+    Ok(())
+}
+
+/// Rows of a matrix from vectors of one length.
+fn rows(vectors: &[Vec<f64>]) -> DMatrix<f64> {
+    let d = vectors.first().map_or(0, |v| v.len());
+    DMatrix::from_fn(vectors.len(), d, |i, j| vectors[i][j])
+}
+
+fn f32_matrix(columns: &[DVector<f64>], dim: usize) -> DMatrix<f32> {
+    DMatrix::from_fn(dim, columns.len(), |i, j| columns[j][i] as f32)
+}
+
+/// Matthews & Baker's similarity eigen-shapes of `mean`, orthonormalized, and the PDM's
+/// eigen-shapes orthonormalized against them (their eigenvalues re-estimated as the
+/// variance of the aligned shapes along each new direction).
+fn shape_model(aligned: &[Vec<Vec2>], o: &TrainOptions) -> (ShapeModel, f64) {
+    let vectors: Vec<Vec<f64>> = aligned
+        .iter()
+        .map(|s| to_vector(s).as_slice().to_vec())
+        .collect();
+    let x = rows(&vectors);
+    let r = pca(&x, o.shape_variance, o.max_shape_components);
+    let mean = r.model.mean.map(|v| v as f64);
+    let l = mean.len() / 2;
+    let sim: Vec<DVector<f64>> = vec![
+        mean.clone(),
+        DVector::from_fn(2 * l, |i, _| {
+            if i % 2 == 0 {
+                -mean[i + 1]
+            } else {
+                mean[i - 1]
+            }
+        }),
+        DVector::from_fn(2 * l, |i, _| if i % 2 == 0 { 1.0 } else { 0.0 }),
+        DVector::from_fn(2 * l, |i, _| if i % 2 == 1 { 1.0 } else { 0.0 }),
+    ];
+    let mut all = sim;
+    all.extend(
+        r.model
+            .basis
+            .column_iter()
+            .map(|c| c.map(|v| v as f64).into_owned()),
+    );
+    let ortho = orthonormalize(&all);
+    let similarity = f32_matrix(&ortho[..4], 2 * l);
+    let shape_cols = &ortho[4..];
+    let n = aligned.len().max(2) as f64;
+    let eigenvalues = shape_cols
+        .iter()
+        .map(|c| {
+            let ss: f64 = x
+                .row_iter()
+                .map(|row| (row.transpose() - &mean).dot(c).powi(2))
+                .sum();
+            (ss / (n - 1.0)) as f32
+        })
+        .collect();
+    (
+        ShapeModel {
+            pdm: LinearModel {
+                mean: r.model.mean.clone(),
+                basis: f32_matrix(shape_cols, 2 * l),
+                eigenvalues,
+            },
+            similarity,
+        },
+        r.variance_retained,
+    )
+}
+
+fn mean_shape(aligned: &[Vec<Vec2>]) -> Vec<Vec2> {
+    let n = aligned.len() as f32;
+    let mut m = vec![Vec2::ZERO; aligned[0].len()];
+    for s in aligned {
+        for (a, p) in m.iter_mut().zip(s) {
+            *a += *p / n;
+        }
+    }
+    m
+}
+
+struct Prepared<'a> {
+    image_shape: &'a [Vec2],
+    aligned: Vec<Vec2>,
+    rgb: Pyramid,
+    grey: Pyramid,
+}
+
+/// What every identity of one bundle is trained with.
+struct Common<'a> {
+    scheme: &'a Scheme,
+    mesh: &'a Mesh,
+    frame_scale: f32,
+    options: &'a TrainOptions,
+    progress: &'a dyn Progress,
+}
+
+/// Trains one identity; `generic` is `None` when this is the generic identity.
+fn train_identity(
+    name: &str,
+    samples: &[Prepared],
+    generic: Option<&Identity>,
+    common: &Common,
+) -> Result<(Identity, IdentityReport), TrainError> {
+    let Common {
+        scheme,
+        mesh,
+        frame_scale,
+        options: o,
+        progress,
+    } = *common;
+    if samples.is_empty() {
+        return Err(TrainError::EmptyIdentity(name.to_string()));
+    }
+    let aligned: Vec<Vec<Vec2>> = samples.iter().map(|s| s.aligned.clone()).collect();
+    let n = samples.len();
+    let mut report = IdentityReport {
+        name: name.to_string(),
+        images: n,
+        has_aam: false,
+        shape_components: 0,
+        shape_variance: 0.0,
+        appearance_components: Vec::new(),
+        appearance_variance: Vec::new(),
+        component_eigen_shapes: Vec::new(),
+    };
+    let has_aam = generic.is_none() || n >= o.min_aam_images;
+    let (mean, shape) = if has_aam {
+        let (sm, var) = shape_model(&aligned, o);
+        report.shape_components = sm.pdm.n_components();
+        report.shape_variance = var;
+        (
+            sm.pdm
+                .mean
+                .as_slice()
+                .chunks_exact(2)
+                .map(|c| Vec2::new(c[0], c[1]))
+                .collect(),
+            Some(sm),
+        )
+    } else {
+        (mean_shape(&aligned), None)
+    };
+
+    // Textures: grey per level for the appearance model, RGB at level 0 for display.
+    let texture_frame = ReferenceFrame::new(&mean, mesh, frame_scale)?;
+    progress.stage(&format!("warping textures: {name}"), n as u64);
+    let colour: Vec<Vec<f32>> = samples
+        .par_iter()
+        .map(|s| {
+            let mut t = vec![0.0; texture_frame.len() * 3];
+            texture_frame.sample_pyramid(&s.rgb, s.image_shape, mesh, &mut t);
+            progress.advance(1);
+            t
+        })
+        .collect();
+    let mut mean_texture = vec![0.0f32; texture_frame.len() * 3];
+    for t in &colour {
+        for (m, v) in mean_texture.iter_mut().zip(t) {
+            *m += v / n as f32;
+        }
+    }
+    drop(colour);
+
+    let aam = match shape {
+        Some(shape) => {
+            let mut levels = Vec::new();
+            for level in 0..o.levels {
+                let frame = ReferenceFrame::new(&mean, mesh, frame_scale / (1 << level) as f32)?;
+                progress.stage(&format!("appearance level {level}: {name}"), n as u64);
+                let textures: Vec<Vec<f64>> = samples
+                    .par_iter()
+                    .map(|s| {
+                        let mut t = vec![0.0f32; frame.len()];
+                        frame.sample_pyramid(&s.grey, s.image_shape, mesh, &mut t);
+                        progress.advance(1);
+                        t.iter().map(|v| *v as f64 / 255.0).collect()
+                    })
+                    .collect();
+                let r = pca(
+                    &rows(&textures),
+                    o.appearance_variance,
+                    o.max_appearance_components,
+                );
+                report.appearance_components.push(r.model.n_components());
+                report.appearance_variance.push(r.variance_retained);
+                levels.push(AppearanceLevel {
+                    frame,
+                    model: r.model,
+                });
+            }
+            report.has_aam = true;
+            Some(Aam { shape, levels })
+        }
+        None => None,
+    };
+
+    let mut components = Vec::new();
+    for c in Component::ALL {
+        let vectors: Vec<Vec<f64>> = aligned
+            .iter()
+            .map(|s| centered_component(scheme, s, c))
+            .collect();
+        let r = pca(&rows(&vectors), o.component_variance, usize::MAX);
+        let own = generic.is_none() || n >= o.min_component_images;
+        let basis = (own && r.model.n_components() > 0)
+            .then(|| (r.model.basis.clone(), r.model.eigenvalues.clone()));
+        report.component_eigen_shapes.push((
+            c.name().to_string(),
+            basis.as_ref().map_or(0, |b| b.0.ncols()),
+        ));
+        components.push(ComponentAsm {
+            mean: r.model.mean,
+            basis,
+        });
+    }
+    Ok((
+        Identity {
+            name: name.to_string(),
+            images: n as u32,
+            mean_shape: mean,
+            texture_frame,
+            mean_texture,
+            aam,
+            components,
+        },
+        report,
+    ))
+}
+
+/// Everything `train` reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainReport {
+    pub generic: IdentityReport,
+    pub identities: Vec<IdentityReport>,
+}
+
+/// Trains a bundle. Without `generic` samples, the generic models use every identity's.
+pub fn train(
+    scheme: &Scheme,
+    generic: Option<Vec<Sample>>,
+    identities: Vec<IdentitySamples>,
+    o: &TrainOptions,
+    progress: &dyn Progress,
+) -> Result<(Bundle, TrainReport), TrainError> {
+    check_options(o)?;
+    for id in &identities {
+        if id.samples.is_empty() {
+            return Err(TrainError::EmptyIdentity(id.name.clone()));
+        }
+    }
+    let generic_samples = generic.unwrap_or_default();
+    let all: Vec<&Sample> = generic_samples
+        .iter()
+        .chain(identities.iter().flat_map(|i| i.samples.iter()))
+        .collect();
+    if all.is_empty() {
+        return Err(TrainError::NoImages);
+    }
+    progress.stage("aligning shapes", all.len() as u64);
+    let shapes: Vec<Vec<Vec2>> = all.iter().map(|s| s.shape.clone()).collect();
+    let gpa = procrustes(&shapes, scheme.outer_eye_corners);
+    progress.advance(all.len() as u64);
+    let mesh = Mesh::delaunay(&gpa.mean)?;
+    let lo = gpa.mean.iter().fold(f32::MAX, |m, p| m.min(p.x));
+    let hi = gpa.mean.iter().fold(f32::MIN, |m, p| m.max(p.x));
+    let frame_scale = o.frame_width / (hi - lo).max(1e-6);
+
+    progress.stage("building pyramids", all.len() as u64);
+    let octaves = o.levels + 4;
+    let prepared: Vec<Prepared> = all
+        .par_iter()
+        .zip(gpa.aligned.par_iter())
+        .map(|(s, a)| {
+            let p = Prepared {
+                image_shape: &s.shape,
+                aligned: a.clone(),
+                rgb: Pyramid::new(s.image.clone(), octaves),
+                grey: Pyramid::new(s.image.to_gray(), octaves),
+            };
+            progress.advance(1);
+            p
+        })
+        .collect();
+    let (generic_part, named_part) = prepared.split_at(generic_samples.len());
+    let generic_set: &[Prepared] = if generic_part.is_empty() {
+        named_part
+    } else {
+        generic_part
+    };
+    let common = Common {
+        scheme,
+        mesh: &mesh,
+        frame_scale,
+        options: o,
+        progress,
+    };
+    let (generic_identity, generic_report) = train_identity(GENERIC, generic_set, None, &common)?;
+    let mut out = Vec::new();
+    let mut reports = Vec::new();
+    let mut offset = 0;
+    for id in &identities {
+        let part = &named_part[offset..offset + id.samples.len()];
+        offset += id.samples.len();
+        let (identity, report) = train_identity(&id.name, part, Some(&generic_identity), &common)?;
+        out.push(identity);
+        reports.push(report);
+    }
+    let report = TrainReport {
+        generic: generic_report,
+        identities: reports,
+    };
+    let training = serde_json::json!({
+        "options": o,
+        "report": &report,
+    });
+    Ok((
+        Bundle {
+            scheme: scheme.clone(),
+            reference: gpa.mean,
+            mesh,
+            frame_scale,
+            levels: o.levels,
+            generic: generic_identity,
+            identities: out,
+            training,
+        },
+        report,
+    ))
+}
+
+/// A shape of `scheme` aligned into the bundle's normalized frame (by the similarity that
+/// best maps it onto the reference), with that similarity.
+pub fn normalize(shape: &[Vec2], reference: &[Vec2]) -> (Vec<Vec2>, Similarity) {
+    let t = Similarity::align(shape, reference);
+    (t.apply_all(shape), t)
+}

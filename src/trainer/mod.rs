@@ -1,0 +1,6 @@
+//! The trainer's parts beyond the engine: the manifest and its images, the pictures of
+//! `render`, and the shape-model evaluation.
+
+pub mod eval;
+pub mod manifest;
+pub mod render;

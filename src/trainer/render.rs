@@ -1,0 +1,134 @@
+//! The pictures of `facecompose render`: each identity's mean shape with its mesh beside
+//! its mean texture (the paper's Fig. 3), and the generic shape model's first modes.
+
+use std::path::{Path, PathBuf};
+
+use glam::Vec2;
+use image::{Rgb, RgbImage, imageops};
+use imageproc::drawing::{draw_filled_circle_mut, draw_line_segment_mut};
+
+use crate::engine::mesh::Mesh;
+use crate::engine::model::{Bundle, Identity};
+
+const ZOOM: u32 = 3;
+const MESH: Rgb<u8> = Rgb([150, 150, 150]);
+const POINT: Rgb<u8> = Rgb([210, 30, 30]);
+const WHITE: Rgb<u8> = Rgb([255, 255, 255]);
+
+/// Draws `shape` (already in canvas pixels) with its mesh.
+pub fn draw_shape(canvas: &mut RgbImage, shape: &[Vec2], mesh: &Mesh, point: Rgb<u8>) {
+    for t in &mesh.triangles {
+        for k in 0..3 {
+            let a = shape[t[k] as usize];
+            let b = shape[t[(k + 1) % 3] as usize];
+            draw_line_segment_mut(canvas, (a.x, a.y), (b.x, b.y), MESH);
+        }
+    }
+    for p in shape {
+        draw_filled_circle_mut(canvas, (p.x.round() as i32, p.y.round() as i32), 2, point);
+    }
+}
+
+/// The mean shape with its mesh (left) and the mean texture (right) of `identity`.
+pub fn identity_panel(bundle: &Bundle, identity: &Identity) -> RgbImage {
+    let frame = &identity.texture_frame;
+    let (w, h) = (frame.width as u32 * ZOOM, frame.height as u32 * ZOOM);
+    let mut out = RgbImage::from_pixel(2 * w, h, WHITE);
+    let shape: Vec<Vec2> = frame.shape.iter().map(|p| *p * ZOOM as f32).collect();
+    let mut left = RgbImage::from_pixel(w, h, WHITE);
+    draw_shape(&mut left, &shape, &bundle.mesh, POINT);
+    imageops::replace(&mut out, &left, 0, 0);
+    let texture = frame.texture_image(&identity.mean_texture, 3);
+    let mut masked = RgbImage::from_pixel(frame.width as u32, frame.height as u32, WHITE);
+    let tex = texture.view();
+    for px in &frame.pixels {
+        let (x, y) = (px.x as usize, px.y as usize);
+        masked.put_pixel(
+            x as u32,
+            y as u32,
+            Rgb([tex.get(x, y, 0), tex.get(x, y, 1), tex.get(x, y, 2)]),
+        );
+    }
+    let big = imageops::resize(&masked, w, h, imageops::FilterType::Triangle);
+    imageops::replace(&mut out, &big, w as i64, 0);
+    out
+}
+
+/// The generic shape model's first `modes` eigen-shapes at −3σ, the mean, and +3σ, one
+/// row per mode.
+pub fn shape_modes(bundle: &Bundle, modes: usize) -> Option<RgbImage> {
+    let aam = bundle.generic.aam.as_ref()?;
+    let pdm = &aam.shape.pdm;
+    let modes = modes.min(pdm.n_components());
+    if modes == 0 {
+        return None;
+    }
+    let scale = bundle.frame_scale * ZOOM as f32;
+    let lo = bundle
+        .reference
+        .iter()
+        .fold(Vec2::splat(f32::MAX), |m, p| m.min(*p));
+    let hi = bundle
+        .reference
+        .iter()
+        .fold(Vec2::splat(f32::MIN), |m, p| m.max(*p));
+    let size = (hi - lo) * scale * 1.5;
+    let (cw, ch) = (size.x.ceil() as u32, size.y.ceil() as u32);
+    let center = (lo + hi) * 0.5;
+    let mut out = RgbImage::from_pixel(3 * cw, modes as u32 * ch, WHITE);
+    for m in 0..modes {
+        let sd = pdm.eigenvalues[m].max(0.0).sqrt();
+        for (col, k) in [-3.0f32, 0.0, 3.0].into_iter().enumerate() {
+            let v = &pdm.mean + pdm.basis.column(m) * (k * sd);
+            let origin = Vec2::new((col as u32 * cw) as f32, (m as u32 * ch) as f32)
+                + Vec2::new(cw as f32, ch as f32) * 0.5;
+            let shape: Vec<Vec2> = v
+                .as_slice()
+                .chunks_exact(2)
+                .map(|c| (Vec2::new(c[0], c[1]) - center) * scale + origin)
+                .collect();
+            let colour = if k == 0.0 { POINT } else { Rgb([30, 80, 200]) };
+            draw_shape(&mut out, &shape, &bundle.mesh, colour);
+        }
+    }
+    Some(out)
+}
+
+fn file_name(name: &str) -> String {
+    name.chars()
+        .map(|c| {
+            if c.is_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+/// Writes every picture into `dir`; returns the files written.
+pub fn render_all(bundle: &Bundle, dir: &Path) -> Result<Vec<PathBuf>, String> {
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let mut written = Vec::new();
+    let mut save = |img: &RgbImage, name: String| -> Result<(), String> {
+        let path = dir.join(name);
+        img.save(&path)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        written.push(path);
+        Ok(())
+    };
+    save(
+        &identity_panel(bundle, &bundle.generic),
+        "identity-generic.png".into(),
+    )?;
+    for id in &bundle.identities {
+        save(
+            &identity_panel(bundle, id),
+            format!("identity-{}.png", file_name(&id.name)),
+        )?;
+    }
+    if let Some(modes) = shape_modes(bundle, 4) {
+        save(&modes, "generic-shape-modes.png".into())?;
+    }
+    Ok(written)
+}

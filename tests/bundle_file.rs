@@ -1,0 +1,226 @@
+//! The bundle file: round trips bit for bit, and every corrupt, truncated or hostile
+//! file is an error, never a panic. Runs everywhere (synthetic training data).
+
+mod common;
+
+use std::path::PathBuf;
+
+use facecompose::engine::model::Bundle;
+use facecompose::engine::scheme::Scheme;
+use facecompose::engine::train::{IdentitySamples, Quiet, TrainOptions, train};
+
+fn small_bundle() -> Bundle {
+    let options = TrainOptions {
+        frame_width: 24.0,
+        levels: 2,
+        ..TrainOptions::default()
+    };
+    let generic = common::synthetic_samples(12, 7);
+    let identities = vec![
+        IdentitySamples {
+            name: "alice".into(),
+            samples: common::synthetic_samples(6, 11),
+        },
+        IdentitySamples {
+            name: "bob".into(),
+            samples: common::synthetic_samples(1, 13),
+        },
+    ];
+    train(
+        &Scheme::ibug68(),
+        Some(generic),
+        identities,
+        &options,
+        &Quiet,
+    )
+    .unwrap()
+    .0
+}
+
+fn corpus_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/corpus/bundle")
+}
+
+#[test]
+fn round_trip_is_bit_for_bit() {
+    let b = small_bundle();
+    let bytes = b.to_bytes();
+    let back = Bundle::from_bytes(&bytes).unwrap();
+    assert_eq!(back, b);
+    assert_eq!(back.to_bytes(), bytes);
+    assert!(back.identity("bob").unwrap().aam.is_none());
+    assert!(
+        back.identity("bob")
+            .unwrap()
+            .components
+            .iter()
+            .all(|c| c.basis.is_none())
+    );
+    assert!(back.identity("alice").unwrap().aam.is_some());
+}
+
+#[test]
+fn save_and_load_through_a_file() {
+    let b = small_bundle();
+    let dir = std::env::temp_dir().join(format!("facecompose-bundle-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("b.fcb");
+    b.save(&path).unwrap();
+    assert_eq!(Bundle::load(&path).unwrap(), b);
+    let e = Bundle::load(&dir.join("missing.fcb")).unwrap_err();
+    assert!(e.to_string().contains("missing.fcb"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn truncations_and_bit_flips_are_errors_not_panics() {
+    let bytes = small_bundle().to_bytes();
+    for cut in [
+        0,
+        1,
+        7,
+        8,
+        9,
+        100,
+        bytes.len() / 3,
+        bytes.len() / 2,
+        bytes.len() - 1,
+    ] {
+        assert!(
+            Bundle::from_bytes(&bytes[..cut]).is_err(),
+            "truncated at {cut}"
+        );
+    }
+    // Flip bytes all over the file: each result is an error or a bundle, never a panic.
+    let mut rng = common::Rng(99);
+    let mut errors = 0;
+    for _ in 0..400 {
+        let mut b = bytes.clone();
+        let i = (rng.next() * b.len() as f32) as usize % b.len();
+        b[i] ^= 1 << ((rng.next() * 8.0) as u32 % 8);
+        if Bundle::from_bytes(&b).is_err() {
+            errors += 1;
+        }
+    }
+    assert!(errors > 0);
+}
+
+/// A value of a tensor set to NaN, or a basis made non-orthonormal, is named in the error.
+#[test]
+fn invalid_values_are_reported_with_where() {
+    let mut b = small_bundle();
+    b.generic.mean_shape[3].x = f32::NAN;
+    let e = Bundle::from_bytes(&b.to_bytes()).unwrap_err();
+    assert!(e.to_string().contains("generic.mean_shape"), "{e}");
+
+    let mut b = small_bundle();
+    let aam = b.identities[0].aam.as_mut().unwrap();
+    aam.shape.pdm.basis[(0, 0)] += 0.5;
+    let e = Bundle::from_bytes(&b.to_bytes()).unwrap_err();
+    assert!(
+        e.to_string().contains("identity 'alice'") && e.to_string().contains("orthonormal"),
+        "{e}"
+    );
+
+    let mut b = small_bundle();
+    b.identities[1].name = "alice".into();
+    let e = Bundle::from_bytes(&b.to_bytes()).unwrap_err();
+    assert!(e.to_string().contains("twice"), "{e}");
+
+    let mut b = small_bundle();
+    b.mesh.triangles[0][1] = 500;
+    let e = Bundle::from_bytes(&b.to_bytes()).unwrap_err();
+    assert!(e.to_string().starts_with("mesh"), "{e}");
+
+    let mut b = small_bundle();
+    b.frame_scale = 1e9;
+    assert!(Bundle::from_bytes(&b.to_bytes()).is_err());
+}
+
+/// The regression corpus: files that once broke, or that probe a limit.
+#[test]
+fn corrupt_corpus_gives_errors() {
+    let mut n = 0;
+    for entry in std::fs::read_dir(corpus_dir()).unwrap() {
+        let path = entry.unwrap().path();
+        let bytes = std::fs::read(&path).unwrap();
+        let r = Bundle::from_bytes(&bytes);
+        assert!(r.is_err(), "{} loaded", path.display());
+        n += 1;
+    }
+    assert!(n >= 8, "corpus has {n} files");
+}
+
+/// Regenerates the corpus: `cargo test --test bundle_file write_corpus -- --ignored`.
+#[test]
+#[ignore]
+fn write_corpus() {
+    let dir = corpus_dir();
+    std::fs::create_dir_all(&dir).unwrap();
+    let bytes = small_bundle().to_bytes();
+    let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header = std::str::from_utf8(&bytes[8..8 + header_len])
+        .unwrap()
+        .to_string();
+    let with_header = |h: &str| {
+        let mut h = h.as_bytes().to_vec();
+        while h.len() % 8 != 0 {
+            h.push(b' ');
+        }
+        let mut out = (h.len() as u64).to_le_bytes().to_vec();
+        out.extend(&h);
+        out.extend(&bytes[8 + header_len..]);
+        out
+    };
+    let mut cases: Vec<(&str, Vec<u8>)> = vec![
+        ("empty.fcb", vec![]),
+        ("short-length.fcb", vec![1, 2, 3]),
+        ("huge-header-length.fcb", u64::MAX.to_le_bytes().to_vec()),
+        ("truncated-half.fcb", bytes[..bytes.len() / 2].to_vec()),
+        ("truncated-last-byte.fcb", bytes[..bytes.len() - 1].to_vec()),
+        ("not-json.fcb", with_header(&"x".repeat(header.len()))),
+    ];
+    let swaps: [(&str, &str, &str); 6] = [
+        (
+            "wrong-version.fcb",
+            "\\\"version\\\":1",
+            "\\\"version\\\":99",
+        ),
+        (
+            "unknown-scheme.fcb",
+            "\\\"scheme\\\":\\\"ibug68\\\"",
+            "\\\"scheme\\\":\\\"xx99\\\"",
+        ),
+        (
+            "huge-frame-scale.fcb",
+            "\\\"frame_scale\\\":",
+            "\\\"frame_scale\\\":9e30,\\\"x\\\":",
+        ),
+        (
+            "many-levels.fcb",
+            "\\\"levels\\\":2",
+            "\\\"levels\\\":4000000000",
+        ),
+        ("wrong-format.fcb", "facecompose-bundle", "other-bundle-x"),
+        ("no-metadata.fcb", "\"facecompose\"", "\"other\""),
+    ];
+    for (name, from, to) in swaps {
+        assert!(header.contains(from), "{name}: {from} not in header");
+        cases.push((name, with_header(&header.replacen(from, to, 1))));
+    }
+    // A tensor claimed larger than the file.
+    let grown = header.replacen("\"shape\":[68,2]", "\"shape\":[4000000000,2]", 1);
+    cases.push(("huge-tensor-shape.fcb", with_header(&grown)));
+    // A non-finite value in the reference shape.
+    let mut nan = bytes.clone();
+    let ref_at = header.find("\"reference\"").unwrap();
+    let offs = &header[ref_at..];
+    let o = offs.find("\"data_offsets\":[").unwrap() + "\"data_offsets\":[".len();
+    let start: usize = offs[o..].split(',').next().unwrap().parse().unwrap();
+    nan[8 + header_len + start..8 + header_len + start + 4]
+        .copy_from_slice(&f32::NAN.to_le_bytes());
+    cases.push(("nan-reference.fcb", nan));
+    for (name, data) in cases {
+        std::fs::write(dir.join(name), data).unwrap();
+    }
+}

@@ -1,0 +1,226 @@
+//! The `facecompose` command line: build, inspect, render and eval, and its errors.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_facecompose"))
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("facecompose-cli-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A fails cleanly: non-zero exit, a message, no panic.
+fn assert_clean_failure(o: &Output, needle: &str) {
+    let e = stderr(o);
+    assert!(!o.status.success(), "succeeded: {e}");
+    assert!(e.starts_with("error: "), "{e}");
+    assert!(e.contains(needle), "'{needle}' not in: {e}");
+    assert!(!e.contains("panicked"), "{e}");
+}
+
+/// Writes `n` synthetic annotated images as PNG + `.pts` into `dir`.
+fn write_set(dir: &Path, prefix: &str, n: usize, seed: u64) {
+    for (k, s) in common::synthetic_samples(n, seed).into_iter().enumerate() {
+        let stem = dir.join(format!("{prefix}{k:02}"));
+        s.image
+            .to_rgb()
+            .unwrap()
+            .save(stem.with_extension("png"))
+            .unwrap();
+        let mut pts = String::from("version: 1\nn_points: 68\n{\n");
+        for p in &s.shape {
+            pts += &format!("{} {}\n", p.x + 1.0, p.y + 1.0);
+        }
+        pts += "}\n";
+        std::fs::write(stem.with_extension("pts"), pts).unwrap();
+    }
+}
+
+#[test]
+fn build_inspect_render_on_a_synthetic_set() {
+    let dir = temp("synthetic");
+    write_set(&dir, "g", 10, 3);
+    write_set(&dir, "alice", 6, 5);
+    write_set(&dir, "solo", 1, 9);
+    std::fs::write(dir.join("bad.pts"), "version: 1\nn_points: 68\n{\n1 2\n}\n").unwrap();
+    image::RgbImage::new(8, 8)
+        .save(dir.join("bad.png"))
+        .unwrap();
+    let manifest = dir.join("m.toml");
+    std::fs::write(
+        &manifest,
+        r#"scheme = "ibug68"
+[options]
+frame_width = 32
+[generic]
+images = ["g*.png", "bad.png"]
+[[identity]]
+name = "alice"
+images = ["alice*.png"]
+[[identity]]
+name = "solo"
+images = ["solo*.png"]
+"#,
+    )
+    .unwrap();
+    let bundle = dir.join("b.fcb");
+    let b = bundle.to_str().unwrap();
+    let o = run(&["build", manifest.to_str().unwrap(), "-o", b, "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(summary["images_used"], 17);
+    assert_eq!(summary["images_skipped"], 1);
+    assert!(
+        summary["skipped"][0]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("header says 68")
+    );
+
+    // --strict makes the bad file fatal, naming it.
+    let o = run(&["build", manifest.to_str().unwrap(), "-o", b, "--strict"]);
+    assert_clean_failure(&o, "bad.png");
+
+    let o = run(&["inspect", b, "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["scheme"], "ibug68");
+    assert_eq!(j["points"], 68);
+    assert_eq!(j["format_version"], 1);
+    assert_eq!(j["generic"]["images"], 10);
+    let ids = j["identities"].as_array().unwrap();
+    assert_eq!(ids.len(), 2);
+    assert_eq!(ids[0]["name"], "alice");
+    assert_eq!(ids[0]["has_aam"], true);
+    assert_eq!(ids[1]["has_aam"], false);
+    assert_eq!(ids[1]["components"]["nose"]["own_basis"], false);
+    assert!(
+        ids[0]["components"]["mouth"]["eigen_shapes"]
+            .as_u64()
+            .unwrap()
+            > 0
+    );
+
+    let out = dir.join("render");
+    let o = run(&["render", b, "-o", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for f in [
+        "identity-generic.png",
+        "identity-alice.png",
+        "identity-solo.png",
+        "generic-shape-modes.png",
+    ] {
+        let img = image::open(out.join(f)).unwrap();
+        assert!(img.width() > 50 && img.height() > 50, "{f}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn errors_say_what_to_fix() {
+    let dir = temp("errors");
+    let m = dir.join("m.toml");
+    std::fs::write(&m, "scheme = \"ibug99\"\n[generic]\nimages = [\"*.png\"]\n").unwrap();
+    assert_clean_failure(
+        &run(&["build", m.to_str().unwrap(), "-o", "/dev/null"]),
+        "unknown scheme 'ibug99'",
+    );
+    std::fs::write(
+        &m,
+        "scheme = \"ibug68\"\n[generic]\nimages = [\"nothing*.png\"]\n",
+    )
+    .unwrap();
+    assert_clean_failure(
+        &run(&["build", m.to_str().unwrap(), "-o", "/dev/null"]),
+        "matches no image",
+    );
+    std::fs::write(
+        &m,
+        "scheme = \"ibug68\"\n[[identity]]\nname = \"generic\"\nimages = [\"x\"]\n",
+    )
+    .unwrap();
+    assert_clean_failure(
+        &run(&["build", m.to_str().unwrap(), "-o", "/dev/null"]),
+        "reserved",
+    );
+    std::fs::write(
+        &m,
+        "scheme = \"ibug68\"\n[options]\nlevels = 9\n[generic]\nimages = [\"x\"]\n",
+    )
+    .unwrap();
+    // Options are checked when training starts; the glob fails first here.
+    assert!(
+        !run(&["build", m.to_str().unwrap(), "-o", "/dev/null"])
+            .status
+            .success()
+    );
+    assert_clean_failure(
+        &run(&["build", "/nonexistent/m.toml", "-o", "/dev/null"]),
+        "/nonexistent/m.toml",
+    );
+    let corpus =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/corpus/bundle/truncated-half.fcb");
+    assert_clean_failure(
+        &run(&["inspect", corpus.to_str().unwrap()]),
+        "truncated-half.fcb",
+    );
+    assert_clean_failure(
+        &run(&["render", "/nonexistent.fcb", "-o", dir.to_str().unwrap()]),
+        "nonexistent.fcb",
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn imm_bundle_of_forty_identities() {
+    let data = require_data!();
+    let dir = temp("imm");
+    // The shipped manifest points at ../../shared/data from models/; follow $FACECOMPOSE_DATA.
+    let text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/imm.toml"))
+            .unwrap()
+            .replace("../../shared/data", data.to_str().unwrap());
+    let m = dir.join("imm.toml");
+    std::fs::write(&m, text).unwrap();
+    let b = dir.join("imm.fcb");
+    let o = run(&[
+        "build",
+        m.to_str().unwrap(),
+        "-o",
+        b.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(s["images_used"], 240);
+    let o = run(&["inspect", b.to_str().unwrap(), "--json"]);
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["scheme"], "imm58");
+    let ids = j["identities"].as_array().unwrap();
+    assert_eq!(ids.len(), 40);
+    assert!(ids.iter().all(|i| i["images"] == 6 && i["has_aam"] == true));
+    let o = run(&[
+        "eval",
+        "shape",
+        b.to_str().unwrap(),
+        data.join("imm").to_str().unwrap(),
+        "--annotation",
+        "asf",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    std::fs::remove_dir_all(&dir).ok();
+}

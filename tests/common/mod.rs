@@ -1,0 +1,127 @@
+//! Shared by the integration tests: where the real data is, and a small synthetic
+//! training set for tests that must run everywhere.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+use facecompose::engine::image::OwnedImage;
+use facecompose::engine::train::Sample;
+use glam::Vec2;
+
+/// `$FACECOMPOSE_DATA`, else `../shared/data` beside the crate, if it exists.
+pub fn data_dir() -> Option<PathBuf> {
+    let dir = std::env::var_os("FACECOMPOSE_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
+    dir.join("README.md").exists().then_some(dir)
+}
+
+/// The data folder, or return from the test saying it was skipped.
+#[macro_export]
+macro_rules! require_data {
+    () => {
+        match common::data_dir() {
+            Some(d) => d,
+            None => {
+                eprintln!(
+                    "SKIPPED: real face data not found at ../shared/data or $FACECOMPOSE_DATA"
+                );
+                return;
+            }
+        }
+    };
+}
+
+/// A tiny deterministic random generator (xorshift), so the synthetic set is the same on
+/// every run.
+pub struct Rng(pub u64);
+impl Rng {
+    pub fn next(&mut self) -> f32 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        (self.0 >> 40) as f32 / (1u64 << 24) as f32
+    }
+    pub fn signed(&mut self) -> f32 {
+        2.0 * self.next() - 1.0
+    }
+}
+
+/// An iBUG-68 layout drawn from simple curves (jaw arc, brows, nose, eye and mouth
+/// ellipses), about 100 px wide around (cx, cy).
+pub fn synthetic_face(cx: f32, cy: f32, rng: &mut Rng, jitter: f32) -> Vec<Vec2> {
+    let mut p = Vec::with_capacity(68);
+    for i in 0..17 {
+        let a = std::f32::consts::PI * (1.0 - i as f32 / 16.0);
+        p.push(Vec2::new(
+            50.0 * a.cos(),
+            10.0 + 55.0 * a.sin().max(0.0) * 1.0 - 30.0 * (1.0 - a.sin()),
+        ));
+    }
+    for i in 0..5 {
+        p.push(Vec2::new(
+            -40.0 + 8.0 * i as f32,
+            -30.0 - 3.0 * (2.0 - (i as f32 - 2.0).abs()),
+        ));
+    }
+    for i in 0..5 {
+        p.push(Vec2::new(
+            8.0 + 8.0 * i as f32,
+            -30.0 - 3.0 * (2.0 - (i as f32 - 2.0).abs()),
+        ));
+    }
+    for i in 0..4 {
+        p.push(Vec2::new(0.0, -18.0 + 7.0 * i as f32));
+    }
+    for i in 0..5 {
+        p.push(Vec2::new(
+            -10.0 + 5.0 * i as f32,
+            12.0 + (2.0 - (i as f32 - 2.0).abs()),
+        ));
+    }
+    for cxe in [-22.0f32, 22.0] {
+        for k in 0..6 {
+            let a = std::f32::consts::TAU * k as f32 / 6.0 + std::f32::consts::PI;
+            p.push(Vec2::new(cxe + 9.0 * a.cos(), -15.0 + 4.0 * a.sin()));
+        }
+    }
+    for k in 0..12 {
+        let a = std::f32::consts::TAU * k as f32 / 12.0 + std::f32::consts::PI;
+        p.push(Vec2::new(20.0 * a.cos(), 30.0 + 9.0 * a.sin()));
+    }
+    for k in 0..8 {
+        let a = std::f32::consts::TAU * k as f32 / 8.0 + std::f32::consts::PI;
+        p.push(Vec2::new(12.0 * a.cos(), 30.0 + 3.0 * a.sin()));
+    }
+    assert_eq!(p.len(), 68);
+    p.into_iter()
+        .map(|q| Vec2::new(cx, cy) + q + Vec2::new(rng.signed(), rng.signed()) * jitter)
+        .collect()
+}
+
+/// `n` synthetic annotated images (160×160 RGB, smooth pattern), faces jittered.
+pub fn synthetic_samples(n: usize, seed: u64) -> Vec<Sample> {
+    let mut rng = Rng(seed.max(1));
+    (0..n)
+        .map(|k| {
+            let shape = synthetic_face(
+                80.0 + rng.signed() * 5.0,
+                85.0 + rng.signed() * 5.0,
+                &mut rng,
+                2.0,
+            );
+            let mut image = OwnedImage::new(160, 160, 3);
+            for y in 0..160 {
+                for x in 0..160 {
+                    for c in 0..3 {
+                        let v = 128.0
+                            + 60.0 * ((x as f32 * 0.11 + c as f32) + k as f32 * 0.3).sin()
+                            + 50.0 * (y as f32 * 0.07 - c as f32 * 0.5).cos();
+                        image.data[(y * 160 + x) * 3 + c] = v.clamp(0.0, 255.0) as u8;
+                    }
+                }
+            }
+            Sample { shape, image }
+        })
+        .collect()
+}
