@@ -151,7 +151,8 @@ fn corrupt_corpus_gives_errors() {
     assert!(n >= 8, "corpus has {n} files");
 }
 
-/// Regenerates the corpus: `cargo test --test bundle_file write_corpus -- --ignored`.
+/// Regenerates the corpus and the fuzzer's seed:
+/// `cargo test --test bundle_file write_corpus -- --ignored`.
 #[test]
 #[ignore]
 fn write_corpus() {
@@ -223,4 +224,8 @@ fn write_corpus() {
     for (name, data) in cases {
         std::fs::write(dir.join(name), data).unwrap();
     }
+    // A valid bundle seeds the fuzzer (fuzz/run.sh), so that it reaches the deep checks.
+    let seeds = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds");
+    std::fs::create_dir_all(&seeds).unwrap();
+    std::fs::write(seeds.join("small.fcb"), &bytes).unwrap();
 }

@@ -64,31 +64,40 @@ pub fn shape_modes(bundle: &Bundle, modes: usize) -> Option<RgbImage> {
         return None;
     }
     let scale = bundle.frame_scale * ZOOM as f32;
-    let lo = bundle
-        .reference
+    let sds = [-3.0f32, 0.0, 3.0];
+    let shapes: Vec<Vec<Vec<Vec2>>> = (0..modes)
+        .map(|m| {
+            let sd = pdm.eigenvalues[m].max(0.0).sqrt();
+            sds.iter()
+                .map(|k| {
+                    let v = &pdm.mean + pdm.basis.column(m) * (k * sd);
+                    v.as_slice()
+                        .chunks_exact(2)
+                        .map(|c| Vec2::new(c[0], c[1]) * scale)
+                        .collect()
+                })
+                .collect()
+        })
+        .collect();
+    // One cell size that holds every drawn shape.
+    let extent = shapes
         .iter()
-        .fold(Vec2::splat(f32::MAX), |m, p| m.min(*p));
-    let hi = bundle
-        .reference
-        .iter()
-        .fold(Vec2::splat(f32::MIN), |m, p| m.max(*p));
-    let size = (hi - lo) * scale * 1.5;
-    let (cw, ch) = (size.x.ceil() as u32, size.y.ceil() as u32);
-    let center = (lo + hi) * 0.5;
+        .flatten()
+        .flatten()
+        .fold(Vec2::ZERO, |m, p| m.max(p.abs()));
+    let cell = extent * 2.0 + Vec2::splat(12.0);
+    let (cw, ch) = (cell.x.ceil() as u32, cell.y.ceil() as u32);
     let mut out = RgbImage::from_pixel(3 * cw, modes as u32 * ch, WHITE);
-    for m in 0..modes {
-        let sd = pdm.eigenvalues[m].max(0.0).sqrt();
-        for (col, k) in [-3.0f32, 0.0, 3.0].into_iter().enumerate() {
-            let v = &pdm.mean + pdm.basis.column(m) * (k * sd);
-            let origin = Vec2::new((col as u32 * cw) as f32, (m as u32 * ch) as f32)
-                + Vec2::new(cw as f32, ch as f32) * 0.5;
-            let shape: Vec<Vec2> = v
-                .as_slice()
-                .chunks_exact(2)
-                .map(|c| (Vec2::new(c[0], c[1]) - center) * scale + origin)
-                .collect();
-            let colour = if k == 0.0 { POINT } else { Rgb([30, 80, 200]) };
-            draw_shape(&mut out, &shape, &bundle.mesh, colour);
+    for (m, row) in shapes.iter().enumerate() {
+        for (col, shape) in row.iter().enumerate() {
+            let origin = Vec2::new((col as u32 * cw) as f32, (m as u32 * ch) as f32) + cell * 0.5;
+            let placed: Vec<Vec2> = shape.iter().map(|p| *p + origin).collect();
+            let colour = if sds[col] == 0.0 {
+                POINT
+            } else {
+                Rgb([30, 80, 200])
+            };
+            draw_shape(&mut out, &placed, &bundle.mesh, colour);
         }
     }
     Some(out)
