@@ -47,7 +47,7 @@ impl Default for TrainOptions {
             max_shape_components: 40,
             max_appearance_components: 150,
             frame_width: 90.0,
-            levels: 2,
+            levels: 3,
             min_aam_images: 5,
             min_component_images: 3,
         }
