@@ -11,6 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
 use facecompose::engine::annotation::AnnotationFormat;
+use facecompose::engine::fit::FitOptions;
 use facecompose::engine::model::{Bundle, GENERIC, Identity};
 use facecompose::engine::scheme::Component;
 use facecompose::engine::train::{IdentitySamples, Progress, train};
@@ -64,6 +65,19 @@ enum Command {
 
 #[derive(Subcommand)]
 enum Eval {
+    /// Fit every annotated image of DIR from the detector's box.
+    Images {
+        bundle: PathBuf,
+        dir: PathBuf,
+        /// Whose AAM fits (default: generic).
+        #[arg(long, default_value = GENERIC)]
+        identity: String,
+        /// Iterations per pyramid level, at most (0: score the starting shape).
+        #[arg(long, default_value_t = FitOptions::default().max_iterations)]
+        iterations: u32,
+        #[arg(long)]
+        json: bool,
+    },
     /// Shape-model reconstruction error of every landmark file in DIR.
     Shape {
         bundle: PathBuf,
@@ -211,6 +225,13 @@ fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool) -> Result<
     );
     for s in &skipped {
         println!("  skipped {}: {}", s.image.display(), s.reason);
+    }
+    match &report.box_to_pose {
+        Some(b) => println!(
+            "detector box → pose from {} images: scale {:.3}·width, offset ({:.3}, {:.3})·width",
+            b.images, b.scale, b.dx, b.dy
+        ),
+        None => println!("detector found no training face: box → pose uses the fallback"),
     }
     println!(
         "reference frame {}x{} ({} pixels) at level 0, {} levels, {} triangles",
@@ -439,6 +460,43 @@ fn eval_shape(
     Ok(())
 }
 
+fn eval_images(
+    bundle: &Path,
+    dir: &Path,
+    identity: &str,
+    options: &FitOptions,
+    as_json: bool,
+) -> Result<()> {
+    let b = Bundle::load(bundle)?;
+    let r = facecompose::trainer::eval::eval_images(&b, identity, dir, options)
+        .map_err(anyhow::Error::msg)?;
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(());
+    }
+    println!(
+        "{} images ({} detected), '{}': NME mean {:.4}, median {:.4}, failures (>0.10) {:.1} %, AUC@0.08 {:.3}, {:.1} fits/s",
+        r.images,
+        r.detected,
+        r.identity,
+        r.nme_mean,
+        r.nme_median,
+        100.0 * r.failure_rate,
+        r.auc_08,
+        r.fits_per_second
+    );
+    if let Some(u) = &r.undetected {
+        println!(
+            "  {} undetected, fitted from the landmarks' box: NME mean {:.4}, median {:.4}",
+            u.shapes, u.nme_mean, u.nme_median
+        );
+    }
+    if r.unreadable > 0 {
+        println!("  {} images unreadable", r.unreadable);
+    }
+    Ok(())
+}
+
 fn run() -> Result<()> {
     match Cli::parse().command {
         Command::Build {
@@ -454,6 +512,22 @@ fn run() -> Result<()> {
                 println!("{}", p.display());
             }
             Ok(())
+        }
+        Command::Eval {
+            what:
+                Eval::Images {
+                    bundle,
+                    dir,
+                    identity,
+                    iterations,
+                    json,
+                },
+        } => {
+            let options = FitOptions {
+                max_iterations: iterations,
+                ..FitOptions::default()
+            };
+            eval_images(&bundle, &dir, &identity, &options, json)
         }
         Command::Eval {
             what:

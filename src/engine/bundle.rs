@@ -30,6 +30,7 @@ use nalgebra::{DMatrix, DVector};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
+use super::detect::BoxToPose;
 use super::frame::ReferenceFrame;
 use super::mesh::{Mesh, signed_area2};
 use super::model::{Aam, AppearanceLevel, Bundle, ComponentAsm, GENERIC, Identity, ShapeModel};
@@ -80,6 +81,9 @@ struct Header {
     levels: usize,
     generic: IdentityHeader,
     identities: Vec<IdentityHeader>,
+    /// Detector box → initial pose, when the trainer could measure it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    detector: Option<BoxToPose>,
     training: serde_json::Value,
 }
 
@@ -189,6 +193,7 @@ impl Bundle {
             levels: self.levels,
             generic: ih(&self.generic),
             identities: self.identities.iter().map(ih).collect(),
+            detector: (self.box_to_pose.images > 0).then_some(self.box_to_pose),
             training: self.training.clone(),
         };
         let mut t = BTreeMap::new();
@@ -364,6 +369,17 @@ impl<'a> Reader<'a> {
                 "header",
                 format!("frame scale {} is not valid", header.frame_scale),
             );
+        }
+        if let Some(d) = &header.detector {
+            let ok = [d.scale, d.dx, d.dy].iter().all(|v| v.is_finite())
+                && d.scale > 0.0
+                && d.images > 0;
+            if !ok {
+                return fail(
+                    "header",
+                    format!("detector box → pose relation {d:?} is not valid"),
+                );
+            }
         }
         if header.identities.len() > MAX_IDENTITIES {
             return fail(
@@ -676,6 +692,7 @@ impl<'a> Reader<'a> {
             levels: self.header.levels,
             generic,
             identities,
+            box_to_pose: self.header.detector.unwrap_or(BoxToPose::FALLBACK),
             training: self.header.training,
         })
     }

@@ -4,6 +4,7 @@
 pub mod annotation;
 pub mod bundle;
 pub mod component;
+pub mod detect;
 pub mod fit;
 pub mod frame;
 pub mod image;

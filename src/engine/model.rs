@@ -4,6 +4,7 @@
 use glam::Vec2;
 use nalgebra::{DMatrix, DVector};
 
+use super::detect::BoxToPose;
 use super::frame::ReferenceFrame;
 use super::mesh::Mesh;
 use super::pca::LinearModel;
@@ -81,6 +82,8 @@ pub struct Bundle {
     pub levels: usize,
     pub generic: Identity,
     pub identities: Vec<Identity>,
+    /// Detector box → initial pose.
+    pub box_to_pose: BoxToPose,
     /// Free-form facts about training (options, variance retained), for `inspect`.
     pub training: serde_json::Value,
 }

@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::component::centered_component;
+use super::detect::{BoxToPose, DETECTOR_MAX_SIDE, FaceBox, FaceDetector};
 use super::frame::{FrameError, ReferenceFrame};
 use super::image::{OwnedImage, Pyramid};
 use super::mesh::{Mesh, MeshError};
@@ -386,6 +387,44 @@ fn train_identity(
 pub struct TrainReport {
     pub generic: IdentityReport,
     pub identities: Vec<IdentityReport>,
+    /// The detector box → pose relation, if the detector found faces to learn it from.
+    pub box_to_pose: Option<BoxToPose>,
+}
+
+/// At most this many generic images (evenly spread) teach the box → pose relation.
+const DETECTOR_SAMPLES: usize = 400;
+
+/// Runs the face detector on training images and relates its box to the pose that
+/// takes `reference` onto each image's landmarks (detections overlapping the
+/// landmarks' box by IoU ≥ 0.3 only).
+fn learn_box_to_pose(
+    samples: &[Prepared],
+    reference: &[Vec2],
+    progress: &dyn Progress,
+) -> Option<BoxToPose> {
+    let step = samples.len().div_ceil(DETECTOR_SAMPLES).max(1);
+    let chosen: Vec<&Prepared> = samples.iter().step_by(step).collect();
+    let pairs: Vec<(FaceBox, Similarity)> = chosen
+        .par_chunks(32)
+        .flat_map_iter(|chunk| {
+            let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
+            let found: Vec<(FaceBox, Similarity)> = chunk
+                .iter()
+                .filter_map(|s| {
+                    let truth = FaceBox::of_points(s.image_shape);
+                    let faces = detector.detect(&s.grey.octaves[0].view());
+                    progress.advance(1);
+                    let best = faces
+                        .into_iter()
+                        .max_by(|a, b| a.iou(&truth).total_cmp(&b.iou(&truth)))
+                        .filter(|b| b.iou(&truth) >= 0.3)?;
+                    Some((best, Similarity::align(reference, s.image_shape)))
+                })
+                .collect();
+            found
+        })
+        .collect();
+    BoxToPose::learn(&pairs)
 }
 
 /// Trains a bundle. Without `generic` samples, the generic models use every identity's.
@@ -459,9 +498,15 @@ pub fn train(
         out.push(identity);
         reports.push(report);
     }
+    progress.stage(
+        "detector box → pose",
+        DETECTOR_SAMPLES.min(generic_set.len()) as u64,
+    );
+    let box_to_pose = learn_box_to_pose(generic_set, &gpa.mean, progress);
     let report = TrainReport {
         generic: generic_report,
         identities: reports,
+        box_to_pose,
     };
     let training = serde_json::json!({
         "options": o,
@@ -476,6 +521,7 @@ pub fn train(
             levels: o.levels,
             generic: generic_identity,
             identities: out,
+            box_to_pose: box_to_pose.unwrap_or(BoxToPose::FALLBACK),
             training,
         },
         report,

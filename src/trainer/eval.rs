@@ -63,3 +63,164 @@ pub fn summarize(errors: &[f64]) -> ErrorSummary {
         nme_max: s.last().copied().unwrap_or(f64::NAN),
     }
 }
+
+/// Area under the cumulative error curve from 0 to `limit`, over `limit` (1 = every
+/// error is 0; errors past `limit` count as failures).
+pub fn auc(errors: &[f64], limit: f64) -> f64 {
+    if errors.is_empty() {
+        return f64::NAN;
+    }
+    let steps = 1000;
+    let n = errors.len() as f64;
+    (0..steps)
+        .map(|k| {
+            let e = limit * (k as f64 + 0.5) / steps as f64;
+            errors.iter().filter(|&&x| x <= e).count() as f64 / n
+        })
+        .sum::<f64>()
+        / steps as f64
+}
+
+/// Per-image fitting results of `facecompose eval images`.
+#[derive(Clone, Debug, Serialize)]
+pub struct ImagesReport {
+    pub identity: String,
+    pub images: usize,
+    /// Images where the detector found the face (fitted from its box).
+    pub detected: usize,
+    pub nme_mean: f64,
+    pub nme_median: f64,
+    /// Fraction of detected images with NME over 0.10.
+    pub failure_rate: f64,
+    pub auc_08: f64,
+    pub fits_per_second: f64,
+    /// The images the detector missed, fitted from the ground-truth box.
+    pub undetected: Option<ErrorSummary>,
+    /// Images whose annotation or picture could not be read.
+    pub unreadable: usize,
+}
+
+/// Fits `identity`'s AAM to every annotated image of `dir` from the detector's box
+/// (from the landmarks' box where the detector misses the face).
+pub fn eval_images(
+    bundle: &crate::engine::model::Bundle,
+    identity: &str,
+    dir: &std::path::Path,
+    options: &crate::engine::fit::FitOptions,
+) -> Result<ImagesReport, String> {
+    use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceBox, FaceDetector};
+    use crate::engine::fit::{FitWorkspace, Fitter};
+    use rayon::prelude::*;
+    use std::time::Instant;
+
+    let id = bundle.identity(identity).ok_or_else(|| {
+        format!(
+            "no identity '{identity}' in the bundle (it has: {})",
+            bundle.names().join(", ")
+        )
+    })?;
+    let aam = id
+        .aam
+        .as_ref()
+        .ok_or_else(|| format!("identity '{identity}' has no AAM to fit"))?;
+    let fitter = Fitter::new(aam, &bundle.mesh, bundle.frame_scale);
+    let mut images: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| format!("{}: {e}", dir.display()))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.extension().and_then(|x| x.to_str()).is_some_and(|x| {
+                ["jpg", "jpeg", "png", "ppm", "bmp"].contains(&x.to_ascii_lowercase().as_str())
+            })
+        })
+        .collect();
+    images.sort();
+    struct One {
+        nme: f64,
+        detected: bool,
+        seconds: f64,
+    }
+    let results: Vec<Option<One>> = images
+        .par_chunks(16)
+        .flat_map_iter(|chunk| {
+            let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
+            let mut ws = FitWorkspace::default();
+            chunk
+                .iter()
+                .map(|p| {
+                    let s = crate::trainer::manifest::read_sample(&bundle.scheme, p, None, None)
+                        .ok()?;
+                    let grey = s.image.to_gray();
+                    let pyramid = crate::engine::image::Pyramid::new(grey, 6);
+                    let views: Vec<_> = pyramid.octaves.iter().map(|o| o.view()).collect();
+                    let truth_box = FaceBox::of_points(&s.shape);
+                    let found = detector
+                        .detect(&views[0])
+                        .into_iter()
+                        .max_by(|a, b| a.iou(&truth_box).total_cmp(&b.iou(&truth_box)))
+                        .filter(|b| b.iou(&truth_box) >= 0.3);
+                    let pose = match &found {
+                        Some(b) => bundle.box_to_pose.pose(b),
+                        None => {
+                            crate::engine::detect::pose_from_landmark_box(&fitter.mean, &truth_box)
+                        }
+                    };
+                    let start = Instant::now();
+                    let fit = fitter.fit(&views, pose, &[], options, &mut ws);
+                    let seconds = start.elapsed().as_secs_f64();
+                    Some(One {
+                        nme: normalized_error(&bundle.scheme, &fit.shape, &s.shape),
+                        detected: found.is_some(),
+                        seconds,
+                    })
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let unreadable = results.iter().filter(|r| r.is_none()).count();
+    let ok: Vec<&One> = results.iter().flatten().collect();
+    let det: Vec<f64> = ok.iter().filter(|r| r.detected).map(|r| r.nme).collect();
+    let undet: Vec<f64> = ok.iter().filter(|r| !r.detected).map(|r| r.nme).collect();
+    let s = summarize(&det);
+    let seconds: f64 = ok.iter().map(|r| r.seconds).sum();
+    Ok(ImagesReport {
+        identity: identity.to_string(),
+        images: ok.len(),
+        detected: det.len(),
+        nme_mean: s.nme_mean,
+        nme_median: s.nme_median,
+        failure_rate: if det.is_empty() {
+            f64::NAN
+        } else {
+            det.iter().filter(|&&e| e > 0.10).count() as f64 / det.len() as f64
+        },
+        auc_08: auc(&det, 0.08),
+        fits_per_second: if seconds > 0.0 {
+            ok.len() as f64 / seconds
+        } else {
+            f64::NAN
+        },
+        undetected: (!undet.is_empty()).then(|| summarize(&undet)),
+        unreadable,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auc_and_summary() {
+        assert!((auc(&[0.0, 0.0], 0.08) - 1.0).abs() < 1e-9);
+        assert_eq!(auc(&[0.5, 0.9], 0.08), 0.0);
+        // Half the errors at 0, half past the limit: half the area.
+        assert!((auc(&[0.0, 1.0], 0.08) - 0.5).abs() < 1e-9);
+        // A uniform spread over [0, 0.08] has area ½.
+        let spread: Vec<f64> = (0..1000)
+            .map(|k| 0.08 * (k as f64 + 0.5) / 1000.0)
+            .collect();
+        assert!((auc(&spread, 0.08) - 0.5).abs() < 0.01);
+        let s = summarize(&[3.0, 1.0, 2.0, 4.0]);
+        assert_eq!((s.nme_median, s.nme_mean, s.nme_max), (2.5, 2.5, 4.0));
+    }
+}

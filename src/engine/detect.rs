@@ -1,0 +1,245 @@
+//! Face detection (rustface, its frontal model embedded at build time) on a downscaled
+//! luma image, and the mapping of a detector box to an initial AAM pose.
+
+use glam::Vec2;
+use serde::{Deserialize, Serialize};
+
+use super::image::ImageView;
+use super::shape::Similarity;
+
+static MODEL: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/seeta_fd_frontal_v1.0.bin"));
+
+/// A detected face: its box in image pixels and the detector's score.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FaceBox {
+    pub x: f32,
+    pub y: f32,
+    pub width: f32,
+    pub height: f32,
+    pub score: f32,
+}
+
+impl FaceBox {
+    pub fn center(&self) -> Vec2 {
+        Vec2::new(self.x + 0.5 * self.width, self.y + 0.5 * self.height)
+    }
+
+    /// The bounding box of a set of points.
+    pub fn of_points(points: &[Vec2]) -> FaceBox {
+        let lo = points.iter().fold(Vec2::splat(f32::MAX), |m, p| m.min(*p));
+        let hi = points.iter().fold(Vec2::splat(f32::MIN), |m, p| m.max(*p));
+        FaceBox {
+            x: lo.x,
+            y: lo.y,
+            width: hi.x - lo.x,
+            height: hi.y - lo.y,
+            score: 0.0,
+        }
+    }
+
+    /// Intersection over union.
+    pub fn iou(&self, other: &FaceBox) -> f32 {
+        let x0 = self.x.max(other.x);
+        let y0 = self.y.max(other.y);
+        let x1 = (self.x + self.width).min(other.x + other.width);
+        let y1 = (self.y + self.height).min(other.y + other.height);
+        let inter = (x1 - x0).max(0.0) * (y1 - y0).max(0.0);
+        let union = self.width * self.height + other.width * other.height - inter;
+        if union > 0.0 { inter / union } else { 0.0 }
+    }
+}
+
+/// The frontal face detector. Detection is slow (tenths of a second on a VGA frame), so
+/// it runs on a copy of the luma scaled so that its longer side is at most `max_side`,
+/// and it owns its buffers: a caller may run it on a thread of its own.
+pub struct FaceDetector {
+    inner: Box<dyn rustface::Detector + Send>,
+    max_side: usize,
+    buffer: Vec<u8>,
+}
+
+impl std::fmt::Debug for FaceDetector {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FaceDetector")
+            .field("max_side", &self.max_side)
+            .finish()
+    }
+}
+
+/// The longer side of the image the detector searches, by default.
+pub const DETECTOR_MAX_SIDE: usize = 320;
+
+/// Faces smaller than this many pixels (in the downscaled image) are not searched for.
+const MIN_FACE: u32 = 20;
+
+impl FaceDetector {
+    /// A detector that searches an image downscaled to at most `max_side` pixels.
+    pub fn new(max_side: usize) -> FaceDetector {
+        let model = rustface::read_model(MODEL).expect("the embedded detector model reads");
+        let mut inner = rustface::create_detector_with_model(model);
+        inner.set_min_face_size(MIN_FACE);
+        inner.set_score_thresh(2.0);
+        inner.set_pyramid_scale_factor(0.8);
+        inner.set_slide_window_step(4, 4);
+        FaceDetector {
+            inner: into_send(inner),
+            max_side: max_side.max(MIN_FACE as usize * 2),
+            buffer: Vec::new(),
+        }
+    }
+
+    /// Faces in a grey image, best score first, in the image's pixels.
+    pub fn detect(&mut self, image: &ImageView) -> Vec<FaceBox> {
+        let long = image.width.max(image.height);
+        let f = if long > self.max_side {
+            self.max_side as f32 / long as f32
+        } else {
+            1.0
+        };
+        let w = ((image.width as f32 * f).round() as usize).max(1);
+        let h = ((image.height as f32 * f).round() as usize).max(1);
+        if w < MIN_FACE as usize || h < MIN_FACE as usize {
+            return Vec::new();
+        }
+        self.buffer.resize(w * h, 0);
+        let mut v = [0.0f32; 4];
+        let ch = image.channels.min(4);
+        for y in 0..h {
+            for x in 0..w {
+                // Box-ish downscale: the bilinear sample at the center of the target pixel.
+                let sx = (x as f32 + 0.5) / f - 0.5;
+                let sy = (y as f32 + 0.5) / f - 0.5;
+                image.sample(sx, sy, &mut v[..ch]);
+                self.buffer[y * w + x] = v[0].round().clamp(0.0, 255.0) as u8;
+            }
+        }
+        let data = rustface::ImageData::new(&self.buffer, w as u32, h as u32);
+        let mut faces: Vec<FaceBox> = self
+            .inner
+            .detect(&data)
+            .iter()
+            .map(|fi| {
+                let b = fi.bbox();
+                FaceBox {
+                    x: b.x() as f32 / f,
+                    y: b.y() as f32 / f,
+                    width: b.width() as f32 / f,
+                    height: b.height() as f32 / f,
+                    score: fi.score() as f32,
+                }
+            })
+            .collect();
+        faces.sort_by(|a, b| b.score.total_cmp(&a.score));
+        faces
+    }
+}
+
+fn into_send(d: Box<dyn rustface::Detector>) -> Box<dyn rustface::Detector + Send> {
+    // SAFETY: rustface's detector owns its model and buffers outright (no Rc, RefCell,
+    // thread-local or global state in rustface 0.1.7); the trait object merely lacks the
+    // Send bound. It is used by one thread at a time through `&mut self`.
+    struct AssertSend(Box<dyn rustface::Detector>);
+    unsafe impl Send for AssertSend {}
+    impl rustface::Detector for AssertSend {
+        fn detect(&mut self, image: &rustface::ImageData) -> Vec<rustface::FaceInfo> {
+            self.0.detect(image)
+        }
+        fn set_window_size(&mut self, s: u32) {
+            self.0.set_window_size(s)
+        }
+        fn set_slide_window_step(&mut self, x: u32, y: u32) {
+            self.0.set_slide_window_step(x, y)
+        }
+        fn set_min_face_size(&mut self, s: u32) {
+            self.0.set_min_face_size(s)
+        }
+        fn set_max_face_size(&mut self, s: u32) {
+            self.0.set_max_face_size(s)
+        }
+        fn set_pyramid_scale_factor(&mut self, s: f32) {
+            self.0.set_pyramid_scale_factor(s)
+        }
+        fn set_score_thresh(&mut self, t: f64) {
+            self.0.set_score_thresh(t)
+        }
+    }
+    Box::new(AssertSend(d))
+}
+
+/// How a detector box maps to the initial pose of the AAM: the pose's scale is
+/// `scale · box width`, its translation `box center + (dx, dy) · box width` (no
+/// rotation). Learned by the trainer from its images; [`BoxToPose::FALLBACK`] otherwise.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BoxToPose {
+    pub scale: f32,
+    pub dx: f32,
+    pub dy: f32,
+    /// Training images the relation was measured on (0: the fallback).
+    pub images: u32,
+}
+
+impl BoxToPose {
+    /// Without training data: the normalized mean shape (unit centroid size, about 0.5
+    /// wide) filling 0.9 of the box, a little below its center.
+    pub const FALLBACK: BoxToPose = BoxToPose {
+        scale: 1.8,
+        dx: 0.0,
+        dy: 0.08,
+        images: 0,
+    };
+
+    pub fn pose(&self, b: &FaceBox) -> Similarity {
+        let c = b.center();
+        Similarity::new(
+            (self.scale * b.width) as f64,
+            0.0,
+            (c.x + self.dx * b.width) as f64,
+            (c.y + self.dy * b.width) as f64,
+        )
+    }
+
+    /// The relation measured on (box, pose) pairs: medians of each ratio.
+    pub fn learn(pairs: &[(FaceBox, Similarity)]) -> Option<BoxToPose> {
+        if pairs.is_empty() {
+            return None;
+        }
+        let median = |mut v: Vec<f32>| {
+            v.sort_by(f32::total_cmp);
+            v[v.len() / 2]
+        };
+        let scale = median(
+            pairs
+                .iter()
+                .map(|(b, t)| t.scale() as f32 / b.width)
+                .collect(),
+        );
+        let dx = median(
+            pairs
+                .iter()
+                .map(|(b, t)| (t.tx as f32 - b.center().x) / b.width)
+                .collect(),
+        );
+        let dy = median(
+            pairs
+                .iter()
+                .map(|(b, t)| (t.ty as f32 - b.center().y) / b.width)
+                .collect(),
+        );
+        Some(BoxToPose {
+            scale,
+            dx,
+            dy,
+            images: pairs.len() as u32,
+        })
+    }
+}
+
+/// The pose that lays the bounding box of `mean` (normalized frame) onto `b`: the
+/// start from a ground-truth or tracked box.
+pub fn pose_from_landmark_box(mean: &[Vec2], b: &FaceBox) -> Similarity {
+    let m = FaceBox::of_points(mean);
+    let s = (b.width / m.width.max(1e-6) + b.height / m.height.max(1e-6)) * 0.5;
+    let c = b.center() - m.center() * s;
+    Similarity::new(s as f64, 0.0, c.x as f64, c.y as f64)
+}
