@@ -65,6 +65,30 @@ enum Command {
 
 #[derive(Subcommand)]
 enum Eval {
+    /// Track every frame of a video as the element does; score frames with ground truth.
+    Video {
+        bundle: PathBuf,
+        video: PathBuf,
+        /// Folder of points files; frame n goes with the file whose name ends in n.
+        #[arg(long)]
+        points: PathBuf,
+        /// How the points files are read (fgnet68: scored on the 11 points shared with iBUG 68).
+        #[arg(long, value_enum, default_value = "pts")]
+        annotation: AnnotationArg,
+        /// Points are mapped into the video as (S·x + DX, S·y + DY).
+        #[arg(long, default_value_t = 1.0)]
+        scale: f32,
+        #[arg(long, default_value = "0,0", value_parser = parse_offset)]
+        offset: (f32, f32),
+        /// Who is tracked: a name, generic, or auto.
+        #[arg(long, default_value = GENERIC)]
+        identity: String,
+        /// Score only frames A to B (inclusive); every frame is still tracked.
+        #[arg(long, value_parser = parse_range)]
+        frames: Option<(u64, u64)>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Fit every annotated image of DIR from the detector's box.
     Images {
         bundle: PathBuf,
@@ -460,6 +484,62 @@ fn eval_shape(
     Ok(())
 }
 
+fn parse_range(s: &str) -> Result<(u64, u64), String> {
+    let (a, b) = s.split_once('-').ok_or("expected A-B")?;
+    let a: u64 = a
+        .trim()
+        .parse()
+        .map_err(|_| format!("'{a}' is not a frame number"))?;
+    let b: u64 = b
+        .trim()
+        .parse()
+        .map_err(|_| format!("'{b}' is not a frame number"))?;
+    if a > b {
+        return Err(format!("{a}-{b} is an empty range"));
+    }
+    Ok((a, b))
+}
+
+fn parse_offset(s: &str) -> Result<(f32, f32), String> {
+    let (a, b) = s.split_once(',').ok_or("expected DX,DY")?;
+    let x = a
+        .trim()
+        .parse()
+        .map_err(|_| format!("'{a}' is not a number"))?;
+    let y = b
+        .trim()
+        .parse()
+        .map_err(|_| format!("'{b}' is not a number"))?;
+    Ok((x, y))
+}
+
+fn eval_video(
+    bundle: &Path,
+    o: &facecompose::trainer::video::VideoEval,
+    as_json: bool,
+) -> Result<()> {
+    let b = Bundle::load(bundle)?;
+    let r = facecompose::trainer::video::eval_video(&b, o).map_err(anyhow::Error::msg)?;
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(());
+    }
+    println!(
+        "{} frames, {} scored, '{}': NME mean {:.4}, median {:.4}; {} scored frames untracked, {} losses; residual median {:.3}, max {:.3}; {:.0} frames/s",
+        r.frames,
+        r.scored,
+        r.identity,
+        r.nme_mean,
+        r.nme_median,
+        r.lost,
+        r.losses,
+        r.residual_median,
+        r.residual_max,
+        r.frames_per_second
+    );
+    Ok(())
+}
+
 fn eval_images(
     bundle: &Path,
     dir: &Path,
@@ -512,6 +592,31 @@ fn run() -> Result<()> {
                 println!("{}", p.display());
             }
             Ok(())
+        }
+        Command::Eval {
+            what:
+                Eval::Video {
+                    bundle,
+                    video,
+                    points,
+                    annotation,
+                    scale,
+                    offset,
+                    identity,
+                    frames,
+                    json,
+                },
+        } => {
+            let o = facecompose::trainer::video::VideoEval {
+                video: &video,
+                points: &points,
+                format: annotation.into(),
+                scale,
+                offset: glam::Vec2::new(offset.0, offset.1),
+                identity: &identity,
+                frames,
+            };
+            eval_video(&bundle, &o, json)
         }
         Command::Eval {
             what:

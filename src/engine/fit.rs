@@ -66,8 +66,11 @@ pub struct FitOptions {
     pub max_iterations: u32,
     /// Stop a level when the largest vertex update is below this many frame pixels.
     pub tolerance: f32,
-    /// Iterations at the coarsest level that update the similarity only.
+    /// Iterations at the first level that update the similarity only.
     pub pose_iterations: u32,
+    /// The level to start at (`None`: the coarsest). Tracking starts finer: the face
+    /// moves little from one frame to the next.
+    pub first_level: Option<usize>,
 }
 
 impl Default for FitOptions {
@@ -76,12 +79,13 @@ impl Default for FitOptions {
             max_iterations: 20,
             tolerance: 0.02,
             pose_iterations: 5,
+            first_level: None,
         }
     }
 }
 
 /// The result of a fit.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Default)]
 pub struct Fit {
     /// The fitted shape in image pixels.
     pub shape: Vec<Vec2>,
@@ -108,6 +112,25 @@ pub struct FitWorkspace {
     b: Vec<f32>,
     coeffs: Vec<f32>,
     params: Vec<f32>,
+}
+
+/// `a · b` with eight running sums, so that the compiler can vectorize it.
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 /// Pixel-noise variance `σ²` (grey levels in [0, 1]) of the MAP prior on the shape
@@ -335,6 +358,22 @@ impl Fitter {
         options: &FitOptions,
         ws: &mut FitWorkspace,
     ) -> Fit {
+        let mut out = Fit::default();
+        self.fit_into(pyramid, pose, params, options, ws, &mut out);
+        out
+    }
+
+    /// As [`Fitter::fit`], writing into `out` and reusing its buffers: after the first
+    /// call with the same workspace and output, a fit allocates nothing.
+    pub fn fit_into(
+        &self,
+        pyramid: &[ImageView],
+        pose: Similarity,
+        params: &[f32],
+        options: &FitOptions,
+        ws: &mut FitWorkspace,
+        out: &mut Fit,
+    ) {
         let mut pose = pose;
         ws.params.clear();
         ws.params.extend_from_slice(params);
@@ -345,17 +384,33 @@ impl Fitter {
         let mut converged = false;
         ws.best.clear();
         let coarsest = self.levels.len().saturating_sub(1);
-        for (l, level) in self.levels.iter().enumerate().rev() {
+        let first = options.first_level.unwrap_or(coarsest).min(coarsest);
+        // The start is a candidate too, scored at the finest level: a fit never ends
+        // with a worse residual than where it began.
+        if first > 0
+            && let Some(level) = self.levels.first()
+        {
+            let params = std::mem::take(&mut ws.params);
+            self.shape_instance(&pose, &params, &mut ws.shape);
+            best_residual = self.warp_and_error(level, pyramid, ws, true);
+            best_pose = pose;
+            ws.best.clear();
+            ws.best.extend_from_slice(&params);
+            ws.params = params;
+        }
+        for (l, level) in self.levels.iter().enumerate().take(first + 1).rev() {
             converged = false;
             for it in 0..options.max_iterations {
-                // The pose first: at the coarsest level the first iterations move only the
+                // The pose first: at the first level the first iterations move only the
                 // similarity, which converges from much further away than the full warp.
-                let similarity_only = l == coarsest && it < options.pose_iterations;
+                let similarity_only = l == first && it < options.pose_iterations;
                 iterations += 1;
                 let mut params = std::mem::take(&mut ws.params);
                 self.shape_instance(&pose, &params, &mut ws.shape);
-                let residual = self.warp_and_error(level, pyramid, ws);
-                if residual < best_residual {
+                // Residuals of different levels do not compare: the best iterate is
+                // chosen at the finest level.
+                let residual = self.warp_and_error(level, pyramid, ws, l == 0);
+                if l == 0 && residual < best_residual {
                     best_residual = residual;
                     best_pose = pose;
                     ws.best.clear();
@@ -374,7 +429,7 @@ impl Fitter {
         let mut params = std::mem::take(&mut ws.params);
         self.shape_instance(&pose, &params, &mut ws.shape);
         if let Some(level) = self.levels.first() {
-            let residual = self.warp_and_error(level, pyramid, ws);
+            let residual = self.warp_and_error(level, pyramid, ws, true);
             if residual <= best_residual {
                 best_residual = residual;
                 best_pose = pose;
@@ -384,27 +439,24 @@ impl Fitter {
         }
         params.clear();
         params.extend_from_slice(&ws.best);
-        let mut shape = Vec::with_capacity(self.mean.len());
-        self.shape_instance(&best_pose, &params, &mut shape);
-        let fit = Fit {
-            shape,
-            params: params.clone(),
-            pose: best_pose,
-            residual: best_residual,
-            iterations,
-            converged,
-        };
+        self.shape_instance(&best_pose, &params, &mut out.shape);
+        out.params.clear();
+        out.params.extend_from_slice(&params);
+        out.pose = best_pose;
+        out.residual = best_residual;
+        out.iterations = iterations;
+        out.converged = converged;
         ws.params = params;
-        fit
     }
 
     /// Warps the image at `ws.shape` into the level's frame, leaves `I(W) − A0` in
-    /// `ws.error` and returns the normalized residual.
+    /// `ws.error` and returns the normalized residual (when `with_residual`; else ∞).
     fn warp_and_error(
         &self,
         level: &FitLevel,
         pyramid: &[ImageView],
         ws: &mut FitWorkspace,
+        with_residual: bool,
     ) -> f32 {
         let frame = &level.frame;
         let size = super::shape::centroid_size(&ws.shape) as f32;
@@ -432,16 +484,18 @@ impl Fitter {
             sum += g;
             sum2 += g * g;
         }
+        if !with_residual {
+            return f32::INFINITY;
+        }
         let n = frame.len() as f32;
         let var = (sum2 / n - (sum / n).powi(2)).max(1e-8);
         // ‖e − Q Qᵀ e‖² = ‖e‖² − ‖Qᵀ e‖² for orthonormal Q.
         let k = level.projector.ncols();
         ws.coeffs.resize(k, 0.0);
-        let e2: f32 = ws.error.iter().map(|e| e * e).sum();
+        let e2 = dot(&ws.error, &ws.error);
         let mut c2 = 0.0;
         for j in 0..k {
-            let col = level.projector.column(j);
-            let c: f32 = col.iter().zip(&ws.error).map(|(a, b)| a * b).sum();
+            let c = dot(level.projector.column(j).as_slice(), &ws.error);
             ws.coeffs[j] = c;
             c2 += c * c;
         }
@@ -462,8 +516,7 @@ impl Fitter {
         ws.delta.resize(n, 0.0);
         if similarity_only {
             for j in 0..4 {
-                let col = level.sd_pose.column(j);
-                ws.b[j] = col.iter().zip(&ws.error).map(|(a, b)| a * b).sum();
+                ws.b[j] = dot(level.sd_pose.column(j).as_slice(), &ws.error);
             }
             for i in 0..4 {
                 ws.delta[i] = (0..4)
@@ -473,8 +526,7 @@ impl Fitter {
             ws.delta[4..].iter_mut().for_each(|d| *d = 0.0);
         } else {
             for j in 0..n {
-                let col = level.sd.column(j);
-                ws.b[j] = col.iter().zip(&ws.error).map(|(a, b)| a * b).sum();
+                ws.b[j] = dot(level.sd.column(j).as_slice(), &ws.error);
             }
             // The prior pulls p towards the mean: Δ = H⁻¹(SDᵀe + σ²Λ⁻¹ p), the update
             // being subtracted in the inverse compositional step.

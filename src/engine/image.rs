@@ -181,26 +181,34 @@ impl OwnedImage {
 
     /// Half size by 2×2 box averaging (odd trailing rows and columns are dropped).
     pub fn half(&self) -> OwnedImage {
-        let w = (self.width / 2).max(1);
-        let h = (self.height / 2).max(1);
-        let ch = self.channels;
-        let mut out = OwnedImage::new(w, h, ch);
-        let v = self.view();
-        for y in 0..h {
-            for x in 0..w {
-                let (x0, y0) = (2 * x, 2 * y);
-                let x1 = (x0 + 1).min(self.width - 1);
-                let y1 = (y0 + 1).min(self.height - 1);
-                for c in 0..ch {
-                    let s = v.get(x0, y0, c) as u32
-                        + v.get(x1, y0, c) as u32
-                        + v.get(x0, y1, c) as u32
-                        + v.get(x1, y1, c) as u32;
-                    out.data[(y * w + x) * ch + c] = ((s + 2) / 4) as u8;
-                }
+        let mut out = OwnedImage::new(0, 0, self.channels);
+        half_into(&self.view(), &mut out);
+        out
+    }
+}
+
+/// `src` at half size by 2×2 box averaging, into `out` (reusing its buffer: no
+/// allocation once it has held an image of this size).
+pub fn half_into(src: &ImageView, out: &mut OwnedImage) {
+    let w = (src.width / 2).max(1);
+    let h = (src.height / 2).max(1);
+    let ch = src.channels;
+    out.width = w;
+    out.height = h;
+    out.channels = ch;
+    out.data.resize(w * h * ch, 0);
+    for y in 0..h {
+        let (y0, y1) = (2 * y, (2 * y + 1).min(src.height - 1));
+        for x in 0..w {
+            let (x0, x1) = (2 * x, (2 * x + 1).min(src.width - 1));
+            for c in 0..ch {
+                let s = src.get(x0, y0, c) as u32
+                    + src.get(x1, y0, c) as u32
+                    + src.get(x0, y1, c) as u32
+                    + src.get(x1, y1, c) as u32;
+                out.data[(y * w + x) * ch + c] = ((s + 2) / 4) as u8;
             }
         }
-        out
     }
 }
 

@@ -13,4 +13,5 @@ pub mod model;
 pub mod pca;
 pub mod scheme;
 pub mod shape;
+pub mod track;
 pub mod train;

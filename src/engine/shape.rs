@@ -13,6 +13,12 @@ pub struct Similarity {
     pub ty: f64,
 }
 
+impl Default for Similarity {
+    fn default() -> Self {
+        Similarity::IDENTITY
+    }
+}
+
 impl Similarity {
     pub const IDENTITY: Similarity = Similarity {
         a: 1.0,

@@ -4,3 +4,4 @@
 pub mod eval;
 pub mod manifest;
 pub mod render;
+pub mod video;

@@ -1,0 +1,394 @@
+//! Following one face through a video: searching → tracking → lost → searching.
+//!
+//! While searching, the caller runs the face detector (on its own thread if it likes:
+//! [`Tracker::needs_detection`] says when) and hands the boxes to [`Tracker::step`]; the
+//! face is fitted on that frame from the box. While tracking, each frame is fitted from
+//! the last frame's pose and shape, moved by the motion since. A fit whose residual is
+//! over the loss threshold, or whose shape jumps implausibly, loses the track. The
+//! output shape is smoothed by a One-Euro filter (little jitter at rest, little lag in
+//! motion).
+
+use glam::Vec2;
+
+use super::detect::{BoxToPose, FaceBox};
+use super::fit::{Fit, FitOptions, FitWorkspace, Fitter};
+use super::image::{ImageView, OwnedImage, half_into};
+use super::model::{Bundle, GENERIC};
+use super::shape::{Similarity, centroid};
+
+/// Where the tracker is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TrackState {
+    Searching,
+    Tracking,
+    /// The track was lost on this frame; the next frame searches.
+    Lost,
+}
+
+impl TrackState {
+    pub fn name(self) -> &'static str {
+        match self {
+            TrackState::Searching => "searching",
+            TrackState::Tracking => "tracking",
+            TrackState::Lost => "lost",
+        }
+    }
+}
+
+/// One-Euro filter parameters (Casiez et al.): the cutoff frequency rises with speed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Smoothing {
+    /// Cutoff at rest, Hz (lower: less jitter, more lag). 0 turns smoothing off.
+    pub min_cutoff: f32,
+    /// How fast the cutoff rises with speed (per pixel per second).
+    pub beta: f32,
+    /// Cutoff of the speed estimate, Hz.
+    pub d_cutoff: f32,
+}
+
+impl Default for Smoothing {
+    fn default() -> Self {
+        Smoothing {
+            min_cutoff: 3.0,
+            beta: 0.05,
+            d_cutoff: 1.0,
+        }
+    }
+}
+
+/// Tracker settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrackerOptions {
+    /// A fit with a larger normalized residual loses the track.
+    pub loss_threshold: f32,
+    /// Fitting on the frame where a face is found.
+    pub acquire: FitOptions,
+    /// Fitting each tracked frame.
+    pub track: FitOptions,
+    /// Largest scale change from one frame to the next that is still the same face.
+    pub max_scale_change: f32,
+    pub smoothing: Smoothing,
+}
+
+impl Default for TrackerOptions {
+    fn default() -> Self {
+        TrackerOptions {
+            loss_threshold: 0.6,
+            acquire: FitOptions::default(),
+            track: FitOptions {
+                max_iterations: 6,
+                pose_iterations: 0,
+                first_level: None,
+                ..FitOptions::default()
+            },
+            max_scale_change: 0.25,
+            smoothing: Smoothing::default(),
+        }
+    }
+}
+
+/// Per-coordinate One-Euro filter state.
+#[derive(Clone, Debug, Default)]
+struct OneEuro {
+    value: Vec<Vec2>,
+    speed: Vec<Vec2>,
+    primed: bool,
+}
+
+fn alpha(cutoff: f32, dt: f32) -> f32 {
+    let tau = 1.0 / (std::f32::consts::TAU * cutoff.max(1e-6));
+    1.0 / (1.0 + tau / dt.max(1e-6))
+}
+
+impl OneEuro {
+    fn reset(&mut self) {
+        self.primed = false;
+    }
+
+    fn filter(&mut self, input: &[Vec2], dt: f32, p: &Smoothing) {
+        if !self.primed || p.min_cutoff <= 0.0 || self.value.len() != input.len() {
+            self.value.clear();
+            self.value.extend_from_slice(input);
+            self.speed.clear();
+            self.speed.resize(input.len(), Vec2::ZERO);
+            self.primed = true;
+            return;
+        }
+        let ad = alpha(p.d_cutoff, dt);
+        for ((v, s), x) in self.value.iter_mut().zip(&mut self.speed).zip(input) {
+            let raw = (*x - *v) / dt.max(1e-6);
+            *s = s.lerp(raw, ad);
+            let a = alpha(p.min_cutoff + p.beta * s.length(), dt);
+            *v = v.lerp(*x, a);
+        }
+    }
+}
+
+/// The largest number of pyramid octaves kept.
+const OCTAVES: usize = 6;
+
+/// A face tracker over one stream.
+pub struct Tracker {
+    fitters: Vec<(String, Fitter)>,
+    /// Fixed identity (index into `fitters`), or `None` for auto.
+    fixed: Option<usize>,
+    current: usize,
+    box_to_pose: BoxToPose,
+    options: TrackerOptions,
+    state: TrackState,
+    fit: Fit,
+    candidate: Fit,
+    ws: FitWorkspace,
+    octaves: Vec<OwnedImage>,
+    velocity: Vec2,
+    last_time: Option<f64>,
+    smoother: OneEuro,
+    start: Vec<f32>,
+}
+
+impl std::fmt::Debug for Tracker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Tracker")
+            .field("identity", &self.identity())
+            .field("state", &self.state)
+            .finish()
+    }
+}
+
+impl Tracker {
+    /// A tracker with the AAM of `identity`: a name, `generic`, or `auto` (at each
+    /// acquisition, the identity whose AAM fits best).
+    pub fn new(
+        bundle: &Bundle,
+        identity: &str,
+        options: TrackerOptions,
+    ) -> Result<Tracker, String> {
+        let mut fitters = Vec::new();
+        for id in std::iter::once(&bundle.generic).chain(&bundle.identities) {
+            if let Some(aam) = &id.aam {
+                fitters.push((
+                    id.name.clone(),
+                    Fitter::new(aam, &bundle.mesh, bundle.frame_scale),
+                ));
+            }
+        }
+        let fixed = if identity == "auto" {
+            None
+        } else {
+            let name = if identity.is_empty() {
+                GENERIC
+            } else {
+                identity
+            };
+            match fitters.iter().position(|(n, _)| n == name) {
+                Some(i) => Some(i),
+                None => {
+                    let names: Vec<&str> = fitters.iter().map(|(n, _)| n.as_str()).collect();
+                    return Err(format!(
+                        "no AAM for identity '{identity}' (identities with an AAM: {}, or auto)",
+                        names.join(", ")
+                    ));
+                }
+            }
+        };
+        Ok(Tracker {
+            current: fixed.unwrap_or(0),
+            fitters,
+            fixed,
+            box_to_pose: bundle.box_to_pose,
+            options,
+            state: TrackState::Searching,
+            fit: Fit::default(),
+            candidate: Fit::default(),
+            ws: FitWorkspace::default(),
+            octaves: Vec::new(),
+            velocity: Vec2::ZERO,
+            last_time: None,
+            smoother: OneEuro::default(),
+            start: Vec::new(),
+        })
+    }
+
+    pub fn state(&self) -> TrackState {
+        self.state
+    }
+
+    /// Whether the next step wants the detector's boxes.
+    pub fn needs_detection(&self) -> bool {
+        self.state != TrackState::Tracking
+    }
+
+    /// The identity whose AAM tracks.
+    pub fn identity(&self) -> &str {
+        &self.fitters[self.current].0
+    }
+
+    pub fn options(&self) -> &TrackerOptions {
+        &self.options
+    }
+
+    pub fn set_options(&mut self, options: TrackerOptions) {
+        self.options = options;
+    }
+
+    /// The last fit (unsmoothed).
+    pub fn fit(&self) -> &Fit {
+        &self.fit
+    }
+
+    /// The tracked shape, smoothed, in frame pixels (meaningful while tracking).
+    pub fn shape(&self) -> &[Vec2] {
+        &self.smoother.value
+    }
+
+    /// Forget the track (a discontinuity: a seek, a new stream, new caps).
+    pub fn reset(&mut self) {
+        self.state = TrackState::Searching;
+        self.velocity = Vec2::ZERO;
+        self.last_time = None;
+        self.smoother.reset();
+    }
+
+    fn build_pyramid(&mut self, frame: &ImageView) {
+        // Octave 0 is the frame itself; the others are kept between frames.
+        let mut n = 0;
+        let (mut w, mut h) = (frame.width, frame.height);
+        while n + 1 < OCTAVES && w >= 32 && h >= 32 {
+            if self.octaves.len() <= n {
+                self.octaves.push(OwnedImage::new(0, 0, 1));
+            }
+            let (done, rest) = self.octaves.split_at_mut(n);
+            let src = if n == 0 { *frame } else { done[n - 1].view() };
+            half_into(&src, &mut rest[0]);
+            w /= 2;
+            h /= 2;
+            n += 1;
+        }
+        self.octaves.truncate(n);
+    }
+
+    /// Fits fitter `k` from `pose` into `self.candidate`.
+    fn fit_with(
+        &mut self,
+        k: usize,
+        frame: &ImageView,
+        pose: Similarity,
+        params_from_last: bool,
+        options: FitOptions,
+    ) {
+        let mut views = [*frame; OCTAVES];
+        let n = 1 + self.octaves.len();
+        for (v, o) in views[1..n].iter_mut().zip(&self.octaves) {
+            *v = o.view();
+        }
+        self.start.clear();
+        if params_from_last {
+            self.start.extend_from_slice(&self.fit.params);
+        }
+        let fitter = &self.fitters[k].1;
+        fitter.fit_into(
+            &views[..n],
+            pose,
+            &self.start,
+            &options,
+            &mut self.ws,
+            &mut self.candidate,
+        );
+    }
+
+    fn plausible(&self, frame: &ImageView, previous: Option<&Similarity>) -> bool {
+        let f = &self.candidate;
+        if !f.residual.is_finite() || f.residual > self.options.loss_threshold {
+            return false;
+        }
+        let c = centroid(&f.shape);
+        if c.x < 0.0 || c.y < 0.0 || c.x >= frame.width as f32 || c.y >= frame.height as f32 {
+            return false;
+        }
+        match previous {
+            Some(p) => {
+                let r = (f.pose.scale() / p.scale()) as f32;
+                (1.0 - self.options.max_scale_change..=1.0 / (1.0 - self.options.max_scale_change))
+                    .contains(&r)
+            }
+            None => true,
+        }
+    }
+
+    /// One frame (grey, or the luma plane) at `time` seconds. `detections` are the
+    /// detector's boxes for this frame (or a recent one) when [`needs_detection`] asked
+    /// for them; `None` when no detection ran.
+    ///
+    /// [`needs_detection`]: Tracker::needs_detection
+    pub fn step(
+        &mut self,
+        frame: &ImageView,
+        time: f64,
+        detections: Option<&[FaceBox]>,
+    ) -> TrackState {
+        let dt = match self.last_time {
+            Some(t) if time > t => (time - t) as f32,
+            _ => 1.0 / 25.0,
+        };
+        self.last_time = Some(time);
+        self.build_pyramid(frame);
+        match self.state {
+            TrackState::Tracking => {
+                let previous = self.fit.pose;
+                let mut pose = previous;
+                pose.tx += self.velocity.x as f64;
+                pose.ty += self.velocity.y as f64;
+                let options = self.options.track;
+                self.fit_with(self.current, frame, pose, true, options);
+                if self.plausible(frame, Some(&previous)) {
+                    self.velocity = Vec2::new(
+                        (self.candidate.pose.tx - previous.tx) as f32,
+                        (self.candidate.pose.ty - previous.ty) as f32,
+                    );
+                    std::mem::swap(&mut self.fit, &mut self.candidate);
+                    let smoothing = self.options.smoothing;
+                    self.smoother.filter(&self.fit.shape, dt, &smoothing);
+                } else {
+                    self.state = TrackState::Lost;
+                    self.velocity = Vec2::ZERO;
+                    self.smoother.reset();
+                }
+            }
+            TrackState::Searching | TrackState::Lost => {
+                self.state = TrackState::Searching;
+                let Some(best) =
+                    detections.and_then(|d| d.iter().max_by(|a, b| a.score.total_cmp(&b.score)))
+                else {
+                    return self.state;
+                };
+                let pose = self.box_to_pose.pose(best);
+                let options = self.options.acquire;
+                let candidates: Vec<usize> = match self.fixed {
+                    Some(k) => vec![k],
+                    None => (0..self.fitters.len()).collect(),
+                };
+                let mut chosen: Option<(usize, Fit)> = None;
+                for k in candidates {
+                    self.fit_with(k, frame, pose, false, options);
+                    if self.plausible(frame, None)
+                        && chosen
+                            .as_ref()
+                            .is_none_or(|(_, f)| self.candidate.residual < f.residual)
+                    {
+                        chosen = Some((k, self.candidate.clone()));
+                    }
+                }
+                if let Some((k, fit)) = chosen {
+                    self.current = k;
+                    self.fit = fit;
+                    self.state = TrackState::Tracking;
+                    self.velocity = Vec2::ZERO;
+                    self.smoother.reset();
+                    let smoothing = self.options.smoothing;
+                    self.smoother.filter(&self.fit.shape, dt, &smoothing);
+                }
+            }
+        }
+        self.state
+    }
+}

@@ -1,0 +1,295 @@
+//! `facecompose eval video`: a video decoded with GStreamer, every frame tracked as the
+//! element tracks it, and the frames that have ground truth scored.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use glam::Vec2;
+use gst::prelude::*;
+use serde::Serialize;
+
+use crate::engine::annotation::{AnnotationFormat, FGNET_TO_IBUG_EXACT, read_pts};
+use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
+use crate::engine::image::ImageView;
+use crate::engine::model::Bundle;
+use crate::engine::track::{TrackState, Tracker, TrackerOptions};
+use crate::trainer::eval::summarize;
+use crate::trainer::manifest::read_landmarks;
+
+/// The frame number a points file belongs to: the digits its stem ends with.
+pub fn frame_number(path: &Path) -> Option<u64> {
+    let stem = path.file_stem()?.to_str()?;
+    let digits: String = stem
+        .chars()
+        .rev()
+        .take_while(|c| c.is_ascii_digit())
+        .collect();
+    if digits.is_empty() {
+        return None;
+    }
+    digits.chars().rev().collect::<String>().parse().ok()
+}
+
+/// Points files of `dir` by frame number.
+pub fn points_by_frame(
+    dir: &Path,
+    format: AnnotationFormat,
+) -> Result<BTreeMap<u64, PathBuf>, String> {
+    let mut out = BTreeMap::new();
+    for e in std::fs::read_dir(dir)
+        .map_err(|e| format!("{}: {e}", dir.display()))?
+        .flatten()
+    {
+        let p = e.path();
+        if p.extension().and_then(|x| x.to_str()) == Some(format.extension())
+            && let Some(n) = frame_number(&p)
+            && let Some(old) = out.insert(n, p.clone())
+        {
+            return Err(format!(
+                "{} and {} both name frame {n}",
+                old.display(),
+                p.display()
+            ));
+        }
+    }
+    Ok(out)
+}
+
+/// The frame index of a buffer at `pts` nanoseconds in a stream of `fps` frames/s.
+pub fn frame_index(pts_ns: u64, fps: gst::Fraction) -> u64 {
+    let (n, d) = (fps.numer().max(1) as u128, fps.denom().max(1) as u128);
+    ((pts_ns as u128 * n + d * 500_000_000) / (d * 1_000_000_000)) as u64
+}
+
+/// Ground truth mapped into the video: the scored points of the tracked shape, the truth,
+/// and the outer-eye-corner distance.
+struct Truth {
+    /// (index in the tracked shape, point in video pixels).
+    points: Vec<(usize, Vec2)>,
+    iod: f32,
+}
+
+fn read_truth(
+    bundle: &Bundle,
+    path: &Path,
+    format: AnnotationFormat,
+    scale: f32,
+    offset: Vec2,
+) -> Result<Truth, String> {
+    let map = |p: Vec2| p * scale + offset;
+    match format {
+        AnnotationFormat::Fgnet68 => {
+            // Scored on the eleven points both markups share.
+            let raw = read_pts(path, false).map_err(|e| e.to_string())?;
+            if raw.len() != 68 {
+                return Err(format!(
+                    "{}: {} points, FGNet has 68",
+                    path.display(),
+                    raw.len()
+                ));
+            }
+            let points = FGNET_TO_IBUG_EXACT
+                .iter()
+                .map(|&(f, i)| (i, map(raw[f])))
+                .collect();
+            Ok(Truth {
+                points,
+                iod: map(raw[27]).distance(map(raw[32])),
+            })
+        }
+        _ => {
+            let pts =
+                read_landmarks(&bundle.scheme, path, format, (1, 1)).map_err(|e| e.to_string())?;
+            let (r, l) = bundle.scheme.outer_eye_corners;
+            Ok(Truth {
+                iod: map(pts[r]).distance(map(pts[l])),
+                points: pts.iter().enumerate().map(|(i, p)| (i, map(*p))).collect(),
+            })
+        }
+    }
+}
+
+/// What `eval video` measured.
+#[derive(Clone, Debug, Serialize)]
+pub struct VideoReport {
+    pub identity: String,
+    pub frames: u64,
+    pub scored: usize,
+    /// Scored frames with no tracked face.
+    pub lost: usize,
+    /// Times the track was lost over the whole video.
+    pub losses: usize,
+    pub nme_mean: f64,
+    pub nme_median: f64,
+    /// Frames tracked per second of tracking and detection time (decoding excluded).
+    pub frames_per_second: f64,
+    /// Normalized fit residual over the tracked frames.
+    pub residual_median: f64,
+    pub residual_max: f64,
+}
+
+/// Options of `eval video`.
+pub struct VideoEval<'a> {
+    pub video: &'a Path,
+    pub points: &'a Path,
+    pub format: AnnotationFormat,
+    pub scale: f32,
+    pub offset: Vec2,
+    pub identity: &'a str,
+    /// Only frames in this range (inclusive) are scored; every frame is tracked.
+    pub frames: Option<(u64, u64)>,
+}
+
+/// Decodes `video` to grey frames and hands each to `f(index, view, pts seconds)`.
+pub fn decode_grey(video: &Path, mut f: impl FnMut(u64, &ImageView, f64)) -> Result<u64, String> {
+    gst::init().map_err(|e| e.to_string())?;
+    let pipeline = gst::parse::launch(&format!(
+        "filesrc location=\"{}\" ! decodebin ! videoconvert ! video/x-raw,format=GRAY8 ! appsink name=sink sync=false",
+        video.display().to_string().replace('"', "\\\"")
+    ))
+    .map_err(|e| format!("cannot build the decoding pipeline: {e}"))?
+    .downcast::<gst::Pipeline>()
+    .map_err(|_| "not a pipeline".to_string())?;
+    let sink = pipeline
+        .by_name("sink")
+        .and_then(|s| s.downcast::<gst_app::AppSink>().ok())
+        .ok_or("no appsink")?;
+    pipeline
+        .set_state(gst::State::Playing)
+        .map_err(|e| format!("cannot play {}: {e}", video.display()))?;
+    let mut count = 0;
+    let result = loop {
+        let Ok(sample) = sink.pull_sample() else {
+            break Ok(());
+        };
+        let (Some(buffer), Some(caps)) = (sample.buffer(), sample.caps()) else {
+            continue;
+        };
+        let Ok(info) = gst_video::VideoInfo::from_caps(caps) else {
+            break Err("decoded caps are not raw video".to_string());
+        };
+        let Ok(map) = buffer.map_readable() else {
+            break Err("cannot map a decoded buffer".to_string());
+        };
+        let stride = info.stride()[0] as usize;
+        let Ok(view) = ImageView::new(
+            map.as_slice(),
+            info.width() as usize,
+            info.height() as usize,
+            stride,
+            1,
+        ) else {
+            break Err("decoded frame is smaller than its caps".to_string());
+        };
+        let pts = buffer.pts().map_or(0, |t| t.nseconds());
+        let index = frame_index(pts, info.fps());
+        f(index, &view, pts as f64 / 1e9);
+        count += 1;
+    };
+    let bus_error = pipeline.bus().and_then(|bus| {
+        bus.pop_filtered(&[gst::MessageType::Error])
+            .and_then(|m| match m.view() {
+                gst::MessageView::Error(e) => Some(e.error().to_string()),
+                _ => None,
+            })
+    });
+    let _ = pipeline.set_state(gst::State::Null);
+    if let Some(e) = bus_error {
+        return Err(format!("{}: {e}", video.display()));
+    }
+    result.map(|_| count)
+}
+
+pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String> {
+    let truth = points_by_frame(o.points, o.format)?;
+    if truth.is_empty() {
+        return Err(format!(
+            "no .{} files in {}",
+            o.format.extension(),
+            o.points.display()
+        ));
+    }
+    let mut tracker = Tracker::new(bundle, o.identity, TrackerOptions::default())?;
+    let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
+    let mut errors = Vec::new();
+    let mut residuals = Vec::new();
+    let (mut lost, mut losses, mut scored) = (0, 0, 0);
+    let mut busy = 0.0f64;
+    let mut failure: Option<String> = None;
+    let frames = decode_grey(o.video, |index, view, time| {
+        let start = Instant::now();
+        let boxes = tracker.needs_detection().then(|| detector.detect(view));
+        let state = tracker.step(view, time, boxes.as_deref());
+        busy += start.elapsed().as_secs_f64();
+        if state == TrackState::Lost {
+            losses += 1;
+        }
+        if state == TrackState::Tracking {
+            residuals.push(tracker.fit().residual as f64);
+        }
+        if o.frames.is_some_and(|(a, b)| index < a || index > b) {
+            return;
+        }
+        let Some(path) = truth.get(&index) else {
+            return;
+        };
+        match read_truth(bundle, path, o.format, o.scale, o.offset) {
+            Ok(t) => {
+                scored += 1;
+                if state != TrackState::Tracking {
+                    lost += 1;
+                    return;
+                }
+                let shape = tracker.shape();
+                let sum: f32 = t.points.iter().map(|(i, p)| shape[*i].distance(*p)).sum();
+                errors.push((sum / t.points.len() as f32 / t.iod.max(1e-6)) as f64);
+            }
+            Err(e) => failure = failure.take().or(Some(e)),
+        }
+    })?;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    let s = summarize(&errors);
+    let r = summarize(&residuals);
+    Ok(VideoReport {
+        residual_median: r.nme_median,
+        residual_max: r.nme_max,
+        identity: tracker.identity().to_string(),
+        frames,
+        scored,
+        lost,
+        losses,
+        nme_mean: s.nme_mean,
+        nme_median: s.nme_median,
+        frames_per_second: if busy > 0.0 {
+            frames as f64 / busy
+        } else {
+            f64::NAN
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frame_numbers_and_indices_pair_exactly() {
+        assert_eq!(
+            frame_number(Path::new("points/franck_01000.pts")),
+            Some(1000)
+        );
+        assert_eq!(frame_number(Path::new("a/b7.pts")), Some(7));
+        assert_eq!(frame_number(Path::new("a/none.pts")), None);
+        let fps = gst::Fraction::new(25, 1);
+        for n in [0u64, 1, 999, 1000, 2999] {
+            // 40 ms a frame; rounding absorbs timestamp jitter of up to half a frame.
+            assert_eq!(frame_index(n * 40_000_000, fps), n);
+            assert_eq!(frame_index(n * 40_000_000 + 19_000_000, fps), n);
+        }
+        let ntsc = gst::Fraction::new(30000, 1001);
+        assert_eq!(frame_index(1001 * 1_000_000_000 / 30000 * 100, ntsc), 100);
+    }
+}

@@ -1,0 +1,117 @@
+//! The tracker on real frames: searching → tracking → lost → tracking on a clip whose
+//! face leaves and comes back, and the video evaluation end to end.
+
+mod common;
+
+use std::path::Path;
+
+use facecompose::engine::annotation::read_pts;
+use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
+use facecompose::engine::image::OwnedImage;
+use facecompose::engine::model::Bundle;
+use facecompose::engine::track::{TrackState, Tracker, TrackerOptions};
+
+fn bundle() -> Bundle {
+    Bundle::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb")).unwrap()
+}
+
+fn grey(path: &Path) -> OwnedImage {
+    let g = image::open(path).unwrap().to_luma8();
+    OwnedImage {
+        width: g.width() as usize,
+        height: g.height() as usize,
+        channels: 1,
+        data: g.into_raw(),
+    }
+}
+
+/// The top-left corner of a frame (background only), scaled up to the frame's size.
+fn background_of(frame: &OwnedImage) -> OwnedImage {
+    let mut out = OwnedImage::new(frame.width, frame.height, 1);
+    for y in 0..frame.height {
+        for x in 0..frame.width {
+            out.data[y * frame.width + x] = frame.data[(y / 4) * frame.width + x / 4];
+        }
+    }
+    out
+}
+
+#[test]
+fn searching_tracking_lost_tracking_on_a_cut_clip() {
+    let data = require_data!();
+    let b = bundle();
+    let mut tracker = Tracker::new(&b, "franck", TrackerOptions::default()).unwrap();
+    let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
+    let frame = |n: usize| data.join(format!("talking-face/images/franck_{n:05}.jpg"));
+    // 20 frames of the face, 8 of background, 20 of the face again (later frames).
+    let mut clip: Vec<(Option<usize>, OwnedImage)> =
+        (0..20).map(|n| (Some(n), grey(&frame(n)))).collect();
+    let empty = background_of(&clip[0].1);
+    clip.extend((0..8).map(|_| (None, empty.clone())));
+    clip.extend((200..220).map(|n| (Some(n), grey(&frame(n)))));
+    assert!(tracker.state() == TrackState::Searching);
+    let mut states = Vec::new();
+    let mut errors = Vec::new();
+    for (k, (n, img)) in clip.iter().enumerate() {
+        let boxes = tracker
+            .needs_detection()
+            .then(|| detector.detect(&img.view()));
+        let state = tracker.step(&img.view(), k as f64 / 25.0, boxes.as_deref());
+        states.push(state);
+        if let (Some(n), TrackState::Tracking) = (n, state) {
+            let truth = read_pts(
+                &data.join(format!("talking-face/points/franck_{n:05}.pts")),
+                false,
+            )
+            .unwrap();
+            let truth = facecompose::engine::annotation::fgnet_to_ibug68(&truth).unwrap();
+            errors.push(facecompose::trainer::eval::normalized_error(
+                &b.scheme,
+                tracker.shape(),
+                &truth,
+            ));
+        }
+    }
+    let names: Vec<&str> = states.iter().map(|s| s.name()).collect();
+    // Found on the first frame, followed while the face is there.
+    assert!(
+        states[..20].iter().all(|s| *s == TrackState::Tracking),
+        "{names:?}"
+    );
+    // Lost when it leaves, searching while it is away.
+    assert_eq!(states[20], TrackState::Lost, "{names:?}");
+    assert!(
+        states[21..28].iter().all(|s| *s == TrackState::Searching),
+        "{names:?}"
+    );
+    // Found again on its first frame back.
+    assert!(
+        states[28..].iter().all(|s| *s == TrackState::Tracking),
+        "{names:?}"
+    );
+    let worst = errors.iter().cloned().fold(0.0, f64::max);
+    assert!(worst < 0.05, "tracked NME up to {worst:.3}");
+}
+
+#[test]
+fn reset_forgets_the_track() {
+    let data = require_data!();
+    let b = bundle();
+    let mut tracker = Tracker::new(&b, "auto", TrackerOptions::default()).unwrap();
+    let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
+    let img = grey(&data.join("talking-face/images/franck_00000.jpg"));
+    let boxes = detector.detect(&img.view());
+    assert_eq!(
+        tracker.step(&img.view(), 0.0, Some(&boxes)),
+        TrackState::Tracking
+    );
+    // Auto picks the identity whose AAM fits best: the person's own.
+    assert_eq!(tracker.identity(), "franck");
+    tracker.reset();
+    assert_eq!(tracker.state(), TrackState::Searching);
+    assert!(tracker.needs_detection());
+    // Without boxes it stays searching.
+    assert_eq!(tracker.step(&img.view(), 0.04, None), TrackState::Searching);
+    let e = Tracker::new(&b, "nobody", TrackerOptions::default()).unwrap_err();
+    assert!(e.contains("franck") && e.contains("auto"), "{e}");
+}
