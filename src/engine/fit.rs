@@ -68,9 +68,11 @@ pub struct FitOptions {
     pub tolerance: f32,
     /// Iterations at the first level that update the similarity only.
     pub pose_iterations: u32,
-    /// The level to start at (`None`: the coarsest). Tracking starts finer: the face
-    /// moves little from one frame to the next.
+    /// The level to start at (`None`: the coarsest).
     pub first_level: Option<usize>,
+    /// Score every iterate of the finest level and keep the best; otherwise only the
+    /// start and the last iterate are scored (cheaper: tracking).
+    pub score_iterations: bool,
 }
 
 impl Default for FitOptions {
@@ -80,6 +82,7 @@ impl Default for FitOptions {
             tolerance: 0.02,
             pose_iterations: 5,
             first_level: None,
+            score_iterations: true,
         }
     }
 }
@@ -409,7 +412,8 @@ impl Fitter {
                 self.shape_instance(&pose, &params, &mut ws.shape);
                 // Residuals of different levels do not compare: the best iterate is
                 // chosen at the finest level.
-                let residual = self.warp_and_error(level, pyramid, ws, l == 0);
+                let residual =
+                    self.warp_and_error(level, pyramid, ws, l == 0 && options.score_iterations);
                 if l == 0 && residual < best_residual {
                     best_residual = residual;
                     best_pose = pose;
@@ -471,14 +475,12 @@ impl Fitter {
         let f = 1.0 / (1u32 << o) as f32;
         ws.warped.resize(frame.len(), 0.0);
         ws.error.resize(frame.len(), 0.0);
-        let mut v = [0.0f32];
         let mut sum = 0.0f32;
         let mut sum2 = 0.0f32;
         for (i, px) in frame.pixels.iter().enumerate() {
             let p = frame.locate(px, &self.mesh, &ws.shape);
             let q = (p + Vec2::splat(0.5)) * f - Vec2::splat(0.5);
-            view.sample(q.x, q.y, &mut v);
-            let g = v[0] / 255.0;
+            let g = view.sample1(q.x, q.y) / 255.0;
             ws.warped[i] = g;
             ws.error[i] = g - level.template[i];
             sum += g;

@@ -73,6 +73,35 @@ impl<'a> ImageView<'a> {
         self.data[y * self.stride + x * self.channels + c]
     }
 
+    /// Bilinear sample of channel 0 at (x, y), clamped to the border (non-finite
+    /// coordinates read pixel (0, 0)): the fitter's inner loop.
+    #[inline]
+    pub fn sample1(&self, x: f32, y: f32) -> f32 {
+        let maxx = (self.width - 1) as f32;
+        let maxy = (self.height - 1) as f32;
+        // `max` then `min` maps NaN to 0.
+        let x = x.max(0.0).min(maxx);
+        let y = y.max(0.0).min(maxy);
+        let x0 = x as usize;
+        let y0 = y as usize;
+        let fx = x - x0 as f32;
+        let fy = y - y0 as f32;
+        let dx = if x0 + 1 < self.width {
+            self.channels
+        } else {
+            0
+        };
+        let dy = if y0 + 1 < self.height { self.stride } else { 0 };
+        let i = y0 * self.stride + x0 * self.channels;
+        let p00 = self.data[i] as f32;
+        let p10 = self.data[i + dx] as f32;
+        let p01 = self.data[i + dy] as f32;
+        let p11 = self.data[i + dy + dx] as f32;
+        let top = p00 + (p10 - p00) * fx;
+        let bottom = p01 + (p11 - p01) * fx;
+        top + (bottom - top) * fy
+    }
+
     /// Bilinear sample of every channel at (x, y), pixel centers at integer
     /// coordinates, clamped to the border. Writes `channels` values to `out`.
     #[inline]
@@ -197,16 +226,29 @@ pub fn half_into(src: &ImageView, out: &mut OwnedImage) {
     out.height = h;
     out.channels = ch;
     out.data.resize(w * h * ch, 0);
-    for y in 0..h {
+    let row_len = src.width * ch;
+    for (y, dst) in out.data.chunks_exact_mut(w * ch).enumerate() {
         let (y0, y1) = (2 * y, (2 * y + 1).min(src.height - 1));
+        let r0 = &src.data[y0 * src.stride..y0 * src.stride + row_len];
+        let r1 = &src.data[y1 * src.stride..y1 * src.stride + row_len];
+        if ch == 1 && src.width >= 2 * w {
+            for ((d, a), b) in dst
+                .iter_mut()
+                .zip(r0.chunks_exact(2))
+                .zip(r1.chunks_exact(2))
+            {
+                *d = ((a[0] as u16 + a[1] as u16 + b[0] as u16 + b[1] as u16 + 2) / 4) as u8;
+            }
+            continue;
+        }
         for x in 0..w {
             let (x0, x1) = (2 * x, (2 * x + 1).min(src.width - 1));
             for c in 0..ch {
-                let s = src.get(x0, y0, c) as u32
-                    + src.get(x1, y0, c) as u32
-                    + src.get(x0, y1, c) as u32
-                    + src.get(x1, y1, c) as u32;
-                out.data[(y * w + x) * ch + c] = ((s + 2) / 4) as u8;
+                let s = r0[x0 * ch + c] as u32
+                    + r0[x1 * ch + c] as u32
+                    + r1[x0 * ch + c] as u32
+                    + r1[x1 * ch + c] as u32;
+                dst[x * ch + c] = ((s + 2) / 4) as u8;
             }
         }
     }
@@ -267,6 +309,12 @@ mod tests {
         assert_eq!(o[0], 200.0);
         v.sample(f32::NAN, 0.0, &mut o);
         assert_eq!(o[0], 0.0);
+        // The single-channel sampler agrees.
+        for (x, y) in [(0.5, 0.0), (-5.0, 9.0), (0.25, 0.75), (1.0, 1.0)] {
+            v.sample(x, y, &mut o);
+            assert!((v.sample1(x, y) - o[0]).abs() < 1e-4, "({x}, {y})");
+        }
+        assert_eq!(v.sample1(f32::NAN, f32::NAN), 0.0);
     }
 }
 

@@ -76,10 +76,11 @@ impl Default for TrackerOptions {
             loss_threshold: 0.6,
             acquire: FitOptions::default(),
             track: FitOptions {
-                max_iterations: 6,
+                max_iterations: 4,
+                tolerance: 0.1,
                 pose_iterations: 0,
                 first_level: None,
-                ..FitOptions::default()
+                score_iterations: false,
             },
             max_scale_change: 0.25,
             smoothing: Smoothing::default(),

@@ -1,0 +1,84 @@
+//! A tracked frame allocates nothing: the tracker, the fitter and the pyramid reuse
+//! their buffers from frame to frame.
+
+mod common;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
+use facecompose::engine::image::OwnedImage;
+use facecompose::engine::model::Bundle;
+use facecompose::engine::track::{TrackState, Tracker, TrackerOptions};
+
+/// Counts the allocations of the thread that switched counting on.
+struct Counting;
+
+thread_local! {
+    static ON: Cell<bool> = const { Cell::new(false) };
+}
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if ON.with(|c| c.get()) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if ON.with(|c| c.get()) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn grey(path: &Path) -> OwnedImage {
+    let g = image::open(path).unwrap().to_luma8();
+    OwnedImage {
+        width: g.width() as usize,
+        height: g.height() as usize,
+        channels: 1,
+        data: g.into_raw(),
+    }
+}
+
+#[test]
+fn tracked_frames_allocate_nothing() {
+    let data = require_data!();
+    let b =
+        Bundle::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb")).unwrap();
+    for identity in ["franck", "generic"] {
+        let mut tracker = Tracker::new(&b, identity, TrackerOptions::default()).unwrap();
+        let frames: Vec<OwnedImage> = (0..30)
+            .map(|n| grey(&data.join(format!("talking-face/images/franck_{n:05}.jpg"))))
+            .collect();
+        let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&frames[0].view());
+        assert_eq!(
+            tracker.step(&frames[0].view(), 0.0, Some(&boxes)),
+            TrackState::Tracking
+        );
+        // Warm-up: buffers grow to their sizes.
+        for (k, f) in frames[1..5].iter().enumerate() {
+            tracker.step(&f.view(), (k + 1) as f64 / 25.0, None);
+        }
+        ALLOCATIONS.store(0, Ordering::Relaxed);
+        ON.with(|c| c.set(true));
+        for (k, f) in frames[5..].iter().enumerate() {
+            let s = tracker.step(&f.view(), (k + 5) as f64 / 25.0, None);
+            assert_eq!(s, TrackState::Tracking);
+        }
+        ON.with(|c| c.set(false));
+        let n = ALLOCATIONS.load(Ordering::Relaxed);
+        assert_eq!(n, 0, "{identity}: {n} allocations over 25 tracked frames");
+    }
+}
