@@ -224,3 +224,83 @@ fn imm_bundle_of_forty_identities() {
     assert!(o.status.success(), "{}", stderr(&o));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn eval_video_and_images_on_real_data() {
+    let data = require_data!();
+    let bundle = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb");
+    let video = data.join("talking-face/video/franck-0000-2999.webm");
+    let points = data.join("talking-face/points");
+    let o = run(&[
+        "eval",
+        "video",
+        bundle.to_str().unwrap(),
+        video.to_str().unwrap(),
+        "--points",
+        points.to_str().unwrap(),
+        "--annotation",
+        "fgnet68",
+        "--scale",
+        "0.5",
+        "--offset",
+        "4,0",
+        "--identity",
+        "franck",
+        "--frames",
+        "1000-1199",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for key in [
+        "frames",
+        "scored",
+        "lost",
+        "nme_mean",
+        "nme_median",
+        "frames_per_second",
+    ] {
+        assert!(r.get(key).is_some(), "no {key} in {r}");
+    }
+    assert_eq!(r["frames"], 3000);
+    assert_eq!(r["scored"], 200);
+    assert_eq!(r["lost"], 0);
+    assert!(r["nme_mean"].as_f64().unwrap() < 0.02, "{r}");
+
+    let o = run(&[
+        "eval",
+        "images",
+        bundle.to_str().unwrap(),
+        data.join("faces68/test").to_str().unwrap(),
+        "--pattern",
+        "lfpw_image_000*.jpg",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for key in [
+        "images",
+        "detected",
+        "nme_mean",
+        "nme_median",
+        "failure_rate",
+        "auc_08",
+        "fits_per_second",
+    ] {
+        assert!(r.get(key).is_some(), "no {key} in {r}");
+    }
+    assert_eq!(r["images"], 9);
+    assert_clean_failure(
+        &run(&[
+            "eval",
+            "video",
+            bundle.to_str().unwrap(),
+            "/nonexistent.webm",
+            "--points",
+            points.to_str().unwrap(),
+            "--annotation",
+            "fgnet68",
+        ]),
+        "nonexistent.webm",
+    );
+}

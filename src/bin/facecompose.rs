@@ -99,6 +99,12 @@ enum Eval {
         /// Iterations per pyramid level, at most (0: score the starting shape).
         #[arg(long, default_value_t = FitOptions::default().max_iterations)]
         iterations: u32,
+        /// Similarity-only iterations at the first level.
+        #[arg(long, default_value_t = FitOptions::default().pose_iterations)]
+        pose_iterations: u32,
+        /// Only the images of DIR whose file name matches this glob.
+        #[arg(long, default_value = "*")]
+        pattern: String,
         #[arg(long)]
         json: bool,
     },
@@ -543,12 +549,13 @@ fn eval_video(
 fn eval_images(
     bundle: &Path,
     dir: &Path,
+    pattern: &str,
     identity: &str,
     options: &FitOptions,
     as_json: bool,
 ) -> Result<()> {
     let b = Bundle::load(bundle)?;
-    let r = facecompose::trainer::eval::eval_images(&b, identity, dir, options)
+    let r = facecompose::trainer::eval::eval_images(&b, identity, dir, pattern, options)
         .map_err(anyhow::Error::msg)?;
     if as_json {
         println!("{}", serde_json::to_string_pretty(&r)?);
@@ -625,14 +632,17 @@ fn run() -> Result<()> {
                     dir,
                     identity,
                     iterations,
+                    pose_iterations,
+                    pattern,
                     json,
                 },
         } => {
             let options = FitOptions {
                 max_iterations: iterations,
+                pose_iterations,
                 ..FitOptions::default()
             };
-            eval_images(&bundle, &dir, &identity, &options, json)
+            eval_images(&bundle, &dir, &pattern, &identity, &options, json)
         }
         Command::Eval {
             what:

@@ -117,6 +117,17 @@ pub struct FitWorkspace {
     params: Vec<f32>,
 }
 
+/// Whether `pose` is still near `start`: within half to twice its scale, its center
+/// moved by at most half the start's centroid size (the mean shape has unit centroid
+/// size, so that is `0.5 · scale`, about one and a half face widths). A fit that leaves
+/// this has run off the face, onto background the appearance model can also explain,
+/// and is not a candidate.
+fn within(start: &Similarity, pose: &Similarity) -> bool {
+    let r = pose.scale() / start.scale().max(1e-12);
+    let moved = (pose.tx - start.tx).hypot(pose.ty - start.ty);
+    (0.5..=2.0).contains(&r) && moved <= 0.5 * start.scale()
+}
+
 /// `a · b` with eight running sums, so that the compiler can vectorize it.
 #[inline]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
@@ -382,6 +393,7 @@ impl Fitter {
         ws.params.extend_from_slice(params);
         ws.params.resize(self.n_params(), 0.0);
         let mut best_residual = f32::INFINITY;
+        let start_pose = pose;
         let mut best_pose = pose;
         let mut iterations = 0;
         let mut converged = false;
@@ -414,7 +426,7 @@ impl Fitter {
                 // chosen at the finest level.
                 let residual =
                     self.warp_and_error(level, pyramid, ws, l == 0 && options.score_iterations);
-                if l == 0 && residual < best_residual {
+                if l == 0 && residual < best_residual && within(&start_pose, &pose) {
                     best_residual = residual;
                     best_pose = pose;
                     ws.best.clear();
@@ -434,7 +446,7 @@ impl Fitter {
         self.shape_instance(&pose, &params, &mut ws.shape);
         if let Some(level) = self.levels.first() {
             let residual = self.warp_and_error(level, pyramid, ws, true);
-            if residual <= best_residual {
+            if residual <= best_residual && within(&start_pose, &pose) {
                 best_residual = residual;
                 best_pose = pose;
                 ws.best.clear();

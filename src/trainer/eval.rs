@@ -106,8 +106,11 @@ pub fn eval_images(
     bundle: &crate::engine::model::Bundle,
     identity: &str,
     dir: &std::path::Path,
+    pattern: &str,
     options: &crate::engine::fit::FitOptions,
 ) -> Result<ImagesReport, String> {
+    let pattern =
+        glob::Pattern::new(pattern).map_err(|e| format!("bad pattern '{pattern}': {e}"))?;
     use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceBox, FaceDetector};
     use crate::engine::fit::{FitWorkspace, Fitter};
     use rayon::prelude::*;
@@ -128,6 +131,11 @@ pub fn eval_images(
         .map_err(|e| format!("{}: {e}", dir.display()))?
         .flatten()
         .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| pattern.matches(n))
+        })
         .filter(|p| {
             p.extension().and_then(|x| x.to_str()).is_some_and(|x| {
                 ["jpg", "jpeg", "png", "ppm", "bmp"].contains(&x.to_ascii_lowercase().as_str())
