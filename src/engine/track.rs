@@ -50,7 +50,7 @@ impl Default for Smoothing {
     fn default() -> Self {
         Smoothing {
             min_cutoff: 3.0,
-            beta: 0.05,
+            beta: 0.5,
             d_cutoff: 1.0,
         }
     }
