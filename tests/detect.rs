@@ -2,12 +2,9 @@
 
 mod common;
 
-use std::path::Path;
-
 use facecompose::engine::detect::{
     BoxToPose, DETECTOR_MAX_SIDE, FaceBox, FaceDetector, pose_from_landmark_box,
 };
-use facecompose::engine::model::Bundle;
 use facecompose::engine::scheme::Scheme;
 use facecompose::engine::shape::Similarity;
 use facecompose::trainer::eval::normalized_error;
@@ -61,8 +58,7 @@ fn finds_the_faces_of_real_photos_and_not_of_a_blank_frame() {
 
 #[test]
 fn box_to_pose_is_learned_and_stored() {
-    let b =
-        Bundle::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb")).unwrap();
+    let b = common::default_bundle();
     assert!(
         b.box_to_pose.images > 100,
         "learned from {} images",
@@ -98,8 +94,7 @@ fn box_to_pose_is_learned_and_stored() {
 
 #[test]
 fn a_landmark_box_gives_a_start_near_the_face() {
-    let b =
-        Bundle::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb")).unwrap();
+    let b = common::default_bundle();
     let mean = &b.generic.mean_shape;
     let t = Similarity::new(300.0, 0.0, 200.0, 150.0);
     let face = t.apply_all(mean);

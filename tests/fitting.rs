@@ -142,12 +142,7 @@ fn real_photo_fits_are_no_worse_than_the_start() {
     let b = bundle();
     let scheme = &b.scheme;
     let fitter = Fitter::new(b.generic.aam.as_ref().unwrap(), &b.mesh, b.frame_scale);
-    let mut paths: Vec<_> = std::fs::read_dir(data.join("faces68/test"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|x| x == "jpg"))
-        .collect();
-    paths.sort();
+    let paths = common::files(&data.join("faces68/test"), "jpg");
     let mut ws = FitWorkspace::default();
     let (mut before, mut after) = (Vec::new(), Vec::new());
     let mut converged = 0;

@@ -5,12 +5,10 @@ mod common;
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
 use facecompose::engine::image::OwnedImage;
-use facecompose::engine::model::Bundle;
 use facecompose::engine::track::{TrackState, Tracker, TrackerOptions};
 
 /// Counts the allocations of the thread that switched counting on.
@@ -42,25 +40,14 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-fn grey(path: &Path) -> OwnedImage {
-    let g = image::open(path).unwrap().to_luma8();
-    OwnedImage {
-        width: g.width() as usize,
-        height: g.height() as usize,
-        channels: 1,
-        data: g.into_raw(),
-    }
-}
-
 #[test]
 fn tracked_frames_allocate_nothing() {
     let data = require_data!();
-    let b =
-        Bundle::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb")).unwrap();
+    let b = common::default_bundle();
     for identity in ["franck", "generic"] {
         let mut tracker = Tracker::new(&b, identity, TrackerOptions::default()).unwrap();
         let frames: Vec<OwnedImage> = (0..30)
-            .map(|n| grey(&data.join(format!("talking-face/images/franck_{n:05}.jpg"))))
+            .map(|n| common::grey(&data.join(format!("talking-face/images/franck_{n:05}.jpg"))))
             .collect();
         let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&frames[0].view());
         assert_eq!(

@@ -3,27 +3,10 @@
 
 mod common;
 
-use std::path::Path;
-
 use facecompose::engine::annotation::read_pts;
 use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
 use facecompose::engine::image::OwnedImage;
-use facecompose::engine::model::Bundle;
 use facecompose::engine::track::{TrackState, Tracker, TrackerOptions};
-
-fn bundle() -> Bundle {
-    Bundle::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb")).unwrap()
-}
-
-fn grey(path: &Path) -> OwnedImage {
-    let g = image::open(path).unwrap().to_luma8();
-    OwnedImage {
-        width: g.width() as usize,
-        height: g.height() as usize,
-        channels: 1,
-        data: g.into_raw(),
-    }
-}
 
 /// The top-left corner of a frame (background only), scaled up to the frame's size.
 fn background_of(frame: &OwnedImage) -> OwnedImage {
@@ -39,16 +22,17 @@ fn background_of(frame: &OwnedImage) -> OwnedImage {
 #[test]
 fn searching_tracking_lost_tracking_on_a_cut_clip() {
     let data = require_data!();
-    let b = bundle();
+    let b = common::default_bundle();
     let mut tracker = Tracker::new(&b, "franck", TrackerOptions::default()).unwrap();
     let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
     let frame = |n: usize| data.join(format!("talking-face/images/franck_{n:05}.jpg"));
     // 20 frames of the face, 8 of background, 20 of the face again (later frames).
-    let mut clip: Vec<(Option<usize>, OwnedImage)> =
-        (0..20).map(|n| (Some(n), grey(&frame(n)))).collect();
+    let mut clip: Vec<(Option<usize>, OwnedImage)> = (0..20)
+        .map(|n| (Some(n), common::grey(&frame(n))))
+        .collect();
     let empty = background_of(&clip[0].1);
     clip.extend((0..8).map(|_| (None, empty.clone())));
-    clip.extend((200..220).map(|n| (Some(n), grey(&frame(n)))));
+    clip.extend((200..220).map(|n| (Some(n), common::grey(&frame(n)))));
     assert!(tracker.state() == TrackState::Searching);
     let mut states = Vec::new();
     let mut errors = Vec::new();
@@ -96,10 +80,10 @@ fn searching_tracking_lost_tracking_on_a_cut_clip() {
 #[test]
 fn reset_forgets_the_track() {
     let data = require_data!();
-    let b = bundle();
+    let b = common::default_bundle();
     let mut tracker = Tracker::new(&b, "auto", TrackerOptions::default()).unwrap();
     let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
-    let img = grey(&data.join("talking-face/images/franck_00000.jpg"));
+    let img = common::grey(&data.join("talking-face/images/franck_00000.jpg"));
     let boxes = detector.detect(&img.view());
     assert_eq!(
         tracker.step(&img.view(), 0.0, Some(&boxes)),

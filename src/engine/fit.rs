@@ -14,7 +14,7 @@ use glam::Vec2;
 use nalgebra::{DMatrix, DVector};
 
 use super::frame::ReferenceFrame;
-use super::image::ImageView;
+use super::image::{ImageView, octave_for_ratio};
 use super::mesh::Mesh;
 use super::model::{Aam, AppearanceLevel};
 use super::pca::orthonormalize;
@@ -478,11 +478,7 @@ impl Fitter {
         let size = super::shape::centroid_size(&ws.shape) as f32;
         let frame_size = super::shape::centroid_size(&frame.shape) as f32;
         let ratio = size / frame_size.max(1e-6);
-        let o = if ratio > 1.0 {
-            (ratio.log2().floor() as usize).min(pyramid.len().saturating_sub(1))
-        } else {
-            0
-        };
+        let o = octave_for_ratio(ratio, pyramid.len());
         let view = &pyramid[o];
         let f = 1.0 / (1u32 << o) as f32;
         ws.warped.resize(frame.len(), 0.0);

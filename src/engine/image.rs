@@ -277,12 +277,19 @@ impl Pyramid {
     /// The octave to sample when the image shape is `ratio` times larger than the
     /// frame shape, and the factor that maps image coordinates into it.
     pub fn octave_for(&self, ratio: f32) -> (ImageView<'_>, f32) {
-        let o = if ratio > 1.0 {
-            (ratio.log2().floor() as usize).min(self.octaves.len() - 1)
-        } else {
-            0
-        };
-        (self.octaves[o].view(), 1.0 / (1 << o) as f32)
+        let o = octave_for_ratio(ratio, self.octaves.len());
+        (self.octaves[o].view(), 1.0 / (1u32 << o) as f32)
+    }
+}
+
+/// Which of `octaves` octaves (each half the size of the one before) to sample when the
+/// face in the image is `ratio` times the size of the reference frame's shape: the
+/// largest one where the face is still at least as large as the frame.
+pub fn octave_for_ratio(ratio: f32, octaves: usize) -> usize {
+    if ratio > 1.0 {
+        (ratio.log2().floor() as usize).min(octaves.saturating_sub(1))
+    } else {
+        0
     }
 }
 

@@ -2,9 +2,10 @@
 //! training set for tests that must run everywhere.
 #![allow(dead_code)]
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use facecompose::engine::image::OwnedImage;
+use facecompose::engine::model::Bundle;
 use facecompose::engine::train::Sample;
 use glam::Vec2;
 
@@ -124,4 +125,31 @@ pub fn synthetic_samples(n: usize, seed: u64) -> Vec<Sample> {
             Sample { shape, image }
         })
         .collect()
+}
+
+/// The shipped default bundle.
+pub fn default_bundle() -> Bundle {
+    Bundle::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb")).unwrap()
+}
+
+/// An image file as grey levels.
+pub fn grey(path: &Path) -> OwnedImage {
+    let g = image::open(path).unwrap().to_luma8();
+    OwnedImage {
+        width: g.width() as usize,
+        height: g.height() as usize,
+        channels: 1,
+        data: g.into_raw(),
+    }
+}
+
+/// The files of `dir` with extension `ext`, sorted.
+pub fn files(dir: &Path, ext: &str) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == ext))
+        .collect();
+    v.sort();
+    v
 }
