@@ -37,6 +37,16 @@ impl FaceBox {
         }
     }
 
+    /// Of `faces`, the one that overlaps this (ground-truth) box most, if its IoU is at
+    /// least 0.3: the detection that found this face.
+    pub fn best_match(&self, faces: &[FaceBox]) -> Option<FaceBox> {
+        faces
+            .iter()
+            .copied()
+            .max_by(|a, b| a.iou(self).total_cmp(&b.iou(self)))
+            .filter(|b| b.iou(self) >= 0.3)
+    }
+
     /// Intersection over union.
     pub fn iou(&self, other: &FaceBox) -> f32 {
         let x0 = self.x.max(other.x);

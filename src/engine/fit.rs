@@ -34,6 +34,8 @@ pub struct FitLevel {
     projector: DMatrix<f32>,
     /// Frame pixels per normalized unit.
     scale: f32,
+    /// Centroid size of the frame's shape, against which a face's size picks the octave.
+    shape_size: f32,
     /// MAP prior weight per shape parameter.
     prior: Vec<f32>,
     /// P × 4 steepest-descent images of the similarity, lighting projected out, and
@@ -259,6 +261,7 @@ impl FitLevel {
             .unwrap_or_else(|| DMatrix::zeros(n, n))
             .map(|v| v as f32);
         FitLevel {
+            shape_size: super::shape::centroid_size(&frame.shape) as f32,
             sd_pose,
             hessian_pose_inv,
             prior,
@@ -476,8 +479,7 @@ impl Fitter {
     ) -> f32 {
         let frame = &level.frame;
         let size = super::shape::centroid_size(&ws.shape) as f32;
-        let frame_size = super::shape::centroid_size(&frame.shape) as f32;
-        let ratio = size / frame_size.max(1e-6);
+        let ratio = size / level.shape_size.max(1e-6);
         let o = octave_for_ratio(ratio, pyramid.len());
         let view = &pyramid[o];
         let f = 1.0 / (1u32 << o) as f32;

@@ -414,10 +414,7 @@ fn learn_box_to_pose(
                     let truth = FaceBox::of_points(s.image_shape);
                     let faces = detector.detect(&s.grey.octaves[0].view());
                     progress.advance(1);
-                    let best = faces
-                        .into_iter()
-                        .max_by(|a, b| a.iou(&truth).total_cmp(&b.iou(&truth)))
-                        .filter(|b| b.iou(&truth) >= 0.3)?;
+                    let best = truth.best_match(&faces)?;
                     Some((best, Similarity::align(reference, s.image_shape)))
                 })
                 .collect();

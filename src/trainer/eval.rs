@@ -162,11 +162,7 @@ pub fn eval_images(
                     let pyramid = crate::engine::image::Pyramid::new(grey, 6);
                     let views: Vec<_> = pyramid.octaves.iter().map(|o| o.view()).collect();
                     let truth_box = FaceBox::of_points(&s.shape);
-                    let found = detector
-                        .detect(&views[0])
-                        .into_iter()
-                        .max_by(|a, b| a.iou(&truth_box).total_cmp(&b.iou(&truth_box)))
-                        .filter(|b| b.iou(&truth_box) >= 0.3);
+                    let found = truth_box.best_match(&detector.detect(&views[0]));
                     let pose = match &found {
                         Some(b) => bundle.box_to_pose.pose(b),
                         None => {
