@@ -4,10 +4,11 @@
 //! GStreamer types, so the trainer, the benches and the plugin share it.
 
 pub mod engine;
+pub mod facecompose;
 pub mod trainer;
 
-fn plugin_init(_plugin: &gst::Plugin) -> Result<(), gst::glib::BoolError> {
-    Ok(())
+fn plugin_init(plugin: &gst::Plugin) -> Result<(), gst::glib::BoolError> {
+    facecompose::register(plugin)
 }
 
 gst::plugin_define!(

@@ -56,6 +56,20 @@ enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Run a video file through the facecompose element into an H.264 MP4 (and a
+    /// side-by-side input | output MP4); print frames, tracked fraction and speed.
+    Compose {
+        input: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+        #[arg(long)]
+        side_by_side: Option<PathBuf>,
+        /// An element property, `name=value` (repeatable), e.g. `--set nose=takeo`.
+        #[arg(long = "set", value_name = "NAME=VALUE")]
+        properties: Vec<String>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Measure a bundle on annotated data.
     Eval {
         #[command(subcommand)]
@@ -584,6 +598,42 @@ fn eval_images(
     Ok(())
 }
 
+fn compose(
+    input: &Path,
+    output: &Path,
+    side_by_side: Option<&Path>,
+    properties: &[String],
+    as_json: bool,
+) -> Result<()> {
+    for p in properties {
+        if !p.contains('=') {
+            bail!("--set takes name=value, got '{p}'");
+        }
+    }
+    let r = facecompose::trainer::transcode::transcode(input, output, side_by_side, properties)
+        .map_err(anyhow::Error::msg)?;
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(());
+    }
+    println!(
+        "{}: {} frames at {}x{}, {} tracked ({:.1} %), {:.1} s ({:.1} frames/s), facecompose {:.2} ms per frame (median)",
+        output.display(),
+        r.frames,
+        r.width,
+        r.height,
+        r.tracked,
+        100.0 * r.tracked_fraction,
+        r.seconds,
+        r.frames_per_second,
+        r.element_ms_median
+    );
+    if let Some(s) = side_by_side {
+        println!("side by side (input | output): {}", s.display());
+    }
+    Ok(())
+}
+
 fn run() -> Result<()> {
     match Cli::parse().command {
         Command::Build {
@@ -593,6 +643,13 @@ fn run() -> Result<()> {
             json,
         } => build(&manifest, &output, strict, json),
         Command::Inspect { bundle, json } => inspect(&bundle, json),
+        Command::Compose {
+            input,
+            output,
+            side_by_side,
+            properties,
+            json,
+        } => compose(&input, &output, side_by_side.as_deref(), &properties, json),
         Command::Render { bundle, output } => {
             let b = Bundle::load(&bundle)?;
             for p in render_all(&b, &output).map_err(anyhow::Error::msg)? {

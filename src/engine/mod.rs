@@ -4,6 +4,7 @@
 pub mod annotation;
 pub mod bundle;
 pub mod component;
+pub mod compose;
 pub mod detect;
 pub mod fit;
 pub mod frame;
@@ -11,6 +12,7 @@ pub mod image;
 pub mod mesh;
 pub mod model;
 pub mod pca;
+pub mod retarget;
 pub mod scheme;
 pub mod shape;
 pub mod track;

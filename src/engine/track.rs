@@ -8,6 +8,8 @@
 //! output shape is smoothed by a One-Euro filter (little jitter at rest, little lag in
 //! motion).
 
+use std::sync::Arc;
+
 use glam::Vec2;
 
 use super::detect::{BoxToPose, FaceBox};
@@ -130,7 +132,7 @@ const OCTAVES: usize = 6;
 
 /// A face tracker over one stream.
 pub struct Tracker {
-    fitters: Vec<(String, Fitter)>,
+    fitters: Vec<(String, Arc<Fitter>)>,
     /// Fixed identity (index into `fitters`), or `None` for auto.
     fixed: Option<usize>,
     current: usize,
@@ -164,15 +166,32 @@ impl Tracker {
         identity: &str,
         options: TrackerOptions,
     ) -> Result<Tracker, String> {
-        let mut fitters = Vec::new();
-        for id in std::iter::once(&bundle.generic).chain(&bundle.identities) {
-            if let Some(aam) = &id.aam {
-                fitters.push((
+        Tracker::with_fitters(bundle, &Tracker::fitters(bundle), identity, options)
+    }
+
+    /// The fitter of every identity of `bundle` that has an AAM (precomputing them costs
+    /// tens of milliseconds: a caller that changes identities keeps these).
+    pub fn fitters(bundle: &Bundle) -> Vec<(String, Arc<Fitter>)> {
+        std::iter::once(&bundle.generic)
+            .chain(&bundle.identities)
+            .filter_map(|id| {
+                let aam = id.aam.as_ref()?;
+                Some((
                     id.name.clone(),
-                    Fitter::new(aam, &bundle.mesh, bundle.frame_scale),
-                ));
-            }
-        }
+                    Arc::new(Fitter::new(aam, &bundle.mesh, bundle.frame_scale)),
+                ))
+            })
+            .collect()
+    }
+
+    /// A tracker over fitters made by [`Tracker::fitters`] for `bundle`.
+    pub fn with_fitters(
+        bundle: &Bundle,
+        fitters: &[(String, Arc<Fitter>)],
+        identity: &str,
+        options: TrackerOptions,
+    ) -> Result<Tracker, String> {
+        let fitters = fitters.to_vec();
         let fixed = if identity == "auto" {
             None
         } else {

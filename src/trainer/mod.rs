@@ -4,4 +4,5 @@
 pub mod eval;
 pub mod manifest;
 pub mod render;
+pub mod transcode;
 pub mod video;

@@ -153,3 +153,57 @@ pub fn files(dir: &Path, ext: &str) -> Vec<PathBuf> {
     v.sort();
     v
 }
+
+/// GStreamer initialized and the facecompose plugin registered, once per process.
+pub fn init_gst() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        gst::init().expect("GStreamer initializes");
+        facecompose::plugin_register_static().expect("the plugin registers");
+    });
+}
+
+/// The talking-face video of the data folder.
+pub fn talking_face(data: &Path) -> PathBuf {
+    data.join("talking-face/video/franck-0000-2999.webm")
+}
+
+/// Decodes frames `skip..skip + count` of `video` as `format` (a raw caps string tail,
+/// e.g. `format=I420` or `format=RGBx,width=180,height=144`): the caps and the buffers.
+pub fn decode(
+    video: &Path,
+    caps: &str,
+    skip: usize,
+    count: usize,
+) -> (gst::Caps, Vec<gst::Buffer>) {
+    use gst::prelude::*;
+    init_gst();
+    let pipeline = gst::parse::launch(&format!(
+        "filesrc location=\"{}\" ! decodebin ! videoconvert ! videoscale ! video/x-raw,{caps} ! appsink name=sink sync=false",
+        video.display()
+    ))
+    .unwrap()
+    .downcast::<gst::Pipeline>()
+    .unwrap();
+    let sink = pipeline
+        .by_name("sink")
+        .unwrap()
+        .downcast::<gst_app::AppSink>()
+        .unwrap();
+    pipeline.set_state(gst::State::Playing).unwrap();
+    let mut out = Vec::new();
+    let mut caps_out = None;
+    let mut i = 0;
+    while out.len() < count {
+        let Ok(sample) = sink.pull_sample() else {
+            break;
+        };
+        if i >= skip {
+            caps_out = sample.caps().map(|c| c.to_owned());
+            out.push(sample.buffer().unwrap().copy_deep().unwrap());
+        }
+        i += 1;
+    }
+    pipeline.set_state(gst::State::Null).unwrap();
+    (caps_out.expect("decoded at least one frame"), out)
+}

@@ -1,0 +1,442 @@
+//! Rendering the synthesized face into the frame (paper Sec. III-C): the frame's own
+//! texture, warped piecewise-affinely from the tracked shape to the synthesized one.
+//!
+//! The render mesh is the Delaunay triangulation of the bundle's reference shape plus a
+//! ring of anchor points around the face. The anchors are placed by the tracked pose and
+//! do not move, so the warp fades into the untouched background with no seam; only the
+//! ring's bounding box is read or written. Triangles that the synthesized shape would fold
+//! over are pulled back toward the tracked shape first ([`Compositor::prevent_folds`]).
+//! Every plane of a frame is warped at its own subsampling.
+
+use glam::Vec2;
+
+use super::mesh::{Mesh, MeshError, signed_area2};
+use super::shape::{Similarity, centroid};
+
+/// One plane of a frame, borrowed mutably: `channels` samples at byte offsets
+/// `offsets[..channels]` inside each pixel, pixels `pixel_stride` bytes apart, rows
+/// `stride` bytes apart. A plane subsampled by `2^log2_sub.0 × 2^log2_sub.1` holds one
+/// pixel per that many frame pixels.
+#[derive(Debug)]
+pub struct Plane<'a> {
+    pub data: &'a mut [u8],
+    pub width: usize,
+    pub height: usize,
+    pub stride: usize,
+    pub pixel_stride: usize,
+    pub offsets: [usize; 4],
+    pub channels: usize,
+    pub log2_sub: (u32, u32),
+}
+
+impl Plane<'_> {
+    /// Whether the plane's layout fits its data.
+    pub fn is_valid(&self) -> bool {
+        self.width > 0
+            && self.height > 0
+            && self.channels > 0
+            && self.channels <= 4
+            && self.offsets[..self.channels]
+                .iter()
+                .all(|&o| o < self.pixel_stride)
+            && self.stride >= self.width * self.pixel_stride
+            && self.data.len() >= self.stride * (self.height - 1) + self.width * self.pixel_stride
+    }
+
+    /// Frame pixel coordinates to this plane's (pixel centers at integers; chroma sited
+    /// at the center of the pixels it covers).
+    #[inline]
+    pub fn to_plane(&self, p: Vec2) -> Vec2 {
+        let sx = 1.0 / (1u32 << self.log2_sub.0) as f32;
+        let sy = 1.0 / (1u32 << self.log2_sub.1) as f32;
+        Vec2::new((p.x + 0.5) * sx - 0.5, (p.y + 0.5) * sy - 0.5)
+    }
+}
+
+/// Anchor points in the ring around the face.
+pub const RING_POINTS: usize = 20;
+/// How far out the ring sits, as a multiple of the face's extent from its center in each
+/// direction.
+const RING_SCALE: f32 = 1.6;
+/// A synthesized triangle must keep at least this fraction of its tracked area with the
+/// same orientation.
+const FOLD_MARGIN: f32 = 0.1;
+/// Triangles smaller than this (twice the area, px²) in the tracked shape are degenerate
+/// there (a closed mouth's inner lips) and not checked.
+const MIN_AREA2: f32 = 1.0;
+/// A triangle whose corners all move less than this (px) is left untouched.
+const STILL: f32 = 1.0 / 32.0;
+
+/// The face renderer of one stream: the render mesh and its buffers.
+#[derive(Clone, Debug)]
+pub struct Compositor {
+    mesh: Mesh,
+    n_face: usize,
+    reference: Vec<Vec2>,
+    ring: Vec<Vec2>,
+    source: Vec<Vec2>,
+    target: Vec<Vec2>,
+    pull: Vec<f32>,
+    scratch: Vec<u8>,
+}
+
+impl Compositor {
+    /// A compositor for shapes of the bundle whose common reference is `reference`.
+    pub fn new(reference: &[Vec2]) -> Result<Compositor, MeshError> {
+        let c = centroid(reference);
+        let ring: Vec<Vec2> = (0..RING_POINTS)
+            .map(|k| {
+                let a = std::f32::consts::TAU * k as f32 / RING_POINTS as f32;
+                let u = Vec2::new(a.cos(), a.sin());
+                let reach = reference
+                    .iter()
+                    .map(|&p| (p - c).dot(u))
+                    .fold(0.0f32, f32::max);
+                c + u * reach * RING_SCALE
+            })
+            .collect();
+        let all: Vec<Vec2> = reference.iter().chain(&ring).copied().collect();
+        let mesh = Mesh::delaunay(&all)?;
+        Ok(Compositor {
+            mesh,
+            n_face: reference.len(),
+            reference: reference.to_vec(),
+            ring,
+            source: Vec::with_capacity(all.len()),
+            target: Vec::with_capacity(all.len()),
+            pull: Vec::with_capacity(all.len()),
+            scratch: Vec::new(),
+        })
+    }
+
+    /// The render mesh (face points, then the ring's).
+    pub fn mesh(&self) -> &Mesh {
+        &self.mesh
+    }
+
+    /// The tracked and synthesized shapes with the anchor ring, as the last
+    /// [`Compositor::prepare`] left them (the synthesized one after fold prevention).
+    pub fn shapes(&self) -> (&[Vec2], &[Vec2]) {
+        (&self.source, &self.target)
+    }
+
+    /// Lays the anchor ring around `tracked` (by the similarity of the reference onto
+    /// it), sets up the warp from `tracked` to `synthesized`, and prevents folds. Returns
+    /// how many points were pulled back. `synthesized` is updated to the fold-free shape.
+    pub fn prepare(&mut self, tracked: &[Vec2], synthesized: &mut [Vec2]) -> usize {
+        let q = Similarity::align(&self.reference, tracked);
+        self.source.clear();
+        self.source.extend_from_slice(tracked);
+        self.source.extend(self.ring.iter().map(|&p| q.apply(p)));
+        self.target.clear();
+        self.target.extend_from_slice(synthesized);
+        self.target.extend_from_slice(&self.source[tracked.len()..]);
+        let pulled = self.prevent_folds();
+        synthesized.copy_from_slice(&self.target[..self.n_face.min(synthesized.len())]);
+        pulled
+    }
+
+    /// Pulls synthesized points back toward the tracked ones, vertex by vertex and just
+    /// enough, until no triangle of the render mesh flips (or shrinks below
+    /// [`FOLD_MARGIN`] of its tracked area) relative to the tracked shape.
+    fn prevent_folds(&mut self) -> usize {
+        let n = self.source.len();
+        self.pull.clear();
+        self.pull.resize(n, 1.0);
+        let (src, dst) = (&self.source, &self.target);
+        let at = |pull: &[f32], i: u32| {
+            let i = i as usize;
+            src[i].lerp(dst[i], pull[i])
+        };
+        for pass in 0..64 {
+            let mut folded = false;
+            for tri in &self.mesh.triangles {
+                let a_tr = signed_area2(
+                    src[tri[0] as usize],
+                    src[tri[1] as usize],
+                    src[tri[2] as usize],
+                );
+                if a_tr.abs() < MIN_AREA2 {
+                    continue;
+                }
+                let a = signed_area2(
+                    at(&self.pull, tri[0]),
+                    at(&self.pull, tri[1]),
+                    at(&self.pull, tri[2]),
+                );
+                if a * a_tr.signum() < FOLD_MARGIN * a_tr.abs() {
+                    folded = true;
+                    for &v in tri {
+                        let p = &mut self.pull[v as usize];
+                        *p = if pass >= 48 { 0.0 } else { *p * 0.8 };
+                    }
+                }
+            }
+            if !folded {
+                break;
+            }
+        }
+        let mut pulled = 0;
+        for i in 0..n {
+            if self.pull[i] < 1.0 && self.source[i] != self.target[i] {
+                pulled += 1;
+                self.target[i] = self.source[i].lerp(self.target[i], self.pull[i]);
+            }
+        }
+        pulled
+    }
+
+    /// The region the warp touches, in frame pixels: `(x0, y0, x1, y1)`, exclusive ends,
+    /// clamped to a `width × height` frame. Empty when the face is outside.
+    pub fn region(&self, width: usize, height: usize) -> (usize, usize, usize, usize) {
+        let lo = self
+            .source
+            .iter()
+            .chain(&self.target)
+            .fold(Vec2::splat(f32::MAX), |m, p| m.min(*p));
+        let hi = self
+            .source
+            .iter()
+            .chain(&self.target)
+            .fold(Vec2::splat(f32::MIN), |m, p| m.max(*p));
+        if !(lo.is_finite() && hi.is_finite()) {
+            return (0, 0, 0, 0);
+        }
+        let clamp = |v: f32, max: usize| (v.max(0.0) as usize).min(max);
+        let x0 = clamp(lo.x.floor() - 1.0, width);
+        let y0 = clamp(lo.y.floor() - 1.0, height);
+        let x1 = clamp(hi.x.ceil() + 2.0, width);
+        let y1 = clamp(hi.y.ceil() + 2.0, height);
+        (x0, y0, x1.max(x0), y1.max(y0))
+    }
+
+    /// Warps one plane from the prepared tracked shape to the synthesized one, in place.
+    /// Reads and writes only inside [`Compositor::region`] (at the plane's subsampling).
+    pub fn warp(&mut self, plane: &mut Plane) {
+        if !plane.is_valid() || self.source.is_empty() {
+            return;
+        }
+        let (sx, sy) = (plane.log2_sub.0, plane.log2_sub.1);
+        let fw = plane.width << sx;
+        let fh = plane.height << sy;
+        let (x0, y0, x1, y1) = self.region(fw, fh);
+        let (px0, py0) = (x0 >> sx, y0 >> sy);
+        let px1 = (x1.div_ceil(1 << sx)).min(plane.width);
+        let py1 = (y1.div_ceil(1 << sy)).min(plane.height);
+        if px1 <= px0 || py1 <= py0 {
+            return;
+        }
+        let (bw, bh) = (px1 - px0, py1 - py0);
+        let ps = plane.pixel_stride;
+        let row = bw * ps;
+        // The source: a copy of the region.
+        self.scratch.clear();
+        for y in py0..py1 {
+            let s = y * plane.stride + px0 * ps;
+            self.scratch.extend_from_slice(&plane.data[s..s + row]);
+        }
+        let origin = Vec2::new(px0 as f32, py0 as f32);
+        let ch = plane.channels;
+        let offsets = plane.offsets;
+        let mut value = [0.0f32; 4];
+        for tri in &self.mesh.triangles {
+            let s = tri.map(|i| plane.to_plane(self.source[i as usize]) - origin);
+            let d = tri.map(|i| plane.to_plane(self.target[i as usize]) - origin);
+            if (0..3).all(|k| (s[k] - d[k]).abs().max_element() < STILL) {
+                continue;
+            }
+            super::mesh::rasterize(d, bw, bh, |x, y, [w0, w1, w2]| {
+                let p = s[0] * w0 + s[1] * w1 + s[2] * w2;
+                sample(
+                    &self.scratch,
+                    bw,
+                    bh,
+                    row,
+                    ps,
+                    &offsets[..ch],
+                    p,
+                    &mut value,
+                );
+                let o = (py0 + y) * plane.stride + (px0 + x) * ps;
+                for (k, &off) in offsets[..ch].iter().enumerate() {
+                    plane.data[o + off] = value[k].round().clamp(0.0, 255.0) as u8;
+                }
+            });
+        }
+    }
+}
+
+/// Bilinear sample of the samples at `offsets` of a packed region copy, clamped.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn sample(
+    data: &[u8],
+    w: usize,
+    h: usize,
+    stride: usize,
+    ps: usize,
+    offsets: &[usize],
+    p: Vec2,
+    out: &mut [f32; 4],
+) {
+    let x = if p.x.is_finite() {
+        p.x.clamp(0.0, (w - 1) as f32)
+    } else {
+        0.0
+    };
+    let y = if p.y.is_finite() {
+        p.y.clamp(0.0, (h - 1) as f32)
+    } else {
+        0.0
+    };
+    let (x0, y0) = (x as usize, y as usize);
+    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+    let x1 = (x0 + 1).min(w - 1);
+    let y1 = (y0 + 1).min(h - 1);
+    let (r0, r1) = (y0 * stride, y1 * stride);
+    for (k, &off) in offsets.iter().enumerate() {
+        let p00 = data[r0 + x0 * ps + off] as f32;
+        let p10 = data[r0 + x1 * ps + off] as f32;
+        let p01 = data[r1 + x0 * ps + off] as f32;
+        let p11 = data[r1 + x1 * ps + off] as f32;
+        let top = p00 + (p10 - p00) * fx;
+        let bottom = p01 + (p11 - p01) * fx;
+        out[k] = top + (bottom - top) * fy;
+    }
+}
+
+/// Sets the samples of the plane pixel under frame point `p` (and its neighbours within
+/// `radius` frame pixels) to `value`: the overlay's dots.
+pub fn draw_dot(plane: &mut Plane, p: Vec2, radius: f32, value: [u8; 4]) {
+    if !plane.is_valid() || !p.is_finite() {
+        return;
+    }
+    let c = plane.to_plane(p);
+    let r = (radius / (1u32 << plane.log2_sub.0) as f32).max(0.5);
+    let x0 = (c.x - r).round().max(0.0) as usize;
+    let y0 = (c.y - r).round().max(0.0) as usize;
+    let x1 = ((c.x + r).round().max(-1.0) as i64).min(plane.width as i64 - 1);
+    let y1 = ((c.y + r).round().max(-1.0) as i64).min(plane.height as i64 - 1);
+    if x1 < x0 as i64 || y1 < y0 as i64 {
+        return;
+    }
+    for y in y0..=y1 as usize {
+        for x in x0..=x1 as usize {
+            let o = y * plane.stride + x * plane.pixel_stride;
+            for (&off, &v) in plane.offsets[..plane.channels].iter().zip(&value) {
+                plane.data[o + off] = v;
+            }
+        }
+    }
+}
+
+/// A line of dots from `a` to `b` (frame pixels), one per pixel step.
+pub fn draw_line(plane: &mut Plane, a: Vec2, b: Vec2, value: [u8; 4]) {
+    if !(a.is_finite() && b.is_finite()) {
+        return;
+    }
+    let steps = (b - a).abs().max_element().ceil().min(4096.0) as usize;
+    for i in 0..=steps {
+        let t = if steps == 0 {
+            0.0
+        } else {
+            i as f32 / steps as f32
+        };
+        draw_dot(plane, a.lerp(b, t), 0.0, value);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn square_face() -> Vec<Vec2> {
+        let mut v = Vec::new();
+        for y in 0..5 {
+            for x in 0..5 {
+                v.push(Vec2::new(x as f32 * 0.25 - 0.5, y as f32 * 0.25 - 0.5));
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn identity_warp_changes_nothing_and_folds_are_pulled_back() {
+        let reference = square_face();
+        let mut c = Compositor::new(&reference).unwrap();
+        let q = Similarity::new(80.0, 0.1, 60.0, 55.0);
+        let tracked = q.apply_all(&reference);
+        let mut same = tracked.clone();
+        assert_eq!(c.prepare(&tracked, &mut same), 0);
+        let (w, h) = (120, 110);
+        let mut data: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let before = data.clone();
+        let mut plane = Plane {
+            data: &mut data,
+            width: w,
+            height: h,
+            stride: w * 3,
+            pixel_stride: 3,
+            offsets: [0, 1, 2, 0],
+            channels: 3,
+            log2_sub: (0, 0),
+        };
+        c.warp(&mut plane);
+        assert_eq!(data, before);
+
+        // Push the center point far across its neighbours: it must come back enough.
+        let mut folded = tracked.clone();
+        folded[12] += Vec2::new(60.0, 0.0);
+        let pulled = c.prepare(&tracked, &mut folded);
+        assert!(pulled > 0);
+        let (src, dst) = c.shapes();
+        for t in 0..c.mesh().triangles.len() {
+            let [a, b, cc] = c.mesh().corners(t, src);
+            let [x, y, z] = c.mesh().corners(t, dst);
+            let a_tr = signed_area2(a, b, cc);
+            assert!(signed_area2(x, y, z) * a_tr.signum() >= FOLD_MARGIN * a_tr.abs() * 0.999);
+        }
+        assert!(
+            (folded[12] - tracked[12]).x > 1.0,
+            "pulled back just enough, not all the way"
+        );
+    }
+
+    #[test]
+    fn warp_stays_inside_the_region_and_the_frame() {
+        let reference = square_face();
+        let mut c = Compositor::new(&reference).unwrap();
+        // A face hanging off the top-left corner.
+        let q = Similarity::new(60.0, 0.0, 5.0, 5.0);
+        let tracked = q.apply_all(&reference);
+        let mut synth = tracked.clone();
+        for p in &mut synth[..] {
+            *p += Vec2::new(2.0, 1.0);
+        }
+        c.prepare(&tracked, &mut synth);
+        let (w, h) = (200, 150);
+        let mut data: Vec<u8> = (0..w * h).map(|i| (i * 13 % 241) as u8).collect();
+        let before = data.clone();
+        let mut plane = Plane {
+            data: &mut data,
+            width: w,
+            height: h,
+            stride: w,
+            pixel_stride: 1,
+            offsets: [0; 4],
+            channels: 1,
+            log2_sub: (0, 0),
+        };
+        c.warp(&mut plane);
+        let (_, _, x1, y1) = c.region(w, h);
+        assert!(x1 < w && y1 < h);
+        assert_ne!(data, before);
+        for y in 0..h {
+            for x in 0..w {
+                if x >= x1 || y >= y1 {
+                    assert_eq!(data[y * w + x], before[y * w + x]);
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,378 @@
+//! Component retargeting (paper Sec. III-B, eqs. 7 and 8): each facial component of the
+//! tracked shape takes the geometry of a donor identity while keeping the tracked
+//! expression.
+//!
+//! Per component φ, in the bundle's normalized frame:
+//!
+//! - `ΔF = F^tr_φ − S^tr_φ,0`: the tracked component (centered on its center) less the
+//!   tracked identity's component mean (eq. 7, left);
+//! - `ΔP = Φ^newᵀ · ΔF`: the expression in the donor's eigen-shapes (eq. 7, right);
+//! - `F^new_φ = S^new_φ,0 + Φ^new · ΔP` (eq. 8).
+//!
+//! The bare face (jaw plus the four feature centers) is retargeted first; its result
+//! gives the jaw and the centers at which the four features are placed. The tracked
+//! global similarity `N(·; q)` (the least-squares similarity of the bundle's reference
+//! onto the tracked shape) takes the result back to the image. When the generic model
+//! tracks, `S^tr_φ,0` is the tracked person's own neutral, estimated online
+//! ([`NeutralEstimate`]), so that the person's identity does not leak into what the
+//! donor receives.
+//!
+//! A component whose donor is the tracked identity itself keeps its tracked geometry:
+//! eq. 8 with `new = tr` would only project the tracked component onto the tracked
+//! model's own eigen-shapes, moving it by that model's residual (sub-pixel noise, not
+//! identity).
+
+use glam::Vec2;
+use nalgebra::DMatrix;
+
+use super::model::{Bundle, GENERIC};
+use super::scheme::{Component, Scheme};
+use super::shape::Similarity;
+
+/// A donor's model of one component: its mean (centered) and eigen-shapes.
+#[derive(Clone, Debug)]
+struct DonorComponent {
+    mean: Vec<f32>,
+    /// 2n × k, orthonormal columns.
+    basis: DMatrix<f32>,
+}
+
+/// Who gives each component its geometry: a donor identity's name, or `None` for the
+/// tracked person's own.
+pub type Donors = [Option<String>; 5];
+
+/// Blend weights in [0, 1]: overall, and per component in [`Component::ALL`] order. The
+/// bare face's weight moves the jaw and where the features sit; a feature's weight
+/// changes its own shape.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Strength {
+    pub overall: f32,
+    pub component: [f32; 5],
+}
+
+impl Default for Strength {
+    fn default() -> Self {
+        Strength {
+            overall: 1.0,
+            component: [1.0; 5],
+        }
+    }
+}
+
+/// The person's neutral component shapes, estimated robustly (per-coordinate median)
+/// over the first frames of a track.
+#[derive(Clone, Debug)]
+pub struct NeutralEstimate {
+    /// Frames to collect.
+    capacity: usize,
+    /// Row-major: one row of all centered components per frame.
+    samples: Vec<f32>,
+    frames: usize,
+    /// The current estimate, in the same layout as a row.
+    estimate: Vec<f32>,
+    scratch: Vec<f32>,
+}
+
+impl NeutralEstimate {
+    fn new(row: usize, capacity: usize) -> NeutralEstimate {
+        NeutralEstimate {
+            capacity: capacity.max(1),
+            samples: vec![0.0; row * capacity.max(1)],
+            frames: 0,
+            estimate: vec![0.0; row],
+            scratch: Vec::with_capacity(capacity.max(1)),
+        }
+    }
+
+    /// Frames seen so far (at most the capacity).
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    pub fn is_complete(&self) -> bool {
+        self.frames >= self.capacity
+    }
+
+    fn restart(&mut self) {
+        self.frames = 0;
+    }
+
+    /// Adds one frame's centered components and updates the median.
+    fn observe(&mut self, row: &[f32]) {
+        if self.is_complete() {
+            return;
+        }
+        let n = self.estimate.len();
+        self.samples[self.frames * n..(self.frames + 1) * n].copy_from_slice(row);
+        self.frames += 1;
+        for j in 0..n {
+            self.scratch.clear();
+            self.scratch
+                .extend((0..self.frames).map(|f| self.samples[f * n + j]));
+            let mid = self.scratch.len() / 2;
+            let (_, m, _) = self.scratch.select_nth_unstable_by(mid, f32::total_cmp);
+            self.estimate[j] = *m;
+        }
+    }
+}
+
+/// Frames over which the neutral of a generic-tracked person is estimated (2 s at 25 fps).
+pub const NEUTRAL_FRAMES: usize = 50;
+
+/// Retargets tracked shapes to the chosen donors. Built once per (bundle, tracked
+/// identity, donors); [`Retargeter::retarget`] allocates nothing.
+#[derive(Clone, Debug)]
+pub struct Retargeter {
+    scheme: Scheme,
+    reference: Vec<Vec2>,
+    /// Offset of each component in a row of centered components.
+    offsets: [usize; 6],
+    /// `S^tr_φ,0` of the tracked identity, one row; `None` when it is estimated online.
+    tracked_mean: Option<Vec<f32>>,
+    neutral: NeutralEstimate,
+    donors: [Option<DonorComponent>; 5],
+    strength: Strength,
+    // Buffers.
+    normalized: Vec<Vec2>,
+    row: Vec<f32>,
+    centers: [Vec2; 5],
+    synthesized: Vec<Vec2>,
+    coefficients: Vec<f32>,
+}
+
+/// Number of values of component `c` in a row (bare face: jaw plus four centers).
+fn component_values(scheme: &Scheme, c: Component) -> usize {
+    2 * (scheme.points(c).len() + if c == Component::BareFace { 4 } else { 0 })
+}
+
+impl Retargeter {
+    /// A retargeter for shapes tracked with identity `tracked` (a name of `bundle`, or
+    /// `generic`), giving component φ the geometry of `donors[φ]`.
+    pub fn new(bundle: &Bundle, tracked: &str, donors: &Donors) -> Result<Retargeter, String> {
+        let scheme = bundle.scheme.clone();
+        let valid = || bundle.names().join(", ");
+        let tracked_id = bundle
+            .identity(tracked)
+            .ok_or_else(|| format!("unknown tracked identity '{tracked}' (known: {})", valid()))?;
+        let mut offsets = [0usize; 6];
+        for c in Component::ALL {
+            offsets[c.index() + 1] = offsets[c.index()] + component_values(&scheme, c);
+        }
+        let row = offsets[5];
+        let tracked_mean = (tracked != GENERIC).then(|| {
+            Component::ALL
+                .iter()
+                .flat_map(|&c| tracked_id.component(c).mean.iter().copied())
+                .collect::<Vec<f32>>()
+        });
+        let mut built: [Option<DonorComponent>; 5] = Default::default();
+        for c in Component::ALL {
+            let Some(name) = donors[c.index()]
+                .as_deref()
+                .filter(|n| !n.is_empty() && *n != tracked)
+            else {
+                continue;
+            };
+            let donor = bundle.identity(name).ok_or_else(|| {
+                format!(
+                    "unknown donor '{name}' for the {} (known: {})",
+                    c.name(),
+                    valid()
+                )
+            })?;
+            let (basis, _) = bundle.component_basis(donor, c);
+            let mean: Vec<f32> = donor.component(c).mean.iter().copied().collect();
+            if mean.len() != component_values(&scheme, c) || basis.nrows() != mean.len() {
+                return Err(format!(
+                    "donor '{name}' has a {} model of {} values, the scheme needs {}",
+                    c.name(),
+                    mean.len(),
+                    component_values(&scheme, c)
+                ));
+            }
+            built[c.index()] = Some(DonorComponent {
+                mean,
+                basis: basis.clone(),
+            });
+        }
+        let max_k = built
+            .iter()
+            .flatten()
+            .map(|d| d.basis.ncols())
+            .max()
+            .unwrap_or(0);
+        Ok(Retargeter {
+            reference: bundle.reference.clone(),
+            offsets,
+            tracked_mean,
+            neutral: NeutralEstimate::new(row, NEUTRAL_FRAMES),
+            donors: built,
+            strength: Strength::default(),
+            normalized: vec![Vec2::ZERO; scheme.n_points],
+            row: vec![0.0; row],
+            centers: [Vec2::ZERO; 5],
+            synthesized: vec![Vec2::ZERO; scheme.n_points],
+            coefficients: vec![0.0; max_k],
+            scheme,
+        })
+    }
+
+    pub fn set_strength(&mut self, strength: Strength) {
+        self.strength = strength;
+    }
+
+    /// Whether `S^tr_φ,0` is estimated online (the generic model tracks).
+    pub fn estimates_neutral(&self) -> bool {
+        self.tracked_mean.is_none()
+    }
+
+    pub fn neutral(&self) -> &NeutralEstimate {
+        &self.neutral
+    }
+
+    /// Starts the neutral estimate again (a new track, or the `calibrate` request).
+    pub fn calibrate(&mut self) {
+        self.neutral.restart();
+    }
+
+    /// Cuts the tracked shape (normalized frame) into centered components: fills
+    /// `self.row` and `self.centers` (features first, so the bare face finds their
+    /// centers).
+    fn cut(&mut self) {
+        for c in Component::ALL {
+            let off = self.offsets[c.index()];
+            let idx = self.scheme.points(c);
+            let mut center = Vec2::ZERO;
+            let mut n = 0.0;
+            for &i in idx {
+                center += self.normalized[i];
+                n += 1.0;
+            }
+            if c == Component::BareFace {
+                for f in Component::FEATURES {
+                    center += self.centers[f.index()];
+                    n += 1.0;
+                }
+            }
+            center /= n;
+            let row = &mut self.row[off..self.offsets[c.index() + 1]];
+            for (k, &i) in idx.iter().enumerate() {
+                let p = self.normalized[i] - center;
+                row[2 * k] = p.x;
+                row[2 * k + 1] = p.y;
+            }
+            if c == Component::BareFace {
+                let base = 2 * idx.len();
+                for (k, f) in Component::FEATURES.iter().enumerate() {
+                    let p = self.centers[f.index()] - center;
+                    row[base + 2 * k] = p.x;
+                    row[base + 2 * k + 1] = p.y;
+                }
+            }
+            self.centers[c.index()] = center;
+        }
+    }
+
+    /// Eqs. 7 and 8 for component `c`, in place on its slice of `self.row` (centered).
+    fn retarget_component(&mut self, c: Component) {
+        let Some(donor) = &self.donors[c.index()] else {
+            return;
+        };
+        let (a, b) = (self.offsets[c.index()], self.offsets[c.index() + 1]);
+        let mean_tr = match &self.tracked_mean {
+            Some(m) => &m[a..b],
+            None => &self.neutral.estimate[a..b],
+        };
+        let f = &mut self.row[a..b];
+        // ΔP = Φᵀ (F − S^tr_0)
+        let k = donor.basis.ncols();
+        for (j, coef) in self.coefficients[..k].iter_mut().enumerate() {
+            let col = donor.basis.column(j);
+            *coef = f
+                .iter()
+                .zip(mean_tr)
+                .zip(col.iter())
+                .map(|((&v, &m), &e)| (v - m) * e)
+                .sum();
+        }
+        // F^new = S^new_0 + Φ ΔP
+        for (i, v) in f.iter_mut().enumerate() {
+            let mut x = donor.mean[i];
+            for (j, &coef) in self.coefficients[..k].iter().enumerate() {
+                x += donor.basis[(i, j)] * coef;
+            }
+            *v = x;
+        }
+    }
+
+    /// The synthesized shape for `tracked` (image pixels), written to `out` (image
+    /// pixels). `observe_neutral`: this frame is a tracked frame that may feed the
+    /// neutral estimate.
+    pub fn retarget(&mut self, tracked: &[Vec2], observe_neutral: bool, out: &mut Vec<Vec2>) {
+        out.clear();
+        if tracked.len() != self.scheme.n_points {
+            out.extend_from_slice(tracked);
+            return;
+        }
+        let q = Similarity::align(&self.reference, tracked);
+        let qi = q.inverse();
+        for (n, &p) in self.normalized.iter_mut().zip(tracked) {
+            *n = qi.apply(p);
+        }
+        self.cut();
+        if self.tracked_mean.is_none() && observe_neutral {
+            let row = std::mem::take(&mut self.row);
+            self.neutral.observe(&row);
+            self.row = row;
+        }
+        let tracked_centers = self.centers;
+        for c in Component::ALL {
+            self.retarget_component(c);
+        }
+        let s = self.strength;
+        let w = |c: Component| (s.overall * s.component[c.index()]).clamp(0.0, 1.0);
+        // The bare face: jaw points, and the new feature centers.
+        let bare = Component::BareFace;
+        let bare_center = tracked_centers[bare.index()];
+        let off = self.offsets[bare.index()];
+        let jaw = self.scheme.points(bare);
+        let wb = w(bare);
+        for (k, &i) in jaw.iter().enumerate() {
+            let p = bare_center + Vec2::new(self.row[off + 2 * k], self.row[off + 2 * k + 1]);
+            self.synthesized[i] = self.normalized[i].lerp(p, wb);
+        }
+        for (m, f) in Component::FEATURES.iter().enumerate() {
+            let j = off + 2 * (jaw.len() + m);
+            let new_center = bare_center + Vec2::new(self.row[j], self.row[j + 1]);
+            let center = tracked_centers[f.index()].lerp(new_center, wb);
+            let wf = w(*f);
+            let fo = self.offsets[f.index()];
+            for (k, &i) in self.scheme.points(*f).iter().enumerate() {
+                let own = self.normalized[i] - tracked_centers[f.index()];
+                let new = Vec2::new(self.row[fo + 2 * k], self.row[fo + 2 * k + 1]);
+                self.synthesized[i] = center + own.lerp(new, wf);
+            }
+        }
+        out.extend(self.synthesized.iter().map(|&p| q.apply(p)));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn neutral_is_the_median() {
+        let mut n = NeutralEstimate::new(2, 5);
+        for v in [1.0, 100.0, 2.0, 3.0, -50.0] {
+            n.observe(&[v, 2.0 * v]);
+        }
+        assert!(n.is_complete());
+        assert_eq!(n.estimate, vec![2.0, 4.0]);
+        n.observe(&[1000.0, 1000.0]);
+        assert_eq!(n.estimate, vec![2.0, 4.0]);
+        n.restart();
+        n.observe(&[7.0, 8.0]);
+        assert_eq!(n.estimate, vec![7.0, 8.0]);
+    }
+}

@@ -1,0 +1,1017 @@
+//! The facecompose element: a BaseTransform (video filter) working in place. Thin glue
+//! over the face engine: caps, properties, buffer mapping, metas, messages, errors.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, LazyLock, Mutex, MutexGuard, OnceLock};
+
+use glam::Vec2;
+use gst::glib;
+use gst::prelude::*;
+use gst::subclass::prelude::*;
+use gst_base::subclass::prelude::*;
+use gst_video::prelude::*;
+use gst_video::subclass::prelude::*;
+
+use super::Overlay;
+use super::detection::DetectionWorker;
+use super::planes::{self, Luma, PlaneLayout};
+use crate::engine::compose::{self, Compositor};
+use crate::engine::detect::FaceBox;
+use crate::engine::fit::Fitter;
+use crate::engine::image::ImageView;
+use crate::engine::model::Bundle;
+use crate::engine::retarget::{Donors, Retargeter, Strength};
+use crate::engine::scheme::Component;
+use crate::engine::track::{Smoothing, TrackState, Tracker, TrackerOptions};
+
+static CAT: LazyLock<gst::DebugCategory> = LazyLock::new(|| {
+    gst::DebugCategory::new(
+        "facecompose",
+        gst::DebugColorFlags::empty(),
+        Some("Component-based face re-synthesis"),
+    )
+});
+
+/// The bundle embedded in the plugin, built from `models/default.toml`.
+static DEFAULT_BUNDLE: &[u8] = include_bytes!("../../models/default.fcb");
+
+/// The embedded default bundle, parsed once.
+pub fn default_bundle() -> Result<Arc<Bundle>, String> {
+    static PARSED: OnceLock<Result<Arc<Bundle>, String>> = OnceLock::new();
+    PARSED
+        .get_or_init(|| {
+            Bundle::from_bytes(DEFAULT_BUNDLE)
+                .map(Arc::new)
+                .map_err(|e| e.to_string())
+        })
+        .clone()
+}
+
+/// The default donors, in [`Component::ALL`] order: a visible composition from four of
+/// the embedded bundle's single-photo donors.
+pub const DEFAULT_DONORS: [&str; 5] = [
+    "big-eyes",
+    "big-eyes",
+    "long-nose",
+    "wide-mouth",
+    "round-face",
+];
+const DEFAULT_IDENTITY: &str = "auto";
+const DEFAULT_STRENGTH: f64 = 1.0;
+const DEFAULT_DETECTION_INTERVAL_MS: u32 = 100;
+const DEFAULT_LOSS_THRESHOLD: f64 = 0.6;
+const DEFAULT_SMOOTHING: f64 = 3.0;
+
+/// The settings that name things (changing them rebuilds the tracker or retargeters).
+#[derive(Clone, Debug, PartialEq)]
+struct Names {
+    model: Option<String>,
+    identity: String,
+    donors: [String; 5],
+}
+
+/// The numeric settings, copied every frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Tuning {
+    strength: f64,
+    component_strength: [f64; 5],
+    overlay: Overlay,
+    post_messages: bool,
+    detection_interval_ms: u32,
+    loss_threshold: f64,
+    smoothing: f64,
+}
+
+#[derive(Clone, Debug)]
+struct Settings {
+    names: Names,
+    tuning: Tuning,
+    /// Bumped whenever `names` change, so that the streaming thread clones them only then.
+    generation: u64,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            names: Names {
+                model: None,
+                identity: DEFAULT_IDENTITY.into(),
+                donors: DEFAULT_DONORS.map(String::from),
+            },
+            tuning: Tuning {
+                strength: DEFAULT_STRENGTH,
+                component_strength: [1.0; 5],
+                overlay: Overlay::None,
+                post_messages: false,
+                detection_interval_ms: DEFAULT_DETECTION_INTERVAL_MS,
+                loss_threshold: DEFAULT_LOSS_THRESHOLD,
+                smoothing: DEFAULT_SMOOTHING,
+            },
+            generation: 0,
+        }
+    }
+}
+
+/// What a settings check finds wrong, with the valid choices.
+fn check_names(bundle: &Bundle, names: &Names) -> Result<(), String> {
+    let with_aam: Vec<&str> = std::iter::once(&bundle.generic)
+        .chain(&bundle.identities)
+        .filter(|i| i.aam.is_some())
+        .map(|i| i.name.as_str())
+        .collect();
+    let id = names.identity.as_str();
+    if !(id == "auto" || id.is_empty() || with_aam.contains(&id)) {
+        return Err(format!(
+            "identity '{id}' has no AAM in the bundle; valid: auto, {}",
+            with_aam.join(", ")
+        ));
+    }
+    for c in Component::ALL {
+        let d = names.donors[c.index()].as_str();
+        if !d.is_empty() && bundle.identity(d).is_none() {
+            return Err(format!(
+                "unknown donor '{d}' for {}; valid: {} (or empty for the tracked person's own)",
+                c.name(),
+                bundle.names().join(", ")
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn load_bundle(model: &Option<String>) -> Result<Arc<Bundle>, String> {
+    match model {
+        None => default_bundle().map_err(|e| format!("the embedded default bundle: {e}")),
+        Some(path) => Bundle::load(std::path::Path::new(path))
+            .map(Arc::new)
+            .map_err(|e| format!("model '{path}': {e}")),
+    }
+}
+
+fn tracker_options(t: &Tuning) -> TrackerOptions {
+    TrackerOptions {
+        loss_threshold: t.loss_threshold as f32,
+        smoothing: Smoothing {
+            min_cutoff: t.smoothing as f32,
+            ..Smoothing::default()
+        },
+        ..TrackerOptions::default()
+    }
+}
+
+fn strength(t: &Tuning) -> Strength {
+    Strength {
+        overall: t.strength as f32,
+        component: t.component_strength.map(|s| s as f32),
+    }
+}
+
+/// The tracker and the retargeters of one (bundle, identity, donors).
+struct Engine {
+    bundle: Arc<Bundle>,
+    names: Names,
+    fitters: Vec<(String, Arc<Fitter>)>,
+    tracker: Tracker,
+    /// One per identity the tracker may use.
+    retargeters: Vec<(String, Retargeter)>,
+    compositor: Compositor,
+}
+
+impl Engine {
+    fn new(bundle: Arc<Bundle>, names: &Names, tuning: &Tuning) -> Result<Engine, String> {
+        check_names(&bundle, names)?;
+        let fitters = Tracker::fitters(&bundle);
+        let tracker =
+            Tracker::with_fitters(&bundle, &fitters, &names.identity, tracker_options(tuning))?;
+        let retargeters = Engine::retargeters(&bundle, names, tuning)?;
+        let compositor = Compositor::new(&bundle.reference)
+            .map_err(|e| format!("the bundle's reference shape cannot be meshed: {e}"))?;
+        Ok(Engine {
+            bundle,
+            names: names.clone(),
+            fitters,
+            tracker,
+            retargeters,
+            compositor,
+        })
+    }
+
+    /// A retargeter to `names.donors` for every identity that can track.
+    fn retargeters(
+        bundle: &Bundle,
+        names: &Names,
+        tuning: &Tuning,
+    ) -> Result<Vec<(String, Retargeter)>, String> {
+        let donors: Donors = names.donors.clone().map(|d| (!d.is_empty()).then_some(d));
+        let mut retargeters = Vec::new();
+        for id in std::iter::once(&bundle.generic).chain(&bundle.identities) {
+            if id.aam.is_some() {
+                let mut r = Retargeter::new(bundle, &id.name, &donors)?;
+                r.set_strength(strength(tuning));
+                retargeters.push((id.name.clone(), r));
+            }
+        }
+        Ok(retargeters)
+    }
+
+    /// Takes on new names: new donors keep the track; a new identity starts a new
+    /// track with the same fitters; a new bundle starts a new engine. Returns whether
+    /// the track was reset.
+    fn renamed(
+        &mut self,
+        bundle: Arc<Bundle>,
+        names: &Names,
+        tuning: &Tuning,
+    ) -> Result<bool, String> {
+        if !Arc::ptr_eq(&bundle, &self.bundle) {
+            *self = Engine::new(bundle, names, tuning)?;
+            return Ok(true);
+        }
+        check_names(&bundle, names)?;
+        let retargeters = Engine::retargeters(&bundle, names, tuning)?;
+        let reset = names.identity != self.names.identity;
+        if reset {
+            self.tracker = Tracker::with_fitters(
+                &bundle,
+                &self.fitters,
+                &names.identity,
+                tracker_options(tuning),
+            )?;
+        }
+        self.retargeters = retargeters;
+        self.names = names.clone();
+        Ok(reset)
+    }
+}
+
+/// Per-stream state, made in `set_info`.
+struct State {
+    info: gst_video::VideoInfo,
+    layouts: &'static [PlaneLayout],
+    luma_source: Luma,
+    /// Luma computed from RGB (or copied out of UYVY), tightly packed.
+    luma: Vec<u8>,
+    engine: Engine,
+    generation: u64,
+    tuning: Tuning,
+    synthesized: Vec<Vec2>,
+    /// Synthesized points that fold prevention pulled back on the last frame.
+    pulled: u32,
+    detection: DetectionWorker,
+    last_request: Option<f64>,
+    last_state: TrackState,
+    frames: u64,
+}
+
+#[derive(Default)]
+pub struct FaceCompose {
+    settings: Mutex<Settings>,
+    /// The bundle in use while started.
+    bundle: Mutex<Option<Arc<Bundle>>>,
+    state: Mutex<Option<State>>,
+    calibrate: AtomicBool,
+    reset: AtomicBool,
+    tracking: AtomicBool,
+    residual: AtomicU64,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+#[glib::object_subclass]
+impl ObjectSubclass for FaceCompose {
+    const NAME: &'static str = "GstFaceCompose";
+    type Type = super::FaceCompose;
+    type ParentType = gst_video::VideoFilter;
+}
+
+const COMPONENT_PROPS: [(&str, &str); 5] = [
+    ("left-eye", "left-eye-strength"),
+    ("right-eye", "right-eye-strength"),
+    ("nose", "nose-strength"),
+    ("mouth", "mouth-strength"),
+    ("bare-face", "bare-face-strength"),
+];
+
+impl ObjectImpl for FaceCompose {
+    fn properties() -> &'static [glib::ParamSpec] {
+        static PROPERTIES: LazyLock<Vec<glib::ParamSpec>> = LazyLock::new(|| {
+            let mut v = vec![
+                glib::ParamSpecString::builder("model")
+                    .nick("Model")
+                    .blurb("Path of a model bundle built by 'facecompose build' (unset: the embedded default)")
+                    .mutable_playing()
+                    .build(),
+                glib::ParamSpecString::builder("identity")
+                    .nick("Identity")
+                    .blurb("Whose AAM tracks: an identity of the bundle, 'generic', or 'auto'")
+                    .default_value(Some(DEFAULT_IDENTITY))
+                    .mutable_playing()
+                    .build(),
+                glib::ParamSpecString::builder("donor")
+                    .nick("Donor")
+                    .blurb("Sets the donor of all five components at once")
+                    .write_only()
+                    .mutable_playing()
+                    .build(),
+                glib::ParamSpecDouble::builder("strength")
+                    .nick("Strength")
+                    .blurb("Blend of tracked (0) and synthesized (1) geometry")
+                    .minimum(0.0)
+                    .maximum(1.0)
+                    .default_value(DEFAULT_STRENGTH)
+                    .mutable_playing()
+                    .build(),
+                glib::ParamSpecEnum::builder_with_default("overlay", Overlay::None)
+                    .nick("Overlay")
+                    .blurb("What to draw over the output, for tuning")
+                    .mutable_playing()
+                    .build(),
+                glib::ParamSpecBoolean::builder("post-messages")
+                    .nick("Post messages")
+                    .blurb("Post a 'facecompose' element message on every frame")
+                    .default_value(false)
+                    .mutable_playing()
+                    .build(),
+                glib::ParamSpecUInt::builder("detection-interval")
+                    .nick("Detection interval")
+                    .blurb("Milliseconds between face detections while no face is tracked")
+                    .maximum(60_000)
+                    .default_value(DEFAULT_DETECTION_INTERVAL_MS)
+                    .mutable_playing()
+                    .build(),
+                glib::ParamSpecDouble::builder("loss-threshold")
+                    .nick("Loss threshold")
+                    .blurb("A fit with a larger normalized residual loses the track")
+                    .minimum(0.0)
+                    .maximum(10.0)
+                    .default_value(DEFAULT_LOSS_THRESHOLD)
+                    .mutable_playing()
+                    .build(),
+                glib::ParamSpecDouble::builder("smoothing")
+                    .nick("Smoothing")
+                    .blurb("Landmark smoothing cutoff at rest, Hz (lower: steadier, more lag; 0: off)")
+                    .minimum(0.0)
+                    .maximum(100.0)
+                    .default_value(DEFAULT_SMOOTHING)
+                    .mutable_playing()
+                    .build(),
+                glib::ParamSpecBoolean::builder("tracking")
+                    .nick("Tracking")
+                    .blurb("Whether a face was tracked on the last frame")
+                    .read_only()
+                    .build(),
+                glib::ParamSpecDouble::builder("residual")
+                    .nick("Residual")
+                    .blurb("Normalized appearance residual of the last fit")
+                    .minimum(0.0)
+                    .read_only()
+                    .build(),
+            ];
+            for (c, (donor, strength)) in Component::ALL.iter().zip(COMPONENT_PROPS) {
+                v.push(
+                    glib::ParamSpecString::builder(donor)
+                        .nick(donor)
+                        .blurb(&format!(
+                            "Donor identity of the {} (empty: the tracked person's own)",
+                            c.name()
+                        ))
+                        .default_value(Some(DEFAULT_DONORS[c.index()]))
+                        .mutable_playing()
+                        .build(),
+                );
+                v.push(
+                    glib::ParamSpecDouble::builder(strength)
+                        .nick(strength)
+                        .blurb(&format!("Strength of the {} (times 'strength')", c.name()))
+                        .minimum(0.0)
+                        .maximum(1.0)
+                        .default_value(1.0)
+                        .mutable_playing()
+                        .build(),
+                );
+            }
+            v
+        });
+        PROPERTIES.as_ref()
+    }
+
+    fn signals() -> &'static [glib::subclass::Signal] {
+        static SIGNALS: LazyLock<Vec<glib::subclass::Signal>> = LazyLock::new(|| {
+            vec![
+                glib::subclass::Signal::builder("calibrate")
+                    .action()
+                    .class_handler(|args| {
+                        if let Ok(obj) = args[0].get::<super::FaceCompose>() {
+                            obj.imp().calibrate.store(true, Ordering::SeqCst);
+                        }
+                        None
+                    })
+                    .build(),
+            ]
+        });
+        SIGNALS.as_ref()
+    }
+
+    fn set_property(&self, _id: usize, value: &glib::Value, pspec: &glib::ParamSpec) {
+        let name = pspec.name();
+        let mut new_names = lock(&self.settings).names.clone();
+        match name {
+            "model" => {
+                new_names.model = value
+                    .get::<Option<String>>()
+                    .ok()
+                    .flatten()
+                    .filter(|s| !s.is_empty());
+            }
+            "identity" => {
+                new_names.identity = value
+                    .get::<Option<String>>()
+                    .ok()
+                    .flatten()
+                    .unwrap_or_default();
+            }
+            "donor" => {
+                let d = value
+                    .get::<Option<String>>()
+                    .ok()
+                    .flatten()
+                    .unwrap_or_default();
+                new_names.donors = [d.clone(), d.clone(), d.clone(), d.clone(), d];
+            }
+            _ => {
+                if let Some(c) = COMPONENT_PROPS.iter().position(|(d, _)| *d == name) {
+                    new_names.donors[c] = value
+                        .get::<Option<String>>()
+                        .ok()
+                        .flatten()
+                        .unwrap_or_default();
+                } else {
+                    let mut s = lock(&self.settings);
+                    let t = &mut s.tuning;
+                    match name {
+                        "strength" => t.strength = value.get().unwrap_or(DEFAULT_STRENGTH),
+                        "overlay" => t.overlay = value.get().unwrap_or_default(),
+                        "post-messages" => t.post_messages = value.get().unwrap_or(false),
+                        "detection-interval" => {
+                            t.detection_interval_ms =
+                                value.get().unwrap_or(DEFAULT_DETECTION_INTERVAL_MS)
+                        }
+                        "loss-threshold" => {
+                            t.loss_threshold = value.get().unwrap_or(DEFAULT_LOSS_THRESHOLD)
+                        }
+                        "smoothing" => t.smoothing = value.get().unwrap_or(DEFAULT_SMOOTHING),
+                        _ => {
+                            if let Some(c) = COMPONENT_PROPS.iter().position(|(_, s)| *s == name) {
+                                t.component_strength[c] = value.get().unwrap_or(1.0);
+                            }
+                        }
+                    }
+                    return;
+                }
+            }
+        }
+        self.set_names(new_names);
+    }
+
+    fn property(&self, _id: usize, pspec: &glib::ParamSpec) -> glib::Value {
+        let s = lock(&self.settings);
+        let name = pspec.name();
+        match name {
+            "model" => s.names.model.to_value(),
+            "identity" => s.names.identity.to_value(),
+            "strength" => s.tuning.strength.to_value(),
+            "overlay" => s.tuning.overlay.to_value(),
+            "post-messages" => s.tuning.post_messages.to_value(),
+            "detection-interval" => s.tuning.detection_interval_ms.to_value(),
+            "loss-threshold" => s.tuning.loss_threshold.to_value(),
+            "smoothing" => s.tuning.smoothing.to_value(),
+            "tracking" => self.tracking.load(Ordering::SeqCst).to_value(),
+            "residual" => f64::from_bits(self.residual.load(Ordering::SeqCst)).to_value(),
+            _ => {
+                if let Some(c) = COMPONENT_PROPS.iter().position(|(d, _)| *d == name) {
+                    s.names.donors[c].to_value()
+                } else if let Some(c) = COMPONENT_PROPS.iter().position(|(_, st)| *st == name) {
+                    s.tuning.component_strength[c].to_value()
+                } else {
+                    // "donor" is write-only; glib does not ask for it.
+                    None::<String>.to_value()
+                }
+            }
+        }
+    }
+}
+
+impl FaceCompose {
+    /// Applies new names. While started they are checked against the bundle in use (a
+    /// new model is loaded here, on the caller's thread): a bad choice is a warning
+    /// naming the valid ones, and the previous setting stays.
+    fn set_names(&self, mut names: Names) {
+        let current = lock(&self.bundle).clone();
+        let Some(current) = current else {
+            let mut s = lock(&self.settings);
+            s.names = names;
+            s.generation += 1;
+            return;
+        };
+        let old = lock(&self.settings).names.clone();
+        let bundle = if names.model != old.model {
+            match load_bundle(&names.model) {
+                Ok(b) => {
+                    // Choices the new bundle does not have fall back to their defaults.
+                    if let Err(e) = check_names(&b, &names) {
+                        gst::element_imp_warning!(
+                            self,
+                            gst::LibraryError::Settings,
+                            (
+                                "New model: {}; using the tracked person's own components and identity 'auto' instead",
+                                e
+                            )
+                        );
+                        names.identity = DEFAULT_IDENTITY.into();
+                        for d in &mut names.donors {
+                            if !d.is_empty() && b.identity(d).is_none() {
+                                d.clear();
+                            }
+                        }
+                    }
+                    b
+                }
+                Err(e) => {
+                    gst::element_imp_warning!(
+                        self,
+                        gst::ResourceError::OpenRead,
+                        ("Cannot use {}; keeping the bundle in use", e)
+                    );
+                    return;
+                }
+            }
+        } else {
+            current
+        };
+        if let Err(e) = check_names(&bundle, &names) {
+            gst::element_imp_warning!(
+                self,
+                gst::LibraryError::Settings,
+                ("{}; keeping the previous setting", e)
+            );
+            return;
+        }
+        *lock(&self.bundle) = Some(bundle);
+        let mut s = lock(&self.settings);
+        s.names = names;
+        s.generation += 1;
+    }
+
+    fn post(&self, state: &State, running_time: Option<gst::ClockTime>) {
+        let tracking = state.last_state == TrackState::Tracking;
+        let (tracked, synth): (&[Vec2], &[Vec2]) = if tracking {
+            (state.engine.tracker.shape(), &state.synthesized)
+        } else {
+            (&[], &[])
+        };
+        let s = gst::Structure::builder("facecompose")
+            .field("state", state.last_state.name())
+            .field("residual", state.engine.tracker.fit().residual as f64)
+            .field("identity", state.engine.tracker.identity())
+            .field("landmarks", points_array(tracked))
+            .field("synthesized", points_array(synth))
+            .field("running-time", running_time)
+            .build();
+        let _ = self
+            .obj()
+            .post_message(gst::message::Element::builder(s).src(&*self.obj()).build());
+    }
+}
+
+fn points_array(points: &[Vec2]) -> gst::Array {
+    gst::Array::new(points.iter().flat_map(|p| [p.x as f64, p.y as f64]))
+}
+
+impl GstObjectImpl for FaceCompose {}
+
+impl ElementImpl for FaceCompose {
+    fn metadata() -> Option<&'static gst::subclass::ElementMetadata> {
+        static ELEMENT_METADATA: LazyLock<gst::subclass::ElementMetadata> = LazyLock::new(|| {
+            gst::subclass::ElementMetadata::new(
+                "Face composer",
+                "Filter/Effect/Video",
+                "Tracks the face with an AAM and gives each facial component a donor's geometry",
+                env!("CARGO_PKG_AUTHORS"),
+            )
+        });
+        Some(&*ELEMENT_METADATA)
+    }
+
+    fn pad_templates() -> &'static [gst::PadTemplate] {
+        static PAD_TEMPLATES: LazyLock<Vec<gst::PadTemplate>> = LazyLock::new(|| {
+            let caps = gst_video::VideoCapsBuilder::new()
+                .format_list(planes::FORMATS)
+                .build();
+            vec![
+                gst::PadTemplate::new(
+                    "src",
+                    gst::PadDirection::Src,
+                    gst::PadPresence::Always,
+                    &caps,
+                )
+                .expect("valid src template"),
+                gst::PadTemplate::new(
+                    "sink",
+                    gst::PadDirection::Sink,
+                    gst::PadPresence::Always,
+                    &caps,
+                )
+                .expect("valid sink template"),
+            ]
+        });
+        PAD_TEMPLATES.as_ref()
+    }
+}
+
+impl BaseTransformImpl for FaceCompose {
+    const MODE: gst_base::subclass::BaseTransformMode =
+        gst_base::subclass::BaseTransformMode::AlwaysInPlace;
+    const PASSTHROUGH_ON_SAME_CAPS: bool = false;
+    const TRANSFORM_IP_ON_PASSTHROUGH: bool = false;
+
+    fn start(&self) -> Result<(), gst::ErrorMessage> {
+        let names = lock(&self.settings).names.clone();
+        let bundle = load_bundle(&names.model)
+            .map_err(|e| gst::error_msg!(gst::ResourceError::OpenRead, ("Cannot load {}", e)))?;
+        check_names(&bundle, &names)
+            .map_err(|e| gst::error_msg!(gst::LibraryError::Settings, ("{}", e)))?;
+        gst::debug!(
+            CAT,
+            imp = self,
+            "started with {} identities",
+            bundle.identities.len() + 1
+        );
+        *lock(&self.bundle) = Some(bundle);
+        Ok(())
+    }
+
+    fn stop(&self) -> Result<(), gst::ErrorMessage> {
+        *lock(&self.state) = None;
+        *lock(&self.bundle) = None;
+        self.tracking.store(false, Ordering::SeqCst);
+        Ok(())
+    }
+
+    fn sink_event(&self, event: gst::Event) -> bool {
+        if matches!(
+            event.view(),
+            gst::EventView::FlushStop(_)
+                | gst::EventView::StreamStart(_)
+                | gst::EventView::Segment(_)
+        ) {
+            self.reset.store(true, Ordering::SeqCst);
+        }
+        self.parent_sink_event(event)
+    }
+
+    fn transform_ip(&self, buf: &mut gst::BufferRef) -> Result<gst::FlowSuccess, gst::FlowError> {
+        let mut guard = lock(&self.state);
+        let Some(state) = guard.as_mut() else {
+            gst::element_imp_error!(
+                self,
+                gst::CoreError::Negotiation,
+                ("No caps set before the first buffer")
+            );
+            return Err(gst::FlowError::NotNegotiated);
+        };
+        self.update(state)?;
+        if self.reset.swap(false, Ordering::SeqCst)
+            || buf.flags().contains(gst::BufferFlags::DISCONT)
+        {
+            state.engine.tracker.reset();
+            state.detection.clear();
+            state.last_request = None;
+        }
+        if self.calibrate.swap(false, Ordering::SeqCst) {
+            for (_, r) in &mut state.engine.retargeters {
+                r.calibrate();
+            }
+        }
+        let running_time = buf.pts().and_then(|pts| {
+            self.obj()
+                .segment()
+                .downcast_ref::<gst::ClockTime>()
+                .and_then(|s| s.to_running_time(pts))
+        });
+        let time = match running_time.or(buf.pts()) {
+            Some(t) => t.nseconds() as f64 * 1e-9,
+            None => {
+                let fps = state.info.fps();
+                let rate = if fps.numer() > 0 && fps.denom() > 0 {
+                    fps.numer() as f64 / fps.denom() as f64
+                } else {
+                    25.0
+                };
+                state.frames as f64 / rate
+            }
+        };
+        state.frames += 1;
+
+        let was = state.last_state;
+        let now = {
+            let mut frame = gst_video::VideoFrameRef::from_buffer_ref_writable(buf, &state.info)
+                .map_err(|_| {
+                    gst::element_imp_error!(
+                        self,
+                        gst::CoreError::Failed,
+                        ("Cannot map the buffer writable")
+                    );
+                    gst::FlowError::Error
+                })?;
+            process(state, &mut frame, time)
+        };
+        state.last_state = now;
+        let tracking = now == TrackState::Tracking;
+        self.tracking.store(tracking, Ordering::SeqCst);
+        self.residual.store(
+            (state.engine.tracker.fit().residual.max(0.0) as f64).to_bits(),
+            Ordering::SeqCst,
+        );
+        if tracking {
+            let (w, h) = (state.info.width() as usize, state.info.height() as usize);
+            let (x0, y0, x1, y1) = state.engine.compositor.region(w, h);
+            // Whole 2×2 blocks, so that the rectangle also bounds what the warp touched
+            // on subsampled chroma planes.
+            let (x0, y0) = (x0 & !1, y0 & !1);
+            let even_end = |e: usize, max: usize| {
+                if e >= max {
+                    max
+                } else {
+                    ((e + 1) & !1).min(max)
+                }
+            };
+            let (x1, y1) = (even_end(x1, w).max(x0), even_end(y1, h).max(y0));
+            let mut meta = gst_video::VideoRegionOfInterestMeta::add(
+                buf,
+                "face",
+                (x0 as u32, y0 as u32, (x1 - x0) as u32, (y1 - y0) as u32),
+            );
+            meta.add_param(
+                gst::Structure::builder("facecompose")
+                    .field("landmarks", points_array(state.engine.tracker.shape()))
+                    .field("synthesized", points_array(&state.synthesized))
+                    .field("pulled", state.pulled)
+                    .build(),
+            );
+        }
+        let changed = (was == TrackState::Tracking) != tracking;
+        if changed || state.tuning.post_messages {
+            self.post(state, running_time);
+        }
+        Ok(gst::FlowSuccess::Ok)
+    }
+}
+
+impl FaceCompose {
+    /// Applies the settings at a frame boundary: the numbers every frame, the names
+    /// (rebuilding the engine) only when they changed.
+    fn update(&self, state: &mut State) -> Result<(), gst::FlowError> {
+        let (tuning, generation) = {
+            let s = lock(&self.settings);
+            (s.tuning, s.generation)
+        };
+        if generation != state.generation {
+            let names = lock(&self.settings).names.clone();
+            let bundle = lock(&self.bundle).clone();
+            if let Some(bundle) = bundle {
+                if names != state.engine.names || !Arc::ptr_eq(&bundle, &state.engine.bundle) {
+                    match state.engine.renamed(bundle, &names, &tuning) {
+                        Ok(false) => {}
+                        Ok(true) => {
+                            state.last_state = TrackState::Searching;
+                            state.detection.clear();
+                            state.last_request = None;
+                        }
+                        Err(e) => gst::element_imp_warning!(
+                            self,
+                            gst::LibraryError::Settings,
+                            ("{}; keeping the previous setting", e)
+                        ),
+                    }
+                }
+            }
+            state.generation = generation;
+        }
+        if tuning != state.tuning {
+            state.engine.tracker.set_options(tracker_options(&tuning));
+            for (_, r) in &mut state.engine.retargeters {
+                r.set_strength(strength(&tuning));
+            }
+            state.tuning = tuning;
+        }
+        Ok(())
+    }
+}
+
+/// Tracks, retargets and renders one mapped frame; returns the tracker's state.
+fn process(
+    state: &mut State,
+    frame: &mut gst_video::VideoFrameRef<&mut gst::BufferRef>,
+    time: f64,
+) -> TrackState {
+    let width = frame.width() as usize;
+    let height = frame.height() as usize;
+    let stride0 = frame.plane_stride()[0] as usize;
+    let interval = state.tuning.detection_interval_ms as f64 * 1e-3;
+    let st = {
+        let Ok(data) = frame.plane_data(0) else {
+            return TrackState::Searching;
+        };
+        let view = match state.luma_source {
+            Luma::Direct { pixel_stride } => {
+                ImageView::new(data, width, height, stride0, pixel_stride)
+            }
+            Luma::FromRgb { pixel_stride, rgb } => {
+                state.luma.resize(width * height, 0);
+                for y in 0..height {
+                    let row = &data[y * stride0..];
+                    for (x, o) in state.luma[y * width..(y + 1) * width]
+                        .iter_mut()
+                        .enumerate()
+                    {
+                        let p = &row[x * pixel_stride..];
+                        *o = planes::grey(p[rgb[0]], p[rgb[1]], p[rgb[2]]);
+                    }
+                }
+                ImageView::new(&state.luma, width, height, width, 1)
+            }
+            Luma::Copy {
+                pixel_stride,
+                offset,
+            } => {
+                state.luma.resize(width * height, 0);
+                for y in 0..height {
+                    let row = &data[y * stride0..];
+                    for (x, o) in state.luma[y * width..(y + 1) * width]
+                        .iter_mut()
+                        .enumerate()
+                    {
+                        *o = row[x * pixel_stride + offset];
+                    }
+                }
+                ImageView::new(&state.luma, width, height, width, 1)
+            }
+        };
+        let Ok(view) = view else {
+            return TrackState::Searching;
+        };
+        let engine = &mut state.engine;
+        let mut boxes: Option<Vec<FaceBox>> = None;
+        if engine.tracker.needs_detection() {
+            boxes = state.detection.take_result().map(|(b, _)| b);
+            let due = state
+                .last_request
+                .is_none_or(|t| time - t >= interval || time < t);
+            if due && !state.detection.busy() && state.detection.request(&view, time) {
+                state.last_request = Some(time);
+            }
+        }
+        engine.tracker.step(&view, time, boxes.as_deref())
+    };
+    if st != TrackState::Tracking {
+        return st;
+    }
+    let new_track = state.last_state != TrackState::Tracking;
+    let mut synthesized = std::mem::take(&mut state.synthesized);
+    let engine = &mut state.engine;
+    let tracked_len = engine.tracker.shape().len();
+    {
+        // Borrow the tracked shape while the retargeter writes the synthesized one.
+        let Engine {
+            tracker,
+            retargeters,
+            compositor,
+            ..
+        } = engine;
+        let name = tracker.identity();
+        if let Some((_, r)) = retargeters.iter_mut().find(|(n, _)| n == name) {
+            if new_track {
+                r.calibrate();
+            }
+            r.retarget(tracker.shape(), true, &mut synthesized);
+        } else {
+            synthesized.clear();
+            synthesized.extend_from_slice(tracker.shape());
+        }
+        state.pulled = if synthesized.len() == tracked_len {
+            compositor.prepare(tracker.shape(), &mut synthesized) as u32
+        } else {
+            0
+        };
+    }
+    for layout in state.layouts {
+        let stride = frame.plane_stride()[layout.plane as usize] as usize;
+        let Ok(data) = frame.plane_data_mut(layout.plane) else {
+            continue;
+        };
+        let mut plane = planes::plane(layout, data, width, height, stride);
+        engine.compositor.warp(&mut plane);
+        draw_overlay(
+            engine,
+            &synthesized,
+            state.tuning.overlay,
+            layout,
+            &mut plane,
+        );
+    }
+    state.synthesized = synthesized;
+    st
+}
+
+fn draw_overlay(
+    engine: &Engine,
+    synthesized: &[Vec2],
+    overlay: Overlay,
+    layout: &PlaneLayout,
+    plane: &mut compose::Plane,
+) {
+    match overlay {
+        Overlay::None => {}
+        Overlay::Tracked => {
+            let c = planes::colour(layout, [0, 255, 0]);
+            for &p in engine.tracker.shape() {
+                compose::draw_dot(plane, p, 1.5, c);
+            }
+        }
+        Overlay::Synthesized => {
+            let c = planes::colour(layout, [255, 0, 255]);
+            for &p in synthesized {
+                compose::draw_dot(plane, p, 1.5, c);
+            }
+        }
+        Overlay::Mesh => {
+            let c = planes::colour(layout, [0, 255, 255]);
+            let (_, target) = engine.compositor.shapes();
+            for tri in &engine.compositor.mesh().triangles {
+                for k in 0..3 {
+                    let a = target[tri[k] as usize];
+                    let b = target[tri[(k + 1) % 3] as usize];
+                    compose::draw_line(plane, a, b, c);
+                }
+            }
+        }
+    }
+}
+
+impl VideoFilterImpl for FaceCompose {
+    fn set_info(
+        &self,
+        _incaps: &gst::Caps,
+        in_info: &gst_video::VideoInfo,
+        _outcaps: &gst::Caps,
+        _out_info: &gst_video::VideoInfo,
+    ) -> Result<(), gst::LoggableError> {
+        let Some((layouts, luma_source)) = planes::layout(in_info.format()) else {
+            return Err(gst::loggable_error!(
+                CAT,
+                "format {:?} is not supported",
+                in_info.format()
+            ));
+        };
+        let (names, tuning, generation) = {
+            let s = lock(&self.settings);
+            (s.names.clone(), s.tuning, s.generation)
+        };
+        let bundle = lock(&self.bundle)
+            .clone()
+            .ok_or_else(|| gst::loggable_error!(CAT, "caps set before the element started"))?;
+        let engine = Engine::new(bundle, &names, &tuning).map_err(|e| {
+            gst::element_imp_error!(self, gst::LibraryError::Settings, ("{}", e));
+            gst::loggable_error!(CAT, "{}", e)
+        })?;
+        let detection = DetectionWorker::new().map_err(|e| {
+            gst::element_imp_error!(
+                self,
+                gst::CoreError::Thread,
+                ("Cannot start the detection thread: {}", e)
+            );
+            gst::loggable_error!(CAT, "no detection thread: {}", e)
+        })?;
+        let n = engine.bundle.scheme.n_points;
+        *lock(&self.state) = Some(State {
+            info: in_info.clone(),
+            layouts,
+            luma_source,
+            luma: Vec::new(),
+            engine,
+            generation,
+            tuning,
+            synthesized: Vec::with_capacity(n),
+            pulled: 0,
+            detection,
+            last_request: None,
+            last_state: TrackState::Searching,
+            frames: 0,
+        });
+        self.tracking.store(false, Ordering::SeqCst);
+        gst::debug!(CAT, imp = self, "configured for {:?}", in_info);
+        Ok(())
+    }
+}

@@ -1,0 +1,90 @@
+//! # facecompose
+//!
+//! Component-based face re-synthesis on live video. On every frame an Active Appearance
+//! Model tracks the face; the face is cut into left eye, right eye, nose, mouth and bare
+//! face; each component takes the geometry of a donor identity of the model bundle
+//! while keeping the tracked expression; and the frame's own texture is warped onto the
+//! new shape, in place, fading into the untouched background through a ring of fixed
+//! anchors.
+//!
+//! With no properties set the element uses the bundle embedded in the plugin
+//! (`models/default.fcb`) and the default donors documented on each property.
+//!
+//! ## Example pipelines
+//!
+//! ```text
+//! gst-launch-1.0 v4l2src ! videoconvert ! facecompose ! videoconvert ! autovideosink
+//! gst-launch-1.0 filesrc location=in.webm ! decodebin ! videoconvert ! \
+//!     facecompose donor=lenna strength=0.8 ! videoconvert ! x264enc ! mp4mux ! \
+//!     filesink location=out.mp4
+//! ```
+//!
+//! ## Properties
+//!
+//! All can be changed while playing; changes take effect at the next frame.
+//!
+//! - `model`: path to a bundle built by `facecompose build`; unset means the embedded
+//!   default. A bundle that cannot be loaded is an element error at start, and a warning
+//!   (keeping the bundle in use) while playing.
+//! - `identity`: whose AAM tracks: an identity of the bundle, `generic`, or `auto`.
+//! - `left-eye`, `right-eye`, `nose`, `mouth`, `bare-face`: the donor of each component
+//!   (an identity of the bundle; empty: the tracked person's own). `donor` sets all five.
+//! - `strength`, and `left-eye-strength` … `bare-face-strength`: blend of tracked (0) and
+//!   synthesized (1) geometry, overall and per component.
+//! - `overlay`: `none`, `tracked`, `synthesized` (landmarks), `mesh`.
+//! - `post-messages`: post a `facecompose` element message on every frame, not only when
+//!   a face is found or lost.
+//! - `detection-interval`, `loss-threshold`, `smoothing`: tracker tuning.
+//! - Read-only `tracking` and `residual`: the tracker's state after the last frame.
+//!
+//! ## Signals
+//!
+//! - `calibrate` (action): start estimating the tracked person's neutral face again
+//!   (used when the generic model tracks).
+//!
+//! ## Messages and metas
+//!
+//! Every buffer with a tracked face carries a `GstVideoRegionOfInterestMeta` of type
+//! `face` whose `facecompose` parameter holds `landmarks` and `synthesized` (flat arrays
+//! of x, y in frame pixels). The element posts a `facecompose` element message with
+//! `state` (`searching`, `tracking`, `lost`), `residual`, `identity`, `landmarks`,
+//! `synthesized` and `running-time` when a face is found or lost, and on every frame with
+//! `post-messages=true`.
+
+use gst::glib;
+use gst::prelude::*;
+
+mod detection;
+mod imp;
+mod planes;
+
+glib::wrapper! {
+    pub struct FaceCompose(ObjectSubclass<imp::FaceCompose>)
+        @extends gst_video::VideoFilter, gst_base::BaseTransform, gst::Element, gst::Object;
+}
+
+/// What the `overlay` property draws.
+#[derive(Debug, Eq, PartialEq, Ord, PartialOrd, Hash, Clone, Copy, glib::Enum, Default)]
+#[repr(u32)]
+#[enum_type(name = "GstFaceComposeOverlay")]
+pub enum Overlay {
+    #[default]
+    #[enum_value(name = "Nothing", nick = "none")]
+    None = 0,
+    #[enum_value(name = "The tracked landmarks", nick = "tracked")]
+    Tracked = 1,
+    #[enum_value(name = "The synthesized landmarks", nick = "synthesized")]
+    Synthesized = 2,
+    #[enum_value(name = "The render mesh on the synthesized shape", nick = "mesh")]
+    Mesh = 3,
+}
+
+pub fn register(plugin: &gst::Plugin) -> Result<(), glib::BoolError> {
+    Overlay::static_type().mark_as_plugin_api(gst::PluginAPIFlags::empty());
+    gst::Element::register(
+        Some(plugin),
+        "facecompose",
+        gst::Rank::NONE,
+        FaceCompose::static_type(),
+    )
+}

@@ -1,0 +1,223 @@
+//! How each raw format lays out its samples: the planes the compositor warps (at their
+//! subsampling), where the tracker reads luma, and the overlay's colours.
+
+use gst_video::VideoFormat;
+
+use crate::engine::compose::Plane;
+
+/// What a sample holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Sample {
+    R,
+    G,
+    B,
+    A,
+    Y,
+    U,
+    V,
+}
+
+/// One warpable view of a frame plane.
+#[derive(Clone, Copy, Debug)]
+pub struct PlaneLayout {
+    pub plane: u32,
+    pub pixel_stride: usize,
+    pub samples: &'static [(usize, Sample)],
+    pub log2_sub: (u32, u32),
+}
+
+/// Where the tracker finds luma.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Luma {
+    /// Plane 0, one byte per pixel every `pixel_stride` bytes from its start.
+    Direct { pixel_stride: usize },
+    /// Computed from RGB samples at these offsets (R, G, B) of a `pixel_stride` pixel.
+    FromRgb {
+        pixel_stride: usize,
+        rgb: [usize; 3],
+    },
+    /// Copied from plane 0 at `offset` inside each `pixel_stride` pixel.
+    Copy { pixel_stride: usize, offset: usize },
+}
+
+/// The formats the element takes, natively.
+pub const FORMATS: [VideoFormat; 17] = [
+    VideoFormat::Rgbx,
+    VideoFormat::Bgrx,
+    VideoFormat::Xrgb,
+    VideoFormat::Xbgr,
+    VideoFormat::Rgba,
+    VideoFormat::Bgra,
+    VideoFormat::Argb,
+    VideoFormat::Abgr,
+    VideoFormat::Rgb,
+    VideoFormat::Bgr,
+    VideoFormat::I420,
+    VideoFormat::Yv12,
+    VideoFormat::Nv12,
+    VideoFormat::Nv21,
+    VideoFormat::Yuy2,
+    VideoFormat::Uyvy,
+    VideoFormat::Gray8,
+];
+
+use Sample::*;
+
+const fn packed(pixel_stride: usize, samples: &'static [(usize, Sample)]) -> PlaneLayout {
+    PlaneLayout {
+        plane: 0,
+        pixel_stride,
+        samples,
+        log2_sub: (0, 0),
+    }
+}
+
+const fn planar(
+    plane: u32,
+    pixel_stride: usize,
+    samples: &'static [(usize, Sample)],
+    sub: u32,
+) -> PlaneLayout {
+    PlaneLayout {
+        plane,
+        pixel_stride,
+        samples,
+        log2_sub: (sub, sub),
+    }
+}
+
+/// The warpable views and the luma source of `format`; `None` for formats the element
+/// does not take.
+pub fn layout(format: VideoFormat) -> Option<(&'static [PlaneLayout], Luma)> {
+    const fn rgb4(r: usize, g: usize, b: usize, a: usize) -> [(usize, Sample); 4] {
+        let mut s = [(0, R); 4];
+        s[r] = (r, R);
+        s[g] = (g, G);
+        s[b] = (b, B);
+        s[a] = (a, A);
+        s
+    }
+    static RGBX: [PlaneLayout; 1] = [packed(4, &rgb4(0, 1, 2, 3))];
+    static BGRX: [PlaneLayout; 1] = [packed(4, &rgb4(2, 1, 0, 3))];
+    static XRGB: [PlaneLayout; 1] = [packed(4, &rgb4(1, 2, 3, 0))];
+    static XBGR: [PlaneLayout; 1] = [packed(4, &rgb4(3, 2, 1, 0))];
+    static RGB: [PlaneLayout; 1] = [packed(3, &[(0, R), (1, G), (2, B)])];
+    static BGR: [PlaneLayout; 1] = [packed(3, &[(0, B), (1, G), (2, R)])];
+    static I420: [PlaneLayout; 3] = [
+        planar(0, 1, &[(0, Y)], 0),
+        planar(1, 1, &[(0, U)], 1),
+        planar(2, 1, &[(0, V)], 1),
+    ];
+    static YV12: [PlaneLayout; 3] = [
+        planar(0, 1, &[(0, Y)], 0),
+        planar(1, 1, &[(0, V)], 1),
+        planar(2, 1, &[(0, U)], 1),
+    ];
+    static NV12: [PlaneLayout; 2] = [
+        planar(0, 1, &[(0, Y)], 0),
+        planar(1, 2, &[(0, U), (1, V)], 1),
+    ];
+    static NV21: [PlaneLayout; 2] = [
+        planar(0, 1, &[(0, Y)], 0),
+        planar(1, 2, &[(0, V), (1, U)], 1),
+    ];
+    static YUY2: [PlaneLayout; 2] = [
+        packed(2, &[(0, Y)]),
+        PlaneLayout {
+            plane: 0,
+            pixel_stride: 4,
+            samples: &[(1, U), (3, V)],
+            log2_sub: (1, 0),
+        },
+    ];
+    static UYVY: [PlaneLayout; 2] = [
+        packed(2, &[(1, Y)]),
+        PlaneLayout {
+            plane: 0,
+            pixel_stride: 4,
+            samples: &[(0, U), (2, V)],
+            log2_sub: (1, 0),
+        },
+    ];
+    static GRAY8: [PlaneLayout; 1] = [packed(1, &[(0, Y)])];
+    let direct1 = Luma::Direct { pixel_stride: 1 };
+    let rgb = |ps: usize, r: usize, g: usize, b: usize| Luma::FromRgb {
+        pixel_stride: ps,
+        rgb: [r, g, b],
+    };
+    Some(match format {
+        VideoFormat::Rgbx | VideoFormat::Rgba => (&RGBX[..], rgb(4, 0, 1, 2)),
+        VideoFormat::Bgrx | VideoFormat::Bgra => (&BGRX[..], rgb(4, 2, 1, 0)),
+        VideoFormat::Xrgb | VideoFormat::Argb => (&XRGB[..], rgb(4, 1, 2, 3)),
+        VideoFormat::Xbgr | VideoFormat::Abgr => (&XBGR[..], rgb(4, 3, 2, 1)),
+        VideoFormat::Rgb => (&RGB[..], rgb(3, 0, 1, 2)),
+        VideoFormat::Bgr => (&BGR[..], rgb(3, 2, 1, 0)),
+        VideoFormat::I420 => (&I420[..], direct1),
+        VideoFormat::Yv12 => (&YV12[..], direct1),
+        VideoFormat::Nv12 => (&NV12[..], direct1),
+        VideoFormat::Nv21 => (&NV21[..], direct1),
+        VideoFormat::Yuy2 => (&YUY2[..], Luma::Direct { pixel_stride: 2 }),
+        VideoFormat::Uyvy => (
+            &UYVY[..],
+            Luma::Copy {
+                pixel_stride: 2,
+                offset: 1,
+            },
+        ),
+        VideoFormat::Gray8 => (&GRAY8[..], direct1),
+        _ => return None,
+    })
+}
+
+/// A [`Plane`] over `data` (one plane of a `width × height` frame, rows `stride` apart).
+pub fn plane<'a>(
+    layout: &PlaneLayout,
+    data: &'a mut [u8],
+    width: usize,
+    height: usize,
+    stride: usize,
+) -> Plane<'a> {
+    let mut offsets = [0usize; 4];
+    for (o, (off, _)) in offsets.iter_mut().zip(layout.samples) {
+        *o = *off;
+    }
+    let (sx, sy) = layout.log2_sub;
+    Plane {
+        data,
+        width: width.div_ceil(1 << sx),
+        height: height.div_ceil(1 << sy),
+        stride,
+        pixel_stride: layout.pixel_stride,
+        offsets,
+        channels: layout.samples.len(),
+        log2_sub: layout.log2_sub,
+    }
+}
+
+/// The sample values of an sRGB colour in `layout`'s samples (BT.601 limited range for
+/// YUV).
+pub fn colour(layout: &PlaneLayout, rgb: [u8; 3]) -> [u8; 4] {
+    let [r, g, b] = rgb.map(|v| v as f32);
+    let y = 16.0 + (65.481 * r + 128.553 * g + 24.966 * b) / 255.0;
+    let u = 128.0 + (-37.797 * r - 74.203 * g + 112.0 * b) / 255.0;
+    let v = 128.0 + (112.0 * r - 93.786 * g - 18.214 * b) / 255.0;
+    let mut out = [0u8; 4];
+    for (o, (_, s)) in out.iter_mut().zip(layout.samples) {
+        *o = match s {
+            R => rgb[0],
+            G => rgb[1],
+            B => rgb[2],
+            A => 255,
+            Y => y.round().clamp(0.0, 255.0) as u8,
+            U => u.round().clamp(0.0, 255.0) as u8,
+            V => v.round().clamp(0.0, 255.0) as u8,
+        };
+    }
+    out
+}
+
+/// Luma of an RGB pixel (BT.601 weights, full range).
+#[inline]
+pub fn grey(r: u8, g: u8, b: u8) -> u8 {
+    ((77 * r as u32 + 150 * g as u32 + 29 * b as u32 + 128) >> 8) as u8
+}

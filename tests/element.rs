@@ -1,0 +1,671 @@
+//! The facecompose element in real GStreamer pipelines and harnesses: every format,
+//! the all-self composition, eqs. 7–8 against an independent computation, properties
+//! while playing, renegotiation, messages and the bad-input cases.
+
+mod common;
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Duration;
+
+use facecompose::engine::model::Bundle;
+use facecompose::engine::scheme::Component;
+use gst::prelude::*;
+use gst_check::Harness;
+use nalgebra::{DMatrix, DVector};
+
+const FORMATS: [&str; 17] = [
+    "RGBx", "BGRx", "xRGB", "xBGR", "RGBA", "BGRA", "ARGB", "ABGR", "RGB", "BGR", "I420", "YV12",
+    "NV12", "NV21", "YUY2", "UYVY", "GRAY8",
+];
+
+fn harness(props: &[(&str, &str)]) -> Harness {
+    common::init_gst();
+    let mut h = Harness::new("facecompose");
+    {
+        let e = h.element().unwrap();
+        for (k, v) in props {
+            e.set_property_from_str(k, v);
+        }
+    }
+    h.play();
+    h
+}
+
+fn tracking(h: &Harness) -> bool {
+    h.element().unwrap().property::<bool>("tracking")
+}
+
+/// Pushes `buffers` through `h`, giving the detection thread time while no face is
+/// tracked; returns (input copy, output) pairs.
+fn pump(h: &mut Harness, buffers: &[gst::Buffer]) -> Vec<(gst::Buffer, gst::Buffer)> {
+    let mut out = Vec::new();
+    for b in buffers {
+        let input = b.copy_deep().unwrap();
+        h.push(b.copy_deep().unwrap()).expect("push");
+        let o = h.pull().expect("pull");
+        out.push((input, o));
+        if !tracking(h) {
+            std::thread::sleep(Duration::from_millis(40));
+        }
+    }
+    out
+}
+
+/// The face ROI rectangle and its `facecompose` parameter, if the buffer has one.
+fn face_meta(b: &gst::BufferRef) -> Option<((u32, u32, u32, u32), gst::Structure)> {
+    b.iter_meta::<gst_video::VideoRegionOfInterestMeta>()
+        .find(|m| m.roi_type() == "face")
+        .map(|m| {
+            (
+                m.rect(),
+                m.param("facecompose")
+                    .expect("the face meta has its parameter")
+                    .to_owned(),
+            )
+        })
+}
+
+fn points(s: &gst::StructureRef, field: &str) -> Vec<f64> {
+    s.get::<gst::Array>(field)
+        .unwrap()
+        .iter()
+        .map(|v| v.get::<f64>().unwrap())
+        .collect()
+}
+
+#[test]
+fn every_format_tracks_and_touches_only_the_face() {
+    let data = require_data!();
+    let video = common::talking_face(&data);
+    for format in FORMATS {
+        let (caps, buffers) = common::decode(&video, &format!("format={format}"), 0, 30);
+        let info = gst_video::VideoInfo::from_caps(&caps).unwrap();
+        let mut h = harness(&[]);
+        h.set_src_caps(caps.clone());
+        let pairs = pump(&mut h, &buffers);
+        let tracked: Vec<_> = pairs
+            .iter()
+            .filter_map(|(i, o)| face_meta(o).map(|m| (i, o, m)))
+            .collect();
+        assert!(
+            tracked.len() >= 10,
+            "{format}: only {} of 30 frames tracked",
+            tracked.len()
+        );
+        let pstride = info.format_info().pixel_stride()[0] as usize;
+        let mut changed_inside = 0usize;
+        for (input, output, ((x, y, w, hh), params)) in &tracked {
+            assert_eq!(points(params, "landmarks").len(), 136);
+            assert_eq!(points(params, "synthesized").len(), 136);
+            let fi =
+                gst_video::VideoFrameRef::from_buffer_ref_readable(input.as_ref(), &info).unwrap();
+            let fo =
+                gst_video::VideoFrameRef::from_buffer_ref_readable(output.as_ref(), &info).unwrap();
+            for p in 0..info.n_planes() {
+                let (a, b) = (fi.plane_data(p).unwrap(), fo.plane_data(p).unwrap());
+                let stride = info.stride()[p as usize] as usize;
+                // The rectangle on this plane (formats subsample by 2 at most).
+                let (sx, sy) = if p == 0 {
+                    (0, 0)
+                } else {
+                    (
+                        info.format_info().w_sub()[p as usize],
+                        info.format_info().h_sub()[p as usize],
+                    )
+                };
+                let ps = if p == 0 {
+                    pstride
+                } else {
+                    info.format_info().pixel_stride()[p as usize] as usize
+                };
+                let rows = b.len() / stride;
+                for row in 0..rows {
+                    let py = row << sy;
+                    for col in 0..stride / ps.max(1) {
+                        let px = col << sx;
+                        let inside = px >= *x as usize
+                            && px < (*x + *w) as usize
+                            && py >= *y as usize
+                            && py < (*y + *hh) as usize;
+                        let range = row * stride + col * ps..row * stride + (col + 1) * ps;
+                        if range.end > a.len() {
+                            continue;
+                        }
+                        if inside {
+                            changed_inside += (a[range.clone()] != b[range]) as usize;
+                        } else {
+                            assert_eq!(
+                                a[range.clone()],
+                                b[range],
+                                "{format}: plane {p} changed at ({col}, {row}), outside the face region"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+        assert!(
+            changed_inside > 1000,
+            "{format}: the default donors changed only {changed_inside} pixels"
+        );
+        eprintln!(
+            "{format}: {} of 30 tracked, {changed_inside} samples changed in the face regions",
+            tracked.len()
+        );
+    }
+}
+
+fn psnr(a: &[u8], b: &[u8]) -> f64 {
+    let mse: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(&x, &y)| (x as f64 - y as f64).powi(2))
+        .sum::<f64>()
+        / a.len().max(1) as f64;
+    10.0 * (255.0f64 * 255.0 / mse.max(1e-12)).log10()
+}
+
+#[test]
+fn all_self_composition_leaves_the_face_unchanged() {
+    let data = require_data!();
+    let (caps, buffers) = common::decode(&common::talking_face(&data), "format=RGB", 1000, 150);
+    let info = gst_video::VideoInfo::from_caps(&caps).unwrap();
+    let mut h = harness(&[
+        ("identity", "franck"),
+        ("donor", "franck"),
+        ("strength", "1"),
+    ]);
+    h.set_src_caps(caps);
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    let mut tracked = 0;
+    for (input, output) in pump(&mut h, &buffers) {
+        let Some(((x, y, w, hh), _)) = face_meta(&output) else {
+            continue;
+        };
+        tracked += 1;
+        let (mi, mo) = (
+            input.map_readable().unwrap(),
+            output.map_readable().unwrap(),
+        );
+        let stride = info.stride()[0] as usize;
+        for row in y..y + hh {
+            let r = row as usize * stride + x as usize * 3
+                ..row as usize * stride + (x + w) as usize * 3;
+            a.extend_from_slice(&mi[r.clone()]);
+            b.extend_from_slice(&mo[r]);
+        }
+    }
+    assert!(tracked >= 140, "only {tracked} of 150 frames tracked");
+    let p = psnr(&a, &b);
+    eprintln!("all-self composition: PSNR {p:.1} dB over the face regions of {tracked} frames");
+    assert!(p >= 40.0, "PSNR {p:.1} dB");
+}
+
+/// Eqs. 7–8 written out again with nalgebra, independently of the engine: the
+/// least-squares similarity `q` of the reference onto the tracked shape, the components
+/// cut from `q⁻¹(tracked)`, `ΔP = Φᵀ(F − S^tr_0)`, `F^new = S^new_0 + ΦΔP`, the features
+/// placed at the bare face's new centers, and `q` applied.
+fn expected_synthesis(
+    bundle: &Bundle,
+    tracked_id: &str,
+    donors: &[&str; 5],
+    tracked: &[f64],
+) -> Vec<f64> {
+    let n = tracked.len() / 2;
+    let r = &bundle.reference;
+    // Solve [x' y'] = [a −b; b a][x y] + t in least squares.
+    let mut m = DMatrix::<f64>::zeros(2 * n, 4);
+    let mut rhs = DVector::<f64>::zeros(2 * n);
+    for i in 0..n {
+        let (x, y) = (r[i].x as f64, r[i].y as f64);
+        m.row_mut(2 * i).copy_from_slice(&[x, -y, 1.0, 0.0]);
+        m.row_mut(2 * i + 1).copy_from_slice(&[y, x, 0.0, 1.0]);
+        rhs[2 * i] = tracked[2 * i];
+        rhs[2 * i + 1] = tracked[2 * i + 1];
+    }
+    let q = m.clone().svd(true, true).solve(&rhs, 1e-12).unwrap();
+    let (a, b, tx, ty) = (q[0], q[1], q[2], q[3]);
+    let det = a * a + b * b;
+    let normalized: Vec<[f64; 2]> = (0..n)
+        .map(|i| {
+            let (x, y) = (tracked[2 * i] - tx, tracked[2 * i + 1] - ty);
+            [(a * x + b * y) / det, (-b * x + a * y) / det]
+        })
+        .collect();
+    let scheme = &bundle.scheme;
+    let tr = bundle.identity(tracked_id).unwrap();
+    let center = |pts: &[[f64; 2]]| {
+        let k = pts.len() as f64;
+        [
+            pts.iter().map(|p| p[0]).sum::<f64>() / k,
+            pts.iter().map(|p| p[1]).sum::<f64>() / k,
+        ]
+    };
+    let cut = |c: Component| -> (Vec<[f64; 2]>, [f64; 2]) {
+        let mut pts: Vec<[f64; 2]> = scheme.points(c).iter().map(|&i| normalized[i]).collect();
+        if c == Component::BareFace {
+            for f in Component::FEATURES {
+                let fp: Vec<[f64; 2]> = scheme.points(f).iter().map(|&i| normalized[i]).collect();
+                pts.push(center(&fp));
+            }
+        }
+        let cc = center(&pts);
+        (pts, cc)
+    };
+    let retarget = |c: Component| -> Vec<[f64; 2]> {
+        let (pts, cc) = cut(c);
+        let donor = bundle.identity(donors[c.index()]).unwrap();
+        let (basis, _) = bundle.component_basis(donor, c);
+        let phi = basis.map(|v| v as f64);
+        let s_tr = tr.component(c).mean.map(|v| v as f64);
+        let s_new = donor.component(c).mean.map(|v| v as f64);
+        let f = DVector::from_iterator(
+            pts.len() * 2,
+            pts.iter().flat_map(|p| [p[0] - cc[0], p[1] - cc[1]]),
+        );
+        let dp = phi.transpose() * (f - s_tr);
+        let new = s_new + &phi * dp;
+        (0..pts.len())
+            .map(|k| [new[2 * k], new[2 * k + 1]])
+            .collect()
+    };
+    let mut out = vec![[0.0f64; 2]; n];
+    let (_, bare_center) = cut(Component::BareFace);
+    let bare = retarget(Component::BareFace);
+    let jaw = scheme.points(Component::BareFace);
+    for (k, &i) in jaw.iter().enumerate() {
+        out[i] = [bare_center[0] + bare[k][0], bare_center[1] + bare[k][1]];
+    }
+    for (m, f) in Component::FEATURES.iter().enumerate() {
+        let c = [
+            bare_center[0] + bare[jaw.len() + m][0],
+            bare_center[1] + bare[jaw.len() + m][1],
+        ];
+        for (k, p) in retarget(*f).iter().enumerate() {
+            out[scheme.points(*f)[k]] = [c[0] + p[0], c[1] + p[1]];
+        }
+    }
+    out.iter()
+        .flat_map(|p| [a * p[0] - b * p[1] + tx, b * p[0] + a * p[1] + ty])
+        .collect()
+}
+
+#[test]
+fn synthesized_landmarks_are_eqs_7_and_8() {
+    let data = require_data!();
+    let bundle = Bundle::from_bytes(include_bytes!("../models/default.fcb")).unwrap();
+    let donors = ["takeo", "big-eyes", "long-nose", "wide-mouth", "round-face"];
+    let (caps, buffers) = common::decode(&common::talking_face(&data), "format=I420", 1200, 60);
+    let mut props = vec![("identity", "franck")];
+    for (c, d) in Component::ALL.iter().zip(donors) {
+        props.push((c.name(), d));
+    }
+    let mut h = harness(&props);
+    h.set_src_caps(caps);
+    let mut checked = 0;
+    let mut worst = 0.0f64;
+    for (_, output) in pump(&mut h, &buffers) {
+        let Some((_, params)) = face_meta(&output) else {
+            continue;
+        };
+        if params.get::<u32>("pulled").unwrap() != 0 {
+            continue;
+        }
+        let tracked = points(&params, "landmarks");
+        let synthesized = points(&params, "synthesized");
+        let expected = expected_synthesis(&bundle, "franck", &donors, &tracked);
+        for (s, e) in synthesized.iter().zip(&expected) {
+            worst = worst.max((s - e).abs());
+        }
+        checked += 1;
+    }
+    eprintln!("eqs. 7–8: {checked} frames checked, largest difference {worst:.2e} px");
+    assert!(
+        checked >= 20,
+        "only {checked} frames without fold prevention"
+    );
+    assert!(
+        worst <= 1e-3,
+        "synthesized landmarks differ from eqs. 7–8 by {worst} px"
+    );
+}
+
+#[test]
+fn properties_change_while_playing() {
+    common::init_gst();
+    // Real frames when the data is here (so the tracker and retargeter run), test
+    // patterns otherwise.
+    let (caps, buffers) = match common::data_dir() {
+        Some(d) => common::decode(&common::talking_face(&d), "format=I420", 0, 100),
+        None => {
+            eprintln!("no face data: changing properties over test patterns");
+            let p = gst::parse::launch("videotestsrc num-buffers=100 ! video/x-raw,format=I420,width=320,height=240 ! appsink name=s sync=false").unwrap().downcast::<gst::Pipeline>().unwrap();
+            let s = p
+                .by_name("s")
+                .unwrap()
+                .downcast::<gst_app::AppSink>()
+                .unwrap();
+            p.set_state(gst::State::Playing).unwrap();
+            let mut v = Vec::new();
+            let mut caps = None;
+            while let Ok(smp) = s.pull_sample() {
+                caps = smp.caps().map(|c| c.to_owned());
+                v.push(smp.buffer().unwrap().copy_deep().unwrap());
+            }
+            p.set_state(gst::State::Null).unwrap();
+            (caps.unwrap(), v)
+        }
+    };
+    let mut h = harness(&[]);
+    h.set_src_caps(caps);
+    let element = h.element().unwrap();
+    let frames = Arc::new(AtomicU64::new(0));
+    let done = Arc::new(AtomicBool::new(false));
+    let bad_model = std::env::temp_dir().join("facecompose-not-a-bundle.fcb");
+    std::fs::write(&bad_model, b"not a bundle").unwrap();
+    let changer = {
+        let (frames, done, element) = (frames.clone(), done.clone(), element.clone());
+        let bad_model = bad_model.display().to_string();
+        std::thread::spawn(move || {
+            let names = [
+                "franck",
+                "takeo",
+                "big-eyes",
+                "",
+                "no-such-donor",
+                "wide-mouth",
+            ];
+            let mut seen = 0;
+            let mut i = 0u64;
+            while !done.load(Ordering::SeqCst) {
+                let f = frames.load(Ordering::SeqCst);
+                if f == seen {
+                    std::thread::yield_now();
+                    continue;
+                }
+                seen = f;
+                i += 1;
+                let name = names[(i % names.len() as u64) as usize];
+                match i % 12 {
+                    0 => element.set_property("strength", (i % 11) as f64 / 10.0),
+                    1 => element.set_property("donor", name),
+                    2 => element.set_property(Component::ALL[(i % 5) as usize].name(), name),
+                    3 => element.set_property_from_str(
+                        "overlay",
+                        ["none", "tracked", "synthesized", "mesh"][(i % 4) as usize],
+                    ),
+                    4 => element.set_property(
+                        "identity",
+                        ["auto", "generic", "franck", "nobody"][(i % 4) as usize],
+                    ),
+                    5 => element.set_property("smoothing", (i % 7) as f64),
+                    6 => element.set_property("loss-threshold", 0.3 + (i % 5) as f64 * 0.1),
+                    7 => element.set_property("detection-interval", (i % 300) as u32),
+                    8 => element.set_property("post-messages", i % 2 == 0),
+                    9 => element.set_property("mouth-strength", (i % 3) as f64 / 2.0),
+                    10 => element.emit_by_name::<()>("calibrate", &[]),
+                    _ => {
+                        if i % 1200 == 11 {
+                            element.set_property("model", &bad_model);
+                        }
+                        let _ = element.property::<f64>("residual");
+                    }
+                }
+            }
+        })
+    };
+    let n = 10_000;
+    for k in 0..n {
+        let mut b = buffers[k % buffers.len()].copy_deep().unwrap();
+        {
+            let b = b.get_mut().unwrap();
+            b.set_pts(gst::ClockTime::from_mseconds(40 * k as u64));
+            b.unset_flags(gst::BufferFlags::DISCONT);
+        }
+        h.push(b).expect("every frame passes");
+        h.pull().expect("every frame comes out");
+        frames.fetch_add(1, Ordering::SeqCst);
+        // Drain the bus of messages and warnings so that it does not grow.
+        while h.try_pull_event().is_some() {}
+    }
+    done.store(true, Ordering::SeqCst);
+    changer.join().unwrap();
+    // The bad model was refused: the property still names the bundle in use.
+    assert_ne!(
+        element.property::<Option<String>>("model").as_deref(),
+        Some(bad_model.to_str().unwrap())
+    );
+    let _ = std::fs::remove_file(bad_model);
+}
+
+fn bus_messages(pipeline: &gst::Element) -> Vec<gst::Message> {
+    let bus = pipeline.bus().unwrap();
+    std::iter::from_fn(|| bus.pop()).collect()
+}
+
+#[test]
+fn a_bad_model_at_start_is_an_error_naming_the_file() {
+    common::init_gst();
+    let missing = "/nonexistent/folder/model.fcb";
+    let garbage = std::env::temp_dir().join("facecompose-garbage.fcb");
+    std::fs::write(&garbage, vec![0x5a; 4096]).unwrap();
+    for path in [missing, garbage.to_str().unwrap()] {
+        let p = gst::parse::launch(&format!(
+            "videotestsrc num-buffers=3 ! facecompose model=\"{path}\" ! fakesink"
+        ))
+        .unwrap();
+        assert!(
+            p.set_state(gst::State::Playing).is_err() || {
+                std::thread::sleep(Duration::from_millis(200));
+                true
+            }
+        );
+        let error = bus_messages(&p)
+            .into_iter()
+            .find_map(|m| match m.view() {
+                gst::MessageView::Error(e) => Some(format!("{} {:?}", e.error(), e.debug())),
+                _ => None,
+            })
+            .expect("an error message");
+        assert!(error.contains(path), "the error names the file: {error}");
+        p.set_state(gst::State::Null).unwrap();
+    }
+    let p = gst::parse::launch("videotestsrc num-buffers=3 ! facecompose nose=nobody ! fakesink")
+        .unwrap();
+    let _ = p.set_state(gst::State::Playing);
+    std::thread::sleep(Duration::from_millis(200));
+    let error = bus_messages(&p)
+        .into_iter()
+        .find_map(|m| match m.view() {
+            gst::MessageView::Error(e) => Some(e.error().to_string()),
+            _ => None,
+        })
+        .expect("an unknown donor at start is an error");
+    assert!(
+        error.contains("nobody") && error.contains("takeo"),
+        "{error}"
+    );
+    p.set_state(gst::State::Null).unwrap();
+    let _ = std::fs::remove_file(garbage);
+}
+
+#[test]
+fn unknown_donor_while_playing_is_a_warning_and_keeps_the_setting() {
+    common::init_gst();
+    let p =
+        gst::parse::launch("videotestsrc is-live=false ! facecompose name=fc ! fakesink").unwrap();
+    p.set_state(gst::State::Playing).unwrap();
+    let _ = p.state(gst::ClockTime::from_seconds(5));
+    let fc = p.downcast_ref::<gst::Bin>().unwrap().by_name("fc").unwrap();
+    fc.set_property("nose", "nobody");
+    fc.set_property("model", "/nonexistent/other.fcb");
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(fc.property::<String>("nose"), "long-nose");
+    assert_eq!(fc.property::<Option<String>>("model"), None);
+    let warnings: Vec<String> = bus_messages(&p)
+        .into_iter()
+        .filter_map(|m| match m.view() {
+            gst::MessageView::Warning(w) => Some(w.error().to_string()),
+            gst::MessageView::Error(e) => panic!("no error expected: {}", e.error()),
+            _ => None,
+        })
+        .collect();
+    assert!(
+        warnings
+            .iter()
+            .any(|w| w.contains("nobody") && w.contains("big-eyes")),
+        "a warning names the valid donors: {warnings:?}"
+    );
+    assert!(
+        warnings
+            .iter()
+            .any(|w| w.contains("/nonexistent/other.fcb")),
+        "{warnings:?}"
+    );
+    p.set_state(gst::State::Null).unwrap();
+}
+
+#[test]
+fn frames_without_a_face_pass_unchanged() {
+    common::init_gst();
+    for format in FORMATS {
+        let mut h = harness(&[]);
+        h.set_src_caps_str(&format!(
+            "video/x-raw,format={format},width=160,height=120,framerate=25/1"
+        ));
+        let mut src = Harness::new_parse(&format!(
+            "videotestsrc pattern=smpte ! capsfilter caps=video/x-raw,format={format},width=160,height=120,framerate=25/1"
+        ));
+        src.play();
+        for _ in 0..5 {
+            let b = src.pull().unwrap();
+            let input = b.copy_deep().unwrap();
+            h.push(b).unwrap();
+            let out = h.pull().unwrap();
+            assert_eq!(
+                input.map_readable().unwrap().as_slice(),
+                out.map_readable().unwrap().as_slice(),
+                "{format}"
+            );
+            assert!(face_meta(&out).is_none());
+        }
+    }
+}
+
+#[test]
+fn a_face_partly_outside_the_frame_is_clamped() {
+    let data = require_data!();
+    let video = common::talking_face(&data);
+    // The face shifted so that its right half leaves the frame.
+    let (caps, buffers) = {
+        common::init_gst();
+        let p = gst::parse::launch(&format!(
+            "filesrc location=\"{}\" ! decodebin ! videoconvert ! videobox left=-120 right=120 ! video/x-raw,format=BGRx ! appsink name=s sync=false",
+            video.display()
+        ))
+        .unwrap()
+        .downcast::<gst::Pipeline>()
+        .unwrap();
+        let s = p
+            .by_name("s")
+            .unwrap()
+            .downcast::<gst_app::AppSink>()
+            .unwrap();
+        p.set_state(gst::State::Playing).unwrap();
+        let mut v = Vec::new();
+        let mut caps = None;
+        while v.len() < 40 {
+            let smp = s.pull_sample().unwrap();
+            caps = smp.caps().map(|c| c.to_owned());
+            v.push(smp.buffer().unwrap().copy_deep().unwrap());
+        }
+        p.set_state(gst::State::Null).unwrap();
+        (caps.unwrap(), v)
+    };
+    let mut h = harness(&[]);
+    h.set_src_caps(caps);
+    let pairs = pump(&mut h, &buffers);
+    for (_, o) in &pairs {
+        if let Some(((x, _, w, _), _)) = face_meta(o) {
+            assert!(x + w <= 360, "the region is clamped to the frame");
+        }
+    }
+}
+
+#[test]
+fn renegotiation_mid_stream() {
+    let data = require_data!();
+    let video = common::talking_face(&data);
+    let (caps_a, a) = common::decode(&video, "format=RGBx", 0, 30);
+    let (caps_b, b) = common::decode(&video, "format=NV12,width=720,height=576", 30, 30);
+    let mut h = harness(&[]);
+    h.set_src_caps(caps_a);
+    let first = pump(&mut h, &a);
+    assert!(first.iter().any(|(_, o)| face_meta(o).is_some()));
+    h.set_src_caps(caps_b);
+    let second = pump(&mut h, &b);
+    let tracked: Vec<_> = second.iter().filter_map(|(_, o)| face_meta(o)).collect();
+    assert!(
+        tracked.len() >= 10,
+        "tracking resumes after new caps: {}",
+        tracked.len()
+    );
+    // Landmarks are in the new frame's pixels.
+    let l = points(&tracked.last().unwrap().1, "landmarks");
+    assert!(l.iter().step_by(2).any(|&x| x > 360.0));
+}
+
+#[test]
+fn found_and_lost_messages() {
+    let data = require_data!();
+    let video = common::talking_face(&data);
+    let (caps, face) = common::decode(&video, "format=I420", 0, 25);
+    // Blank frames: the face leaves.
+    let mut blank = face[0].copy_deep().unwrap();
+    {
+        let mut m = blank.make_mut().map_writable().unwrap();
+        let n = 360 * 288;
+        m[..n].fill(16);
+        m[n..].fill(128);
+    }
+    let mut h = harness(&[]);
+    h.set_src_caps(caps);
+    let bus = gst::Bus::new();
+    h.element().unwrap().set_bus(Some(&bus));
+    let mut sequence: Vec<gst::Buffer> = face.clone();
+    sequence.extend((0..5).map(|_| blank.copy_deep().unwrap()));
+    sequence.extend(face.iter().cloned());
+    for (k, b) in sequence.iter_mut().enumerate() {
+        b.make_mut()
+            .set_pts(gst::ClockTime::from_mseconds(40 * k as u64));
+    }
+    pump(&mut h, &sequence);
+    let states: Vec<(String, usize)> = std::iter::from_fn(|| bus.pop())
+        .filter_map(|m| match m.view() {
+            gst::MessageView::Element(e) => {
+                let s = e.structure()?;
+                (s.name() == "facecompose").then(|| {
+                    assert!(s.get::<f64>("residual").is_ok());
+                    assert!(s.get::<String>("identity").is_ok());
+                    assert!(s.has_field("running-time"));
+                    (
+                        s.get::<String>("state").unwrap(),
+                        points(s, "landmarks").len(),
+                    )
+                })
+            }
+            _ => None,
+        })
+        .collect();
+    let names: Vec<&str> = states.iter().map(|(s, _)| s.as_str()).collect();
+    assert!(
+        names
+            .windows(3)
+            .any(|w| w[0] == "tracking" && w[1] != "tracking" && w[2] == "tracking"),
+        "found, lost, found again: {names:?}"
+    );
+    for (s, n) in &states {
+        assert_eq!(*n, if s == "tracking" { 136 } else { 0 });
+    }
+}
