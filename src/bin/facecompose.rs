@@ -70,6 +70,19 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Save frames of a video run through the element as four-panel PNGs: input,
+    /// tracked shape, synthesized shape, output.
+    Figures {
+        input: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Frame indices (0-based), comma-separated.
+        #[arg(long, value_delimiter = ',', required = true)]
+        frames: Vec<u64>,
+        /// An element property, `name=value` (repeatable).
+        #[arg(long = "set", value_name = "NAME=VALUE")]
+        properties: Vec<String>,
+    },
     /// Measure a bundle on annotated data.
     Eval {
         #[command(subcommand)]
@@ -643,6 +656,33 @@ fn run() -> Result<()> {
             json,
         } => build(&manifest, &output, strict, json),
         Command::Inspect { bundle, json } => inspect(&bundle, json),
+        Command::Figures {
+            input,
+            output,
+            frames,
+            properties,
+        } => {
+            let model = properties
+                .iter()
+                .find_map(|p| p.strip_prefix("model="))
+                .map(|m| m.trim_matches('"').to_string());
+            let bundle = match model {
+                Some(m) => std::sync::Arc::new(Bundle::load(Path::new(&m))?),
+                None => facecompose::facecompose::default_bundle().map_err(anyhow::Error::msg)?,
+            };
+            let files = facecompose::trainer::transcode::figures(
+                &input,
+                &output,
+                &frames,
+                &properties,
+                &bundle.mesh,
+            )
+            .map_err(anyhow::Error::msg)?;
+            for f in files {
+                println!("{}", f.display());
+            }
+            Ok(())
+        }
         Command::Compose {
             input,
             output,

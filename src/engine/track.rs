@@ -127,6 +127,12 @@ impl OneEuro {
     }
 }
 
+/// A track whose scale differs from a detection's by more than this factor has drifted.
+pub const DRIFT_SCALE: f32 = 1.3;
+/// A track whose center is more than this many detection-box widths from the
+/// detection's has drifted.
+pub const DRIFT_SHIFT: f32 = 0.3;
+
 /// The largest number of pyramid octaves kept.
 const OCTAVES: usize = 6;
 
@@ -335,9 +341,38 @@ impl Tracker {
         }
     }
 
+    /// Whether a detection of the tracked face says the track has drifted: a detection
+    /// overlapping the tracked shape whose box gives a pose more than
+    /// [`DRIFT_SCALE`]× larger or smaller, or a center more than [`DRIFT_SHIFT`] face
+    /// widths away. Detections elsewhere (another face) say nothing.
+    pub fn disagrees_with(&self, detections: &[FaceBox]) -> bool {
+        if self.state != TrackState::Tracking || self.fit.shape.is_empty() {
+            return false;
+        }
+        let tracked = FaceBox::of_points(&self.fit.shape);
+        let Some(d) = detections
+            .iter()
+            .filter(|d| d.iou(&tracked) > 0.05)
+            .max_by(|a, b| a.iou(&tracked).total_cmp(&b.iou(&tracked)))
+        else {
+            return false;
+        };
+        let p = self.box_to_pose.pose(d);
+        let ratio = (self.fit.pose.scale() / p.scale()) as f32;
+        let shift = Vec2::new(
+            (self.fit.pose.tx - p.tx) as f32,
+            (self.fit.pose.ty - p.ty) as f32,
+        );
+        !(1.0 / DRIFT_SCALE..=DRIFT_SCALE).contains(&ratio)
+            || shift.length() > DRIFT_SHIFT * d.width
+    }
+
     /// One frame (grey, or the luma plane) at `time` seconds. `detections` are the
     /// detector's boxes for this frame (or a recent one) when [`needs_detection`] asked
-    /// for them; `None` when no detection ran.
+    /// for them, or from a periodic check while tracking ([`disagrees_with`]: a drifted
+    /// track is acquired again from them); `None` when no detection ran.
+    ///
+    /// [`disagrees_with`]: Tracker::disagrees_with
     ///
     /// [`needs_detection`]: Tracker::needs_detection
     pub fn step(
@@ -352,6 +387,11 @@ impl Tracker {
         };
         self.last_time = Some(time);
         self.build_pyramid(frame);
+        if self.state == TrackState::Tracking && detections.is_some_and(|d| self.disagrees_with(d))
+        {
+            // The track has drifted off the face the detector sees: acquire again.
+            self.state = TrackState::Searching;
+        }
         match self.state {
             TrackState::Tracking => {
                 let previous = self.fit.pose;

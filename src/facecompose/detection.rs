@@ -12,6 +12,8 @@ use crate::engine::image::ImageView;
 struct Slot {
     /// A luma image waiting for the worker: data, width, height, and its frame's time.
     request: Option<(Vec<u8>, usize, usize, f64)>,
+    /// Frame pixels per pixel of the queued image.
+    scale: f32,
     /// Bumped by a discontinuity: a detection started before it is dropped.
     generation: u64,
     /// The last detection's boxes and the time of its frame.
@@ -55,20 +57,34 @@ impl DetectionWorker {
         slot.busy || slot.request.is_some()
     }
 
-    /// Queues a detection on a copy of `luma` (channel 0 of the view), unless one is
-    /// queued or running. Returns whether it was queued.
+    /// Queues a detection on a copy of `luma` (channel 0 of the view) reduced by an
+    /// integer factor to at most about [`DETECTOR_MAX_SIDE`] pixels (the detector works
+    /// at that size anyway, and the copy stays cheap on the streaming thread), unless a
+    /// detection is queued or running. Returns whether it was queued.
     pub fn request(&self, luma: &ImageView, time: f64) -> bool {
         let mut slot = self.shared.slot.lock().unwrap_or_else(|e| e.into_inner());
         if slot.busy || slot.request.is_some() {
             return false;
         }
+        let step = (luma.width.max(luma.height) / DETECTOR_MAX_SIDE).max(1);
+        let (w, h) = (luma.width / step, luma.height / step);
         let mut data = std::mem::take(&mut slot.spare);
         data.clear();
-        data.reserve(luma.width * luma.height);
-        for y in 0..luma.height {
-            data.extend((0..luma.width).map(|x| luma.get(x, y, 0)));
+        data.reserve(w * h);
+        for y in 0..h {
+            data.extend((0..w).map(|x| {
+                // The mean of the step × step block (a 2×2 subsample of it).
+                let (x0, y0) = (x * step, y * step);
+                let (x1, y1) = (x0 + step / 2, y0 + step / 2);
+                let sum = luma.get(x0, y0, 0) as u32
+                    + luma.get(x1, y0, 0) as u32
+                    + luma.get(x0, y1, 0) as u32
+                    + luma.get(x1, y1, 0) as u32;
+                ((sum + 2) / 4) as u8
+            }));
         }
-        slot.request = Some((data, luma.width, luma.height, time));
+        slot.scale = step as f32;
+        slot.request = Some((data, w, h, time));
         self.shared.wake.notify_one();
         true
     }
@@ -93,7 +109,7 @@ impl DetectionWorker {
 fn run(shared: &Shared) {
     let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
     loop {
-        let (data, w, h, time, generation) = {
+        let (data, w, h, time, generation, scale) = {
             let mut slot = shared.slot.lock().unwrap_or_else(|e| e.into_inner());
             loop {
                 if slot.quit {
@@ -101,15 +117,21 @@ fn run(shared: &Shared) {
                 }
                 if let Some((d, w, h, t)) = slot.request.take() {
                     slot.busy = true;
-                    break (d, w, h, t, slot.generation);
+                    break (d, w, h, t, slot.generation, slot.scale);
                 }
                 slot = shared.wake.wait(slot).unwrap_or_else(|e| e.into_inner());
             }
         };
-        let faces = match ImageView::new(&data, w, h, w, 1) {
+        let mut faces = match ImageView::new(&data, w, h, w, 1) {
             Ok(view) => detector.detect(&view),
             Err(_) => Vec::new(),
         };
+        for f in &mut faces {
+            f.x *= scale;
+            f.y *= scale;
+            f.width *= scale;
+            f.height *= scale;
+        }
         let mut slot = shared.slot.lock().unwrap_or_else(|e| e.into_inner());
         slot.busy = false;
         slot.spare = data;

@@ -59,6 +59,7 @@ pub const DEFAULT_DONORS: [&str; 5] = [
 const DEFAULT_IDENTITY: &str = "auto";
 const DEFAULT_STRENGTH: f64 = 1.0;
 const DEFAULT_DETECTION_INTERVAL_MS: u32 = 100;
+const DEFAULT_REDETECTION_INTERVAL_MS: u32 = 500;
 const DEFAULT_LOSS_THRESHOLD: f64 = 0.6;
 const DEFAULT_SMOOTHING: f64 = 3.0;
 
@@ -78,6 +79,7 @@ struct Tuning {
     overlay: Overlay,
     post_messages: bool,
     detection_interval_ms: u32,
+    redetection_interval_ms: u32,
     loss_threshold: f64,
     smoothing: f64,
 }
@@ -104,6 +106,7 @@ impl Default for Settings {
                 overlay: Overlay::None,
                 post_messages: false,
                 detection_interval_ms: DEFAULT_DETECTION_INTERVAL_MS,
+                redetection_interval_ms: DEFAULT_REDETECTION_INTERVAL_MS,
                 loss_threshold: DEFAULT_LOSS_THRESHOLD,
                 smoothing: DEFAULT_SMOOTHING,
             },
@@ -341,6 +344,13 @@ impl ObjectImpl for FaceCompose {
                     .default_value(DEFAULT_DETECTION_INTERVAL_MS)
                     .mutable_playing()
                     .build(),
+                glib::ParamSpecUInt::builder("redetection-interval")
+                    .nick("Redetection interval")
+                    .blurb("Milliseconds between the detections that check a tracked face for drift (0: never)")
+                    .maximum(60_000)
+                    .default_value(DEFAULT_REDETECTION_INTERVAL_MS)
+                    .mutable_playing()
+                    .build(),
                 glib::ParamSpecDouble::builder("loss-threshold")
                     .nick("Loss threshold")
                     .blurb("A fit with a larger normalized residual loses the track")
@@ -485,6 +495,7 @@ impl ObjectImpl for FaceCompose {
             "overlay" => s.tuning.overlay.to_value(),
             "post-messages" => s.tuning.post_messages.to_value(),
             "detection-interval" => s.tuning.detection_interval_ms.to_value(),
+            "redetection-interval" => s.tuning.redetection_interval_ms.to_value(),
             "loss-threshold" => s.tuning.loss_threshold.to_value(),
             "smoothing" => s.tuning.smoothing.to_value(),
             "tracking" => self.tracking.load(Ordering::SeqCst).to_value(),
@@ -819,7 +830,6 @@ fn process(
     let width = frame.width() as usize;
     let height = frame.height() as usize;
     let stride0 = frame.plane_stride()[0] as usize;
-    let interval = state.tuning.detection_interval_ms as f64 * 1e-3;
     let st = {
         let Ok(data) = frame.plane_data(0) else {
             return TrackState::Searching;
@@ -863,15 +873,22 @@ fn process(
             return TrackState::Searching;
         };
         let engine = &mut state.engine;
-        let mut boxes: Option<Vec<FaceBox>> = None;
-        if engine.tracker.needs_detection() {
-            boxes = state.detection.take_result().map(|(b, _)| b);
-            let due = state
+        // While searching, detect every `detection-interval`; while tracking, every
+        // `redetection-interval`, to catch a track that drifts off the face.
+        let searching = engine.tracker.needs_detection();
+        let boxes: Option<Vec<FaceBox>> = state.detection.take_result().map(|(b, _)| b);
+        let interval_ms = if searching {
+            state.tuning.detection_interval_ms
+        } else {
+            state.tuning.redetection_interval_ms
+        };
+        let interval = interval_ms as f64 * 1e-3;
+        let due = (searching || interval_ms > 0)
+            && state
                 .last_request
                 .is_none_or(|t| time - t >= interval || time < t);
-            if due && !state.detection.busy() && state.detection.request(&view, time) {
-                state.last_request = Some(time);
-            }
+        if due && !state.detection.busy() && state.detection.request(&view, time) {
+            state.last_request = Some(time);
         }
         engine.tracker.step(&view, time, boxes.as_deref())
     };

@@ -58,6 +58,8 @@ mod detection;
 mod imp;
 mod planes;
 
+pub use imp::{DEFAULT_DONORS, default_bundle};
+
 glib::wrapper! {
     pub struct FaceCompose(ObjectSubclass<imp::FaceCompose>)
         @extends gst_video::VideoFilter, gst_base::BaseTransform, gst::Element, gst::Object;

@@ -183,3 +183,135 @@ fn bus_error(pipeline: &gst::Pipeline) -> Option<String> {
             _ => None,
         })
 }
+
+/// One frame of a figure: its index, the input, the output, and the output's face meta
+/// parameter (when a face was tracked).
+type FramePair = (
+    u64,
+    image::RgbImage,
+    image::RgbImage,
+    Option<gst::Structure>,
+);
+
+/// Frame pairs (input, output) of `input` run through `facecompose` with `properties`,
+/// for the frames whose index is in `frames`, with the output's face meta parameters.
+fn collect_pairs(
+    input: &Path,
+    frames: &[u64],
+    properties: &[String],
+) -> Result<Vec<FramePair>, String> {
+    gst::init().map_err(|e| e.to_string())?;
+    crate::plugin_register_static().map_err(|e| format!("cannot register the element: {e}"))?;
+    let desc = format!(
+        "filesrc location={} ! decodebin ! videoconvert ! video/x-raw,format=RGB ! tee name=t \
+         t. ! queue ! appsink name=in sync=false \
+         t. ! queue ! facecompose {} ! appsink name=out sync=false",
+        quote(input),
+        properties.join(" ")
+    );
+    let pipeline = gst::parse::launch(&desc)
+        .map_err(|e| format!("cannot build the pipeline: {e}"))?
+        .downcast::<gst::Pipeline>()
+        .map_err(|_| "not a pipeline".to_string())?;
+    let sink = |name: &str| {
+        pipeline
+            .by_name(name)
+            .and_then(|s| s.downcast::<gst_app::AppSink>().ok())
+            .ok_or_else(|| format!("no appsink {name}"))
+    };
+    let (sin, sout) = (sink("in")?, sink("out")?);
+    pipeline
+        .set_state(gst::State::Playing)
+        .map_err(|_| bus_error(&pipeline).unwrap_or_else(|| "cannot start the pipeline".into()))?;
+    let last = frames.iter().copied().max().unwrap_or(0);
+    let to_image = |s: &gst::Sample| -> Option<image::RgbImage> {
+        let info = gst_video::VideoInfo::from_caps(s.caps()?).ok()?;
+        let map = s.buffer()?.map_readable().ok()?;
+        let (w, h, stride) = (info.width(), info.height(), info.stride()[0] as usize);
+        let mut img = image::RgbImage::new(w, h);
+        for y in 0..h as usize {
+            let row = &map[y * stride..y * stride + 3 * w as usize];
+            img.as_mut()[y * 3 * w as usize..(y + 1) * 3 * w as usize].copy_from_slice(row);
+        }
+        Some(img)
+    };
+    let mut out = Vec::new();
+    for index in 0..=last {
+        let (Ok(a), Ok(b)) = (sin.pull_sample(), sout.pull_sample()) else {
+            break;
+        };
+        if frames.contains(&index) {
+            let meta = b.buffer().and_then(|buf| {
+                buf.iter_meta::<gst_video::VideoRegionOfInterestMeta>()
+                    .find(|m| m.roi_type() == "face")
+                    .and_then(|m| m.param("facecompose").map(|p| p.to_owned()))
+            });
+            if let (Some(ia), Some(ib)) = (to_image(&a), to_image(&b)) {
+                out.push((index, ia, ib, meta));
+            }
+        }
+    }
+    let failure = bus_error(&pipeline);
+    let _ = pipeline.set_state(gst::State::Null);
+    if let Some(f) = failure {
+        return Err(f);
+    }
+    Ok(out)
+}
+
+fn meta_points(meta: &gst::StructureRef, field: &str) -> Vec<glam::Vec2> {
+    let v: Vec<f32> = meta
+        .get::<gst::Array>(field)
+        .map(|a| {
+            a.iter()
+                .filter_map(|x| x.get::<f64>().ok())
+                .map(|x| x as f32)
+                .collect()
+        })
+        .unwrap_or_default();
+    v.chunks_exact(2)
+        .map(|c| glam::Vec2::new(c[0], c[1]))
+        .collect()
+}
+
+/// For each frame index in `frames`, a PNG in `dir` of four panels like the paper's
+/// Figs. 4–9: the input, the tracked shape on it, the synthesized shape on the output,
+/// and the output. Returns the files written.
+pub fn figures(
+    input: &Path,
+    dir: &Path,
+    frames: &[u64],
+    properties: &[String],
+    mesh: &crate::engine::mesh::Mesh,
+) -> Result<Vec<std::path::PathBuf>, String> {
+    use image::{Rgb, imageops};
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let stem = input
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "video".into());
+    let mut written = Vec::new();
+    for (index, a, b, meta) in collect_pairs(input, frames, properties)? {
+        let (w, h) = a.dimensions();
+        let mut panel = image::RgbImage::new(4 * w, h);
+        let mut tracked = a.clone();
+        let mut synthesized = b.clone();
+        if let Some(m) = &meta {
+            let t = meta_points(m, "landmarks");
+            let s = meta_points(m, "synthesized");
+            if t.len() == s.len() && !t.is_empty() {
+                crate::trainer::render::draw_shape(&mut tracked, &t, mesh, Rgb([40, 220, 40]));
+                crate::trainer::render::draw_shape(&mut synthesized, &s, mesh, Rgb([230, 40, 200]));
+            }
+        }
+        for (k, img) in [&a, &tracked, &synthesized, &b].into_iter().enumerate() {
+            imageops::replace(&mut panel, img, (k as u32 * w) as i64, 0);
+        }
+        let path = dir.join(format!("{stem}-{index:05}.png"));
+        panel
+            .save(&path)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        written.push(path);
+    }
+    Ok(written)
+}

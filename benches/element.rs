@@ -1,0 +1,92 @@
+//! The element's per-frame cost while tracking (push one frame through a Harness and
+//! pull it, the face tracked, retargeted to the default donors and re-rendered), on
+//! talking-face frames scaled to 640×480 and 1280×720, I420 and RGBx. Needs the face
+//! data at ../shared/data (or $FACECOMPOSE_DATA).
+//!
+//!     cargo bench --bench element
+
+use std::cell::Cell;
+use std::time::Duration;
+
+use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
+use gst::prelude::*;
+use gst_check::Harness;
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+fn bench(c: &mut Criterion) {
+    common::init_gst();
+    let Some(data) = common::data_dir() else {
+        eprintln!(
+            "face data not found at ../shared/data or $FACECOMPOSE_DATA: nothing to benchmark"
+        );
+        return;
+    };
+    let video = common::talking_face(&data);
+    let mut group = c.benchmark_group("element");
+    group.measurement_time(Duration::from_secs(5));
+    for (w, h) in [(640, 480), (1280, 720)] {
+        for format in ["I420", "RGBx"] {
+            let (caps, frames) = common::decode(
+                &video,
+                &format!("format={format},width={w},height={h}"),
+                0,
+                100,
+            );
+            for identity in ["franck", "generic"] {
+                let mut harness = Harness::new("facecompose");
+                harness
+                    .element()
+                    .expect("element")
+                    .set_property("identity", identity);
+                harness.play();
+                harness.set_src_caps(caps.clone());
+                // Acquire the face first (detection runs on its own thread).
+                for f in frames.iter().cycle().take(200) {
+                    harness.push(f.copy_deep().expect("copy")).expect("push");
+                    harness.pull().expect("pull");
+                    if harness
+                        .element()
+                        .expect("element")
+                        .property::<bool>("tracking")
+                    {
+                        break;
+                    }
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                assert!(
+                    harness
+                        .element()
+                        .expect("element")
+                        .property::<bool>("tracking"),
+                    "the face is tracked before measuring"
+                );
+                let next = Cell::new(0usize);
+                group.bench_function(format!("{w}x{h} {format} {identity}"), |b| {
+                    b.iter_batched(
+                        || {
+                            let i = next.get();
+                            next.set((i + 1) % frames.len());
+                            frames[i].copy_deep().expect("copy")
+                        },
+                        |buffer| {
+                            harness.push(buffer).expect("push");
+                            harness.pull().expect("pull")
+                        },
+                        BatchSize::SmallInput,
+                    )
+                });
+                let tracked = harness
+                    .element()
+                    .expect("element")
+                    .property::<bool>("tracking");
+                eprintln!("{w}x{h} {format} {identity}: tracking at the end: {tracked}");
+            }
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
