@@ -5,10 +5,9 @@
 //!
 //!     cargo bench --bench element
 
-use std::cell::Cell;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
+use criterion::{Criterion, criterion_group, criterion_main};
 use gst::prelude::*;
 use gst_check::Harness;
 
@@ -62,20 +61,38 @@ fn bench(c: &mut Criterion) {
                         .property::<bool>("tracking"),
                     "the face is tracked before measuring"
                 );
-                let next = Cell::new(0usize);
+                // Frames in ping-pong order, so that the motion stays continuous.
+                let order: Vec<usize> = (0..frames.len())
+                    .chain((1..frames.len() - 1).rev())
+                    .collect();
+                let mut next = 0usize;
+                let is_tracking =
+                    |h: &Harness| h.element().expect("element").property::<bool>("tracking");
                 group.bench_function(format!("{w}x{h} {format} {identity}"), |b| {
-                    b.iter_batched(
-                        || {
-                            let i = next.get();
-                            next.set((i + 1) % frames.len());
-                            frames[i].copy_deep().expect("copy")
-                        },
-                        |buffer| {
+                    // Only frames tracked before and after are timed; after a lost track,
+                    // frames are pushed untimed until the face is found again.
+                    b.iter_custom(|iterations| {
+                        let mut total = Duration::ZERO;
+                        let mut timed = 0;
+                        while timed < iterations {
+                            let buffer = frames[order[next]].copy_deep().expect("copy");
+                            next = (next + 1) % order.len();
+                            let was = is_tracking(&harness);
+                            let start = Instant::now();
                             harness.push(buffer).expect("push");
-                            harness.pull().expect("pull")
-                        },
-                        BatchSize::SmallInput,
-                    )
+                            let out = harness.pull().expect("pull");
+                            let spent = start.elapsed();
+                            drop(out);
+                            let is = is_tracking(&harness);
+                            if was && is {
+                                total += spent;
+                                timed += 1;
+                            } else if !is {
+                                std::thread::sleep(Duration::from_millis(20));
+                            }
+                        }
+                        total
+                    })
                 });
                 let tracked = harness
                     .element()

@@ -236,72 +236,165 @@ impl Compositor {
             self.scratch.extend_from_slice(&plane.data[s..s + row]);
         }
         let origin = Vec2::new(px0 as f32, py0 as f32);
-        let ch = plane.channels;
-        let offsets = plane.offsets;
-        let mut value = [0.0f32; 4];
+        let region = Region {
+            data: &self.scratch,
+            width: bw,
+            height: bh,
+            stride: row,
+            pixel_stride: ps,
+        };
+        let out = PlaneRows {
+            stride: plane.stride,
+            pixel_stride: ps,
+            x0: px0,
+            y0: py0,
+        };
         for tri in &self.mesh.triangles {
             let s = tri.map(|i| plane.to_plane(self.source[i as usize]) - origin);
             let d = tri.map(|i| plane.to_plane(self.target[i as usize]) - origin);
             if (0..3).all(|k| (s[k] - d[k]).abs().max_element() < STILL) {
                 continue;
             }
-            super::mesh::rasterize(d, bw, bh, |x, y, [w0, w1, w2]| {
-                let p = s[0] * w0 + s[1] * w1 + s[2] * w2;
-                sample(
-                    &self.scratch,
-                    bw,
-                    bh,
-                    row,
-                    ps,
-                    &offsets[..ch],
-                    p,
-                    &mut value,
-                );
-                let o = (py0 + y) * plane.stride + (px0 + x) * ps;
-                for (k, &off) in offsets[..ch].iter().enumerate() {
-                    plane.data[o + off] = value[k].round().clamp(0.0, 255.0) as u8;
-                }
-            });
+            let offsets = &plane.offsets;
+            let data = &mut *plane.data;
+            match plane.channels {
+                1 => warp_triangle::<1>(&region, &out, data, [offsets[0]], s, d),
+                2 => warp_triangle::<2>(&region, &out, data, [offsets[0], offsets[1]], s, d),
+                3 => warp_triangle::<3>(
+                    &region,
+                    &out,
+                    data,
+                    [offsets[0], offsets[1], offsets[2]],
+                    s,
+                    d,
+                ),
+                _ => warp_triangle::<4>(&region, &out, data, *offsets, s, d),
+            }
         }
     }
 }
 
-/// Bilinear sample of the samples at `offsets` of a packed region copy, clamped.
-#[allow(clippy::too_many_arguments)]
-#[inline]
-fn sample(
-    data: &[u8],
-    w: usize,
-    h: usize,
+/// The copy of the region a warp reads.
+struct Region<'a> {
+    data: &'a [u8],
+    width: usize,
+    height: usize,
     stride: usize,
-    ps: usize,
-    offsets: &[usize],
-    p: Vec2,
-    out: &mut [f32; 4],
+    pixel_stride: usize,
+}
+
+/// Where region pixel (x, y) is in the plane being written.
+struct PlaneRows {
+    stride: usize,
+    pixel_stride: usize,
+    x0: usize,
+    y0: usize,
+}
+
+/// Fixed-point bits of the bilinear weights.
+const FRAC_BITS: u32 = 8;
+const ONE: u32 = 1 << FRAC_BITS;
+
+/// Writes every pixel whose center lies in the destination triangle `d` (region
+/// coordinates) with the bilinear sample of `region` at the corresponding point of the
+/// source triangle `s`: row spans, the source point stepped incrementally along a row
+/// (the map is affine on a triangle), fixed-point weights.
+fn warp_triangle<const N: usize>(
+    region: &Region,
+    out: &PlaneRows,
+    data: &mut [u8],
+    offsets: [usize; N],
+    s: [Vec2; 3],
+    d: [Vec2; 3],
 ) {
-    let x = if p.x.is_finite() {
-        p.x.clamp(0.0, (w - 1) as f32)
-    } else {
-        0.0
-    };
-    let y = if p.y.is_finite() {
-        p.y.clamp(0.0, (h - 1) as f32)
-    } else {
-        0.0
-    };
-    let (x0, y0) = (x as usize, y as usize);
-    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-    let x1 = (x0 + 1).min(w - 1);
-    let y1 = (y0 + 1).min(h - 1);
-    let (r0, r1) = (y0 * stride, y1 * stride);
-    for (k, &off) in offsets.iter().enumerate() {
-        let p00 = data[r0 + x0 * ps + off] as f32;
-        let p10 = data[r0 + x1 * ps + off] as f32;
-        let p01 = data[r1 + x0 * ps + off] as f32;
-        let p11 = data[r1 + x1 * ps + off] as f32;
-        let top = p00 + (p10 - p00) * fx;
-        let bottom = p01 + (p11 - p01) * fx;
-        out[k] = top + (bottom - top) * fy;
+    let area = signed_area2(d[0], d[1], d[2]);
+    if area.abs() < 1e-6 || !area.is_finite() {
+        return;
+    }
+    // The affine map destination → source: src = s0 + M · (p − d0), with M = S · D⁻¹
+    // for the edge matrices D = [d1 − d0, d2 − d0], S = [s1 − s0, s2 − s0].
+    let (e1, e2) = (d[1] - d[0], d[2] - d[0]);
+    let (f1, f2) = (s[1] - s[0], s[2] - s[0]);
+    let inv = 1.0 / area;
+    // D⁻¹ = [e2.y −e2.x; −e1.y e1.x] / det
+    let col_x = (f1 * e2.y - f2 * e1.y) * inv; // ∂src/∂x
+    let col_y = (f2 * e1.x - f1 * e2.x) * inv; // ∂src/∂y
+    let maxx = (region.width - 1) as f32;
+    let maxy = (region.height - 1) as f32;
+    let lo_y = d
+        .iter()
+        .map(|p| p.y)
+        .fold(f32::MAX, f32::min)
+        .ceil()
+        .max(0.0);
+    let hi_y = d
+        .iter()
+        .map(|p| p.y)
+        .fold(f32::MIN, f32::max)
+        .floor()
+        .min(maxy);
+    // (NaN corners give NaN bounds: nothing to draw.)
+    if lo_y.is_nan() || hi_y.is_nan() || lo_y > hi_y {
+        return;
+    }
+    const EPS: f32 = 1e-4;
+    for y in lo_y as usize..=hi_y as usize {
+        let yf = y as f32;
+        // The span of this row inside the triangle: intersect it with each edge.
+        let (mut xl, mut xr) = (f32::MAX, f32::MIN);
+        for k in 0..3 {
+            let (a, b) = (d[k], d[(k + 1) % 3]);
+            if (a.y <= yf && yf <= b.y) || (b.y <= yf && yf <= a.y) {
+                if (b.y - a.y).abs() < 1e-9 {
+                    xl = xl.min(a.x.min(b.x));
+                    xr = xr.max(a.x.max(b.x));
+                } else {
+                    let x = a.x + (yf - a.y) * (b.x - a.x) / (b.y - a.y);
+                    xl = xl.min(x);
+                    xr = xr.max(x);
+                }
+            }
+        }
+        let xl = (xl - EPS).ceil().max(0.0);
+        let xr = (xr + EPS).floor().min(maxx);
+        if xl.is_nan() || xr.is_nan() || xl > xr {
+            continue;
+        }
+        let (xa, xb) = (xl as usize, xr as usize);
+        let mut p = s[0] + col_x * (xl - d[0].x) + col_y * (yf - d[0].y);
+        let base = (out.y0 + y) * out.stride + out.x0 * out.pixel_stride;
+        for x in xa..=xb {
+            let sx = p.x.clamp(0.0, maxx);
+            let sy = p.y.clamp(0.0, maxy);
+            p += col_x;
+            let (ix, iy) = (sx as usize, sy as usize);
+            let fx = ((sx - ix as f32) * ONE as f32) as u32;
+            let fy = ((sy - iy as f32) * ONE as f32) as u32;
+            let dx = if ix + 1 < region.width {
+                region.pixel_stride
+            } else {
+                0
+            };
+            let dy = if iy + 1 < region.height {
+                region.stride
+            } else {
+                0
+            };
+            let i = iy * region.stride + ix * region.pixel_stride;
+            let o = base + x * out.pixel_stride;
+            for off in offsets {
+                let r = &region.data[i + off..];
+                let p00 = r[0] as u32;
+                let p10 = r[dx] as u32;
+                let p01 = r[dy] as u32;
+                let p11 = r[dy + dx] as u32;
+                let top = p00 * (ONE - fx) + p10 * fx;
+                let bottom = p01 * (ONE - fx) + p11 * fx;
+                let v = (top * (ONE - fy) + bottom * fy + (1 << (2 * FRAC_BITS - 1)))
+                    >> (2 * FRAC_BITS);
+                data[o + off] = v as u8;
+            }
+        }
     }
 }
 

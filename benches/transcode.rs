@@ -1,0 +1,66 @@
+//! A 1280×720 transcode (decode, scale, [facecompose], H.264 encode, MP4 mux) of 300
+//! talking-face frames, with and without facecompose, in the same run: wall times
+//! (median of 3 runs each) and their ratio. Needs the face data at ../shared/data (or
+//! $FACECOMPOSE_DATA).
+//!
+//!     cargo bench --bench transcode
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+use std::time::Instant;
+
+use gst::prelude::*;
+
+fn run(video: &std::path::Path, with_element: bool) -> f64 {
+    let element = if with_element { "facecompose ! " } else { "" };
+    let pipeline = gst::parse::launch(&format!(
+        "filesrc location=\"{}\" ! decodebin ! videoconvert ! videoscale ! \
+         video/x-raw,format=I420,width=1280,height=720 ! identity eos-after=300 ! {element}\
+         x264enc speed-preset=veryfast ! mp4mux ! fakesink",
+        video.display()
+    ))
+    .expect("pipeline");
+    let start = Instant::now();
+    pipeline.set_state(gst::State::Playing).expect("plays");
+    let bus = pipeline.bus().expect("bus");
+    for msg in bus.iter_timed(gst::ClockTime::NONE) {
+        match msg.view() {
+            gst::MessageView::Eos(_) => break,
+            gst::MessageView::Error(e) => panic!("{}", e.error()),
+            _ => {}
+        }
+    }
+    let t = start.elapsed().as_secs_f64();
+    pipeline.set_state(gst::State::Null).expect("stops");
+    t
+}
+
+fn main() {
+    common::init_gst();
+    let Some(data) = common::data_dir() else {
+        eprintln!(
+            "face data not found at ../shared/data or $FACECOMPOSE_DATA: nothing to benchmark"
+        );
+        return;
+    };
+    let video = common::talking_face(&data);
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (mut without, mut with) = (Vec::new(), Vec::new());
+    for _ in 0..3 {
+        without.push(run(&video, false));
+        with.push(run(&video, true));
+    }
+    let (a, b) = (median(without), median(with));
+    println!(
+        "1280x720 transcode of 300 frames: without facecompose {:.2} s ({:.1} frames/s), with {:.2} s ({:.1} frames/s), ratio {:.2}",
+        a,
+        300.0 / a,
+        b,
+        300.0 / b,
+        b / a
+    );
+}
