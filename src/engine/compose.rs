@@ -228,12 +228,16 @@ impl Compositor {
         }
         let (bw, bh) = (px1 - px0, py1 - py0);
         let ps = plane.pixel_stride;
-        let row = bw * ps;
-        // The source: a copy of the region.
+        // The source: a copy of the region, with its last column and row repeated once
+        // (the bilinear neighbours of the edge pixels).
+        let row = (bw + 1) * ps;
         self.scratch.clear();
-        for y in py0..py1 {
+        for y in py0..=py1 {
+            let y = y.min(py1 - 1);
             let s = y * plane.stride + px0 * ps;
-            self.scratch.extend_from_slice(&plane.data[s..s + row]);
+            self.scratch.extend_from_slice(&plane.data[s..s + bw * ps]);
+            let last = self.scratch.len() - ps;
+            self.scratch.extend_from_within(last..last + ps);
         }
         let origin = Vec2::new(px0 as f32, py0 as f32);
         let region = Region {
@@ -361,33 +365,32 @@ fn warp_triangle<const N: usize>(
             continue;
         }
         let (xa, xb) = (xl as usize, xr as usize);
-        let mut p = s[0] + col_x * (xl - d[0].x) + col_y * (yf - d[0].y);
+        let p = s[0] + col_x * (xl - d[0].x) + col_y * (yf - d[0].y);
+        // The source point in 16.16 fixed point, stepped along the row.
+        let fix = |v: f32| (v * 65536.0) as i64;
+        let (mut sx, mut sy) = (fix(p.x), fix(p.y));
+        let (dsx, dsy) = (fix(col_x.x), fix(col_x.y));
+        let (mx, my) = (fix(maxx), fix(maxy));
         let base = (out.y0 + y) * out.stride + out.x0 * out.pixel_stride;
+        let (ps, stride) = (region.pixel_stride, region.stride);
         for x in xa..=xb {
-            let sx = p.x.clamp(0.0, maxx);
-            let sy = p.y.clamp(0.0, maxy);
-            p += col_x;
-            let (ix, iy) = (sx as usize, sy as usize);
-            let fx = ((sx - ix as f32) * ONE as f32) as u32;
-            let fy = ((sy - iy as f32) * ONE as f32) as u32;
-            let dx = if ix + 1 < region.width {
-                region.pixel_stride
-            } else {
-                0
-            };
-            let dy = if iy + 1 < region.height {
-                region.stride
-            } else {
-                0
-            };
-            let i = iy * region.stride + ix * region.pixel_stride;
+            let cx = sx.clamp(0, mx);
+            let cy = sy.clamp(0, my);
+            sx += dsx;
+            sy += dsy;
+            let (ix, iy) = ((cx >> 16) as usize, (cy >> 16) as usize);
+            let fx = ((cx >> (16 - FRAC_BITS)) as u32) & (ONE - 1);
+            let fy = ((cy >> (16 - FRAC_BITS)) as u32) & (ONE - 1);
+            // The region copy has one more row and column than the region, so the
+            // neighbours of the last pixel exist.
+            let i = iy * stride + ix * ps;
+            let r = &region.data[i..i + stride + 2 * ps];
             let o = base + x * out.pixel_stride;
             for off in offsets {
-                let r = &region.data[i + off..];
-                let p00 = r[0] as u32;
-                let p10 = r[dx] as u32;
-                let p01 = r[dy] as u32;
-                let p11 = r[dy + dx] as u32;
+                let p00 = r[off] as u32;
+                let p10 = r[off + ps] as u32;
+                let p01 = r[off + stride] as u32;
+                let p11 = r[off + stride + ps] as u32;
                 let top = p00 * (ONE - fx) + p10 * fx;
                 let bottom = p01 * (ONE - fx) + p11 * fx;
                 let v = (top * (ONE - fy) + bottom * fy + (1 << (2 * FRAC_BITS - 1)))
