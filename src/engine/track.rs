@@ -69,6 +69,10 @@ pub struct TrackerOptions {
     pub track: FitOptions,
     /// Largest scale change from one frame to the next that is still the same face.
     pub max_scale_change: f32,
+    /// Largest in-plane rotation from one frame to the next (radians).
+    pub max_roll_change: f32,
+    /// Largest in-plane rotation of a face as acquired from a detection (radians).
+    pub max_acquired_roll: f32,
     pub smoothing: Smoothing,
 }
 
@@ -85,6 +89,8 @@ impl Default for TrackerOptions {
                 score_iterations: false,
             },
             max_scale_change: 0.25,
+            max_roll_change: 10f32.to_radians(),
+            max_acquired_roll: 30f32.to_radians(),
             smoothing: Smoothing::default(),
         }
     }
@@ -125,6 +131,12 @@ impl OneEuro {
             *v = v.lerp(*x, a);
         }
     }
+}
+
+/// The absolute difference of two angles (radians), in [0, π].
+fn angle_between(a: f64, b: f64) -> f32 {
+    let d = (a - b).rem_euclid(std::f64::consts::TAU);
+    d.min(std::f64::consts::TAU - d) as f32
 }
 
 /// A track whose scale differs from a detection's by more than this factor has drifted.
@@ -334,10 +346,14 @@ impl Tracker {
         match previous {
             Some(p) => {
                 let r = (f.pose.scale() / p.scale()) as f32;
+                let turn = angle_between(f.pose.angle(), p.angle());
                 (1.0 - self.options.max_scale_change..=1.0 / (1.0 - self.options.max_scale_change))
                     .contains(&r)
+                    && turn <= self.options.max_roll_change
             }
-            None => true,
+            // The detector finds upright faces: an acquisition fit that rolled far off
+            // upright went wrong.
+            None => f.pose.angle().abs() as f32 <= self.options.max_acquired_roll,
         }
     }
 
