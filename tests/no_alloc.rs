@@ -1,5 +1,5 @@
-//! A tracked frame allocates nothing: the tracker, the fitter and the pyramid reuse
-//! their buffers from frame to frame.
+//! A tracked frame allocates nothing: the tracker, the fitter and the pyramid, the
+//! retargeter and the compositor reuse their buffers from frame to frame.
 
 mod common;
 
@@ -7,8 +7,11 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use facecompose::engine::compose::{Compositor, Plane};
 use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
 use facecompose::engine::image::OwnedImage;
+use facecompose::engine::retarget::{Donors, Retargeter};
+use facecompose::engine::scheme::Component;
 use facecompose::engine::track::{TrackState, Tracker, TrackerOptions};
 
 /// Counts the allocations of the thread that switched counting on.
@@ -58,14 +61,52 @@ fn tracked_frames_allocate_nothing() {
         for (k, f) in frames[1..5].iter().enumerate() {
             tracker.step(&f.view(), (k + 1) as f64 / 25.0, None);
         }
+        let donors: Donors = Component::ALL.map(|c| {
+            Some(
+                [
+                    "big-eyes",
+                    "big-eyes",
+                    "long-nose",
+                    "wide-mouth",
+                    "round-face",
+                ][c.index()]
+                .to_string(),
+            )
+        });
+        let mut retargeter = Retargeter::new(&b, identity, &donors).unwrap();
+        let mut compositor = Compositor::new(&b.reference).unwrap();
+        let mut synthesized = Vec::new();
+        let mut rendered: Vec<OwnedImage> = frames.clone();
+        // The frame as the element does it: track, retarget, prevent folds, warp.
+        let mut frame = |k: usize, tracker: &mut Tracker, out: &mut OwnedImage| {
+            let s = tracker.step(&frames[k].view(), k as f64 / 25.0, None);
+            retargeter.retarget(tracker.shape(), true, &mut synthesized);
+            compositor.prepare(tracker.shape(), &mut synthesized);
+            let (w, h) = (out.width, out.height);
+            compositor.warp(&mut Plane {
+                data: &mut out.data,
+                width: w,
+                height: h,
+                stride: w,
+                pixel_stride: 1,
+                offsets: [0; 4],
+                channels: 1,
+                log2_sub: (0, 0),
+            });
+            s
+        };
+        frame(5, &mut tracker, &mut rendered[5]);
         ALLOCATIONS.store(0, Ordering::Relaxed);
         ON.with(|c| c.set(true));
-        for (k, f) in frames[5..].iter().enumerate() {
-            let s = tracker.step(&f.view(), (k + 5) as f64 / 25.0, None);
+        for k in 6..frames.len() {
+            let s = frame(k, &mut tracker, &mut rendered[k]);
             assert_eq!(s, TrackState::Tracking);
         }
         ON.with(|c| c.set(false));
         let n = ALLOCATIONS.load(Ordering::Relaxed);
-        assert_eq!(n, 0, "{identity}: {n} allocations over 25 tracked frames");
+        assert_eq!(
+            n, 0,
+            "{identity}: {n} allocations over 24 tracked, retargeted and rendered frames"
+        );
     }
 }
