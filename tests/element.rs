@@ -340,21 +340,11 @@ fn properties_change_while_playing() {
         Some(d) => common::decode(&common::talking_face(&d), "format=I420", 0, 100),
         None => {
             eprintln!("no face data: changing properties over test patterns");
-            let p = gst::parse::launch("videotestsrc num-buffers=100 ! video/x-raw,format=I420,width=320,height=240 ! appsink name=s sync=false").unwrap().downcast::<gst::Pipeline>().unwrap();
-            let s = p
-                .by_name("s")
-                .unwrap()
-                .downcast::<gst_app::AppSink>()
-                .unwrap();
-            p.set_state(gst::State::Playing).unwrap();
-            let mut v = Vec::new();
-            let mut caps = None;
-            while let Ok(smp) = s.pull_sample() {
-                caps = smp.caps().map(|c| c.to_owned());
-                v.push(smp.buffer().unwrap().copy_deep().unwrap());
-            }
-            p.set_state(gst::State::Null).unwrap();
-            (caps.unwrap(), v)
+            common::capture(
+                "videotestsrc num-buffers=100 ! video/x-raw,format=I420,width=320,height=240",
+                0,
+                100,
+            )
         }
     };
     let mut h = harness(&[]);
@@ -558,31 +548,14 @@ fn a_face_partly_outside_the_frame_is_clamped() {
     let data = require_data!();
     let video = common::talking_face(&data);
     // The face shifted so that its right half leaves the frame.
-    let (caps, buffers) = {
-        common::init_gst();
-        let p = gst::parse::launch(&format!(
-            "filesrc location=\"{}\" ! decodebin ! videoconvert ! videobox left=-120 right=120 ! video/x-raw,format=BGRx ! appsink name=s sync=false",
+    let (caps, buffers) = common::capture(
+        &format!(
+            "filesrc location=\"{}\" ! decodebin ! videoconvert ! videobox left=-120 right=120 ! video/x-raw,format=BGRx",
             video.display()
-        ))
-        .unwrap()
-        .downcast::<gst::Pipeline>()
-        .unwrap();
-        let s = p
-            .by_name("s")
-            .unwrap()
-            .downcast::<gst_app::AppSink>()
-            .unwrap();
-        p.set_state(gst::State::Playing).unwrap();
-        let mut v = Vec::new();
-        let mut caps = None;
-        while v.len() < 40 {
-            let smp = s.pull_sample().unwrap();
-            caps = smp.caps().map(|c| c.to_owned());
-            v.push(smp.buffer().unwrap().copy_deep().unwrap());
-        }
-        p.set_state(gst::State::Null).unwrap();
-        (caps.unwrap(), v)
-    };
+        ),
+        0,
+        40,
+    );
     let mut h = harness(&[]);
     h.set_src_caps(caps);
     let pairs = pump(&mut h, &buffers);

@@ -98,8 +98,8 @@ fn tracked_frames_allocate_nothing() {
         frame(5, &mut tracker, &mut rendered[5]);
         ALLOCATIONS.store(0, Ordering::Relaxed);
         ON.with(|c| c.set(true));
-        for k in 6..frames.len() {
-            let s = frame(k, &mut tracker, &mut rendered[k]);
+        for (k, out) in rendered.iter_mut().enumerate().skip(6) {
+            let s = frame(k, &mut tracker, out);
             assert_eq!(s, TrackState::Tracking);
         }
         ON.with(|c| c.set(false));

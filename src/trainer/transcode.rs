@@ -11,6 +11,8 @@ use std::time::Instant;
 use gst::prelude::*;
 use serde::Serialize;
 
+use super::video::appsink_pipeline;
+
 /// What a transcode measured.
 #[derive(Clone, Debug, Serialize)]
 pub struct TranscodeReport {
@@ -31,17 +33,10 @@ fn quote(p: &Path) -> String {
 
 /// The width and height of the first decoded frame of `input`.
 fn probe_size(input: &Path) -> Result<(u32, u32), String> {
-    let pipeline = gst::parse::launch(&format!(
+    let (pipeline, sink) = appsink_pipeline(&format!(
         "filesrc location={} ! decodebin ! videoconvert ! appsink name=sink sync=false max-buffers=1",
         quote(input)
-    ))
-    .map_err(|e| format!("cannot build the probing pipeline: {e}"))?
-    .downcast::<gst::Pipeline>()
-    .map_err(|_| "not a pipeline".to_string())?;
-    let sink = pipeline
-        .by_name("sink")
-        .and_then(|s| s.downcast::<gst_app::AppSink>().ok())
-        .ok_or("no appsink")?;
+    ))?;
     pipeline
         .set_state(gst::State::Playing)
         .map_err(|e| format!("cannot play {}: {e}", input.display()))?;

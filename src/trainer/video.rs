@@ -141,20 +141,26 @@ pub struct VideoEval<'a> {
     pub frames: Option<(u64, u64)>,
 }
 
-/// Decodes `video` to grey frames and hands each to `f(index, view, pts seconds)`.
-pub fn decode_grey(video: &Path, mut f: impl FnMut(u64, &ImageView, f64)) -> Result<u64, String> {
+/// The pipeline `description` (GStreamer initialized) and its appsink named `sink`.
+pub fn appsink_pipeline(description: &str) -> Result<(gst::Pipeline, gst_app::AppSink), String> {
     gst::init().map_err(|e| e.to_string())?;
-    let pipeline = gst::parse::launch(&format!(
-        "filesrc location=\"{}\" ! decodebin ! videoconvert ! video/x-raw,format=GRAY8 ! appsink name=sink sync=false",
-        video.display().to_string().replace('"', "\\\"")
-    ))
-    .map_err(|e| format!("cannot build the decoding pipeline: {e}"))?
-    .downcast::<gst::Pipeline>()
-    .map_err(|_| "not a pipeline".to_string())?;
+    let pipeline = gst::parse::launch(description)
+        .map_err(|e| format!("cannot build the pipeline: {e}"))?
+        .downcast::<gst::Pipeline>()
+        .map_err(|_| "not a pipeline".to_string())?;
     let sink = pipeline
         .by_name("sink")
         .and_then(|s| s.downcast::<gst_app::AppSink>().ok())
-        .ok_or("no appsink")?;
+        .ok_or("the pipeline has no appsink named sink")?;
+    Ok((pipeline, sink))
+}
+
+/// Decodes `video` to grey frames and hands each to `f(index, view, pts seconds)`.
+pub fn decode_grey(video: &Path, mut f: impl FnMut(u64, &ImageView, f64)) -> Result<u64, String> {
+    let (pipeline, sink) = appsink_pipeline(&format!(
+        "filesrc location=\"{}\" ! decodebin ! videoconvert ! video/x-raw,format=GRAY8 ! appsink name=sink sync=false",
+        video.display().to_string().replace('"', "\\\"")
+    ))?;
     pipeline
         .set_state(gst::State::Playing)
         .map_err(|e| format!("cannot play {}: {e}", video.display()))?;

@@ -176,15 +176,25 @@ pub fn decode(
     skip: usize,
     count: usize,
 ) -> (gst::Caps, Vec<gst::Buffer>) {
+    capture(
+        &format!(
+            "filesrc location=\"{}\" ! decodebin ! videoconvert ! videoscale ! video/x-raw,{caps}",
+            video.display()
+        ),
+        skip,
+        count,
+    )
+}
+
+/// Buffers `skip..skip + count` (fewer if the stream ends) of the pipeline `launch`
+/// ending in raw video, and their caps.
+pub fn capture(launch: &str, skip: usize, count: usize) -> (gst::Caps, Vec<gst::Buffer>) {
     use gst::prelude::*;
     init_gst();
-    let pipeline = gst::parse::launch(&format!(
-        "filesrc location=\"{}\" ! decodebin ! videoconvert ! videoscale ! video/x-raw,{caps} ! appsink name=sink sync=false",
-        video.display()
-    ))
-    .unwrap()
-    .downcast::<gst::Pipeline>()
-    .unwrap();
+    let pipeline = gst::parse::launch(&format!("{launch} ! appsink name=sink sync=false"))
+        .unwrap()
+        .downcast::<gst::Pipeline>()
+        .unwrap();
     let sink = pipeline
         .by_name("sink")
         .unwrap()
@@ -205,5 +215,5 @@ pub fn decode(
         i += 1;
     }
     pipeline.set_state(gst::State::Null).unwrap();
-    (caps_out.expect("decoded at least one frame"), out)
+    (caps_out.expect("captured at least one frame"), out)
 }
