@@ -642,3 +642,59 @@ fn found_and_lost_messages() {
         assert_eq!(*n, if s == "tracking" { 136 } else { 0 });
     }
 }
+
+/// A flushing seek is a discontinuity: the track is dropped (a `searching` message on
+/// the first frame after it) and the face found again.
+#[test]
+fn a_flushing_seek_resets_the_track() {
+    let data = require_data!();
+    common::init_gst();
+    let p = gst::parse::launch(&format!(
+        "filesrc location=\"{}\" ! decodebin ! videoconvert ! facecompose name=fc ! fakesink sync=true",
+        common::talking_face(&data).display()
+    ))
+    .unwrap();
+    let bus = p.bus().unwrap();
+    let states = |bus: &gst::Bus, until: &str, secs: u64| -> Vec<String> {
+        let mut seen = Vec::new();
+        for m in bus.iter_timed(gst::ClockTime::from_seconds(secs)) {
+            match m.view() {
+                gst::MessageView::Element(e) => {
+                    if let Some(s) = e.structure().filter(|s| s.name() == "facecompose") {
+                        let st = s.get::<String>("state").unwrap();
+                        let done = st == until;
+                        seen.push(st);
+                        if done {
+                            break;
+                        }
+                    }
+                }
+                gst::MessageView::Error(e) => panic!("{}", e.error()),
+                _ => {}
+            }
+        }
+        seen
+    };
+    p.set_state(gst::State::Playing).unwrap();
+    assert_eq!(
+        states(&bus, "tracking", 10).last().map(String::as_str),
+        Some("tracking")
+    );
+    p.seek_simple(
+        gst::SeekFlags::FLUSH | gst::SeekFlags::KEY_UNIT,
+        gst::ClockTime::from_seconds(60),
+    )
+    .unwrap();
+    let after = states(&bus, "tracking", 10);
+    assert_eq!(
+        after.first().map(String::as_str),
+        Some("searching"),
+        "{after:?}"
+    );
+    assert_eq!(
+        after.last().map(String::as_str),
+        Some("tracking"),
+        "{after:?}"
+    );
+    p.set_state(gst::State::Null).unwrap();
+}

@@ -182,8 +182,19 @@ struct Engine {
 
 impl Engine {
     fn new(bundle: Arc<Bundle>, names: &Names, tuning: &Tuning) -> Result<Engine, String> {
-        check_names(&bundle, names)?;
         let fitters = Tracker::fitters(&bundle);
+        Engine::with_fitters(bundle, fitters, names, tuning)
+    }
+
+    /// An engine over fitters already made for `bundle` (building them costs tens of
+    /// milliseconds per identity).
+    fn with_fitters(
+        bundle: Arc<Bundle>,
+        fitters: Vec<(String, Arc<Fitter>)>,
+        names: &Names,
+        tuning: &Tuning,
+    ) -> Result<Engine, String> {
+        check_names(&bundle, names)?;
         let tracker =
             Tracker::with_fitters(&bundle, &fitters, &names.identity, tracker_options(tuning))?;
         let retargeters = Engine::retargeters(&bundle, names, tuning)?;
@@ -999,7 +1010,16 @@ impl VideoFilterImpl for FaceCompose {
         let bundle = lock(&self.bundle)
             .clone()
             .ok_or_else(|| gst::loggable_error!(CAT, "caps set before the element started"))?;
-        let engine = Engine::new(bundle, &names, &tuning).map_err(|e| {
+        // New caps keep the fitters of the bundle in use.
+        let fitters = lock(&self.state)
+            .as_ref()
+            .filter(|st| Arc::ptr_eq(&st.engine.bundle, &bundle))
+            .map(|st| st.engine.fitters.clone());
+        let engine = match fitters {
+            Some(f) => Engine::with_fitters(bundle, f, &names, &tuning),
+            None => Engine::new(bundle, &names, &tuning),
+        }
+        .map_err(|e| {
             gst::element_imp_error!(self, gst::LibraryError::Settings, ("{}", e));
             gst::loggable_error!(CAT, "{}", e)
         })?;
