@@ -49,13 +49,7 @@ pub fn default_bundle() -> Result<Arc<Bundle>, String> {
 
 /// The default donors, in [`Component::ALL`] order: a visible composition from four of
 /// the embedded bundle's single-photo donors.
-pub const DEFAULT_DONORS: [&str; 5] = [
-    "big-eyes",
-    "big-eyes",
-    "long-nose",
-    "wide-mouth",
-    "round-face",
-];
+pub const DEFAULT_DONORS: [&str; 5] = ["big-eyes", "big-eyes", "long-nose", "takeo", "round-face"];
 const DEFAULT_IDENTITY: &str = "auto";
 const DEFAULT_STRENGTH: f64 = 1.0;
 const DEFAULT_DETECTION_INTERVAL_MS: u32 = 100;
