@@ -57,7 +57,7 @@ impl Plane<'_> {
 pub const RING_POINTS: usize = 20;
 /// How far out the ring sits, as a multiple of the face's extent from its center in each
 /// direction.
-const RING_SCALE: f32 = 1.6;
+const RING_SCALE: f32 = 1.35;
 /// A synthesized triangle must keep at least this fraction of its tracked area with the
 /// same orientation.
 const FOLD_MARGIN: f32 = 0.1;

@@ -839,49 +839,10 @@ fn process(
         let Ok(data) = frame.plane_data(0) else {
             return TrackState::Searching;
         };
-        let view = match state.luma_source {
-            Luma::Direct { pixel_stride } => {
-                ImageView::new(data, width, height, stride0, pixel_stride)
-            }
-            Luma::FromRgb { pixel_stride, rgb } => {
-                state.luma.resize(width * height, 0);
-                for y in 0..height {
-                    let row = &data[y * stride0..];
-                    for (x, o) in state.luma[y * width..(y + 1) * width]
-                        .iter_mut()
-                        .enumerate()
-                    {
-                        let p = &row[x * pixel_stride..];
-                        *o = planes::grey(p[rgb[0]], p[rgb[1]], p[rgb[2]]);
-                    }
-                }
-                ImageView::new(&state.luma, width, height, width, 1)
-            }
-            Luma::Copy {
-                pixel_stride,
-                offset,
-            } => {
-                state.luma.resize(width * height, 0);
-                for y in 0..height {
-                    let row = &data[y * stride0..];
-                    for (x, o) in state.luma[y * width..(y + 1) * width]
-                        .iter_mut()
-                        .enumerate()
-                    {
-                        *o = row[x * pixel_stride + offset];
-                    }
-                }
-                ImageView::new(&state.luma, width, height, width, 1)
-            }
-        };
-        let Ok(view) = view else {
-            return TrackState::Searching;
-        };
-        let engine = &mut state.engine;
-        // While searching, detect every `detection-interval`; while tracking, every
-        // `redetection-interval`, to catch a track that drifts off the face.
-        let searching = engine.tracker.needs_detection();
-        let boxes: Option<Vec<FaceBox>> = state.detection.take_result().map(|(b, _)| b);
+        // While a face is tracked and no detection is due, only the luma around it is
+        // needed (the fitter samples nowhere else): RGB and UYVY frames convert that
+        // region only.
+        let searching = state.engine.tracker.needs_detection();
         let interval_ms = if searching {
             state.tuning.detection_interval_ms
         } else {
@@ -891,8 +852,56 @@ fn process(
         let due = (searching || interval_ms > 0)
             && state
                 .last_request
-                .is_none_or(|t| time - t >= interval || time < t);
-        if due && !state.detection.busy() && state.detection.request(&view, time) {
+                .is_none_or(|t| time - t >= interval || time < t)
+            && !state.detection.busy();
+        let region = if searching || due || state.luma.len() != width * height {
+            (0, 0, width, height)
+        } else {
+            face_region(state.engine.tracker.shape(), width, height)
+        };
+        let view = match state.luma_source {
+            Luma::Direct { pixel_stride } => {
+                ImageView::new(data, width, height, stride0, pixel_stride)
+            }
+            Luma::FromRgb { pixel_stride, rgb } => {
+                fill_luma(
+                    &mut state.luma,
+                    data,
+                    stride0,
+                    width,
+                    height,
+                    region,
+                    |x, row| {
+                        let p = &row[x * pixel_stride..];
+                        planes::grey(p[rgb[0]], p[rgb[1]], p[rgb[2]])
+                    },
+                );
+                ImageView::new(&state.luma, width, height, width, 1)
+            }
+            Luma::Copy {
+                pixel_stride,
+                offset,
+            } => {
+                fill_luma(
+                    &mut state.luma,
+                    data,
+                    stride0,
+                    width,
+                    height,
+                    region,
+                    |x, row| row[x * pixel_stride + offset],
+                );
+                ImageView::new(&state.luma, width, height, width, 1)
+            }
+        };
+        let Ok(view) = view else {
+            return TrackState::Searching;
+        };
+        let engine = &mut state.engine;
+        // While searching, detect every `detection-interval`; while tracking, every
+        // `redetection-interval`, to catch a track that drifts off the face.
+        let boxes: Option<Vec<FaceBox>> = state.detection.take_result().map(|(b, _)| b);
+        if due && state.detection.request(&view, time) {
             state.last_request = Some(time);
         }
         engine.tracker.step(&view, time, boxes.as_deref())
@@ -945,6 +954,46 @@ fn process(
     }
     state.synthesized = synthesized;
     st
+}
+
+/// The region around a tracked shape that the fitter may sample: its bounding box grown
+/// by 3/4 of its larger side on each side, clamped to the frame; `(x0, y0, x1, y1)`.
+fn face_region(shape: &[Vec2], width: usize, height: usize) -> (usize, usize, usize, usize) {
+    if shape.is_empty() {
+        return (0, 0, width, height);
+    }
+    let b = FaceBox::of_points(shape);
+    let m = 0.75 * b.width.max(b.height);
+    let clamp = |v: f32, max: usize| (v.max(0.0) as usize).min(max);
+    (
+        clamp(b.x - m, width),
+        clamp(b.y - m, height),
+        clamp(b.x + b.width + m + 1.0, width),
+        clamp(b.y + b.height + m + 1.0, height),
+    )
+}
+
+/// Fills `region` of the packed `width × height` luma buffer from the frame rows of
+/// `data` (`stride` apart) with `f(x, row)`; sizes the buffer first.
+fn fill_luma(
+    luma: &mut Vec<u8>,
+    data: &[u8],
+    stride: usize,
+    width: usize,
+    height: usize,
+    (x0, y0, x1, y1): (usize, usize, usize, usize),
+    f: impl Fn(usize, &[u8]) -> u8,
+) {
+    luma.resize(width * height, 0);
+    for y in y0..y1.min(height) {
+        let row = &data[y * stride..];
+        for (x, o) in luma[y * width + x0..y * width + x1.min(width)]
+            .iter_mut()
+            .enumerate()
+        {
+            *o = f(x0 + x, row);
+        }
+    }
 }
 
 fn draw_overlay(

@@ -97,10 +97,15 @@ pub fn layout(format: VideoFormat) -> Option<(&'static [PlaneLayout], Luma)> {
         s[a] = (a, A);
         s
     }
-    static RGBX: [PlaneLayout; 1] = [packed(4, &rgb4(0, 1, 2, 3))];
-    static BGRX: [PlaneLayout; 1] = [packed(4, &rgb4(2, 1, 0, 3))];
-    static XRGB: [PlaneLayout; 1] = [packed(4, &rgb4(1, 2, 3, 0))];
-    static XBGR: [PlaneLayout; 1] = [packed(4, &rgb4(3, 2, 1, 0))];
+    // With alpha, all four samples are warped; the padding byte of the x formats is not.
+    static RGBA: [PlaneLayout; 1] = [packed(4, &rgb4(0, 1, 2, 3))];
+    static BGRA: [PlaneLayout; 1] = [packed(4, &rgb4(2, 1, 0, 3))];
+    static ARGB: [PlaneLayout; 1] = [packed(4, &rgb4(1, 2, 3, 0))];
+    static ABGR: [PlaneLayout; 1] = [packed(4, &rgb4(3, 2, 1, 0))];
+    static RGBX: [PlaneLayout; 1] = [packed(4, &[(0, R), (1, G), (2, B)])];
+    static BGRX: [PlaneLayout; 1] = [packed(4, &[(0, B), (1, G), (2, R)])];
+    static XRGB: [PlaneLayout; 1] = [packed(4, &[(1, R), (2, G), (3, B)])];
+    static XBGR: [PlaneLayout; 1] = [packed(4, &[(1, B), (2, G), (3, R)])];
     static RGB: [PlaneLayout; 1] = [packed(3, &[(0, R), (1, G), (2, B)])];
     static BGR: [PlaneLayout; 1] = [packed(3, &[(0, B), (1, G), (2, R)])];
     static I420: [PlaneLayout; 3] = [
@@ -146,10 +151,14 @@ pub fn layout(format: VideoFormat) -> Option<(&'static [PlaneLayout], Luma)> {
         rgb: [r, g, b],
     };
     Some(match format {
-        VideoFormat::Rgbx | VideoFormat::Rgba => (&RGBX[..], rgb(4, 0, 1, 2)),
-        VideoFormat::Bgrx | VideoFormat::Bgra => (&BGRX[..], rgb(4, 2, 1, 0)),
-        VideoFormat::Xrgb | VideoFormat::Argb => (&XRGB[..], rgb(4, 1, 2, 3)),
-        VideoFormat::Xbgr | VideoFormat::Abgr => (&XBGR[..], rgb(4, 3, 2, 1)),
+        VideoFormat::Rgbx => (&RGBX[..], rgb(4, 0, 1, 2)),
+        VideoFormat::Rgba => (&RGBA[..], rgb(4, 0, 1, 2)),
+        VideoFormat::Bgrx => (&BGRX[..], rgb(4, 2, 1, 0)),
+        VideoFormat::Bgra => (&BGRA[..], rgb(4, 2, 1, 0)),
+        VideoFormat::Xrgb => (&XRGB[..], rgb(4, 1, 2, 3)),
+        VideoFormat::Argb => (&ARGB[..], rgb(4, 1, 2, 3)),
+        VideoFormat::Xbgr => (&XBGR[..], rgb(4, 3, 2, 1)),
+        VideoFormat::Abgr => (&ABGR[..], rgb(4, 3, 2, 1)),
         VideoFormat::Rgb => (&RGB[..], rgb(3, 0, 1, 2)),
         VideoFormat::Bgr => (&BGR[..], rgb(3, 2, 1, 0)),
         VideoFormat::I420 => (&I420[..], direct1),
