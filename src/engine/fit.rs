@@ -117,6 +117,8 @@ pub struct FitWorkspace {
     b: Vec<f32>,
     coeffs: Vec<f32>,
     params: Vec<f32>,
+    /// Each mesh triangle's corners on the current shape, in the octave's pixels.
+    corners: Vec<[Vec2; 3]>,
 }
 
 /// Whether `pose` is still near `start`: within half to twice its scale, its center
@@ -485,11 +487,19 @@ impl Fitter {
         let f = 1.0 / (1u32 << o) as f32;
         ws.warped.resize(frame.len(), 0.0);
         ws.error.resize(frame.len(), 0.0);
+        // The corners once per triangle, already in the octave's pixels (the map to the
+        // octave is affine, so it commutes with the barycentric combination).
+        ws.corners.clear();
+        ws.corners.extend(
+            self.mesh.triangles.iter().map(|t| {
+                t.map(|i| (ws.shape[i as usize] + Vec2::splat(0.5)) * f - Vec2::splat(0.5))
+            }),
+        );
         let mut sum = 0.0f32;
         let mut sum2 = 0.0f32;
         for (i, px) in frame.pixels.iter().enumerate() {
-            let p = frame.locate(px, &self.mesh, &ws.shape);
-            let q = (p + Vec2::splat(0.5)) * f - Vec2::splat(0.5);
+            let [a, b, c] = ws.corners[px.triangle as usize];
+            let q = a * px.weights[0] + b * px.weights[1] + c * px.weights[2];
             let g = view.sample1(q.x, q.y) / 255.0;
             ws.warped[i] = g;
             ws.error[i] = g - level.template[i];

@@ -34,7 +34,9 @@
 //! - `overlay`: `none`, `tracked`, `synthesized` (landmarks), `mesh`.
 //! - `post-messages`: post a `facecompose` element message on every frame, not only when
 //!   a face is found or lost.
-//! - `detection-interval`, `loss-threshold`, `smoothing`: tracker tuning.
+//! - `detection-interval`, `redetection-interval`, `loss-threshold`, `smoothing`:
+//!   tracker tuning (while tracking, a detection every `redetection-interval` checks the
+//!   track for drift and re-acquires a track that left the face).
 //! - Read-only `tracking` and `residual`: the tracker's state after the last frame.
 //!
 //! ## Signals
