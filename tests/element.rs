@@ -698,3 +698,60 @@ fn a_flushing_seek_resets_the_track() {
     );
     p.set_state(gst::State::Null).unwrap();
 }
+
+/// With `post-messages`, every frame posts its message, found or not.
+#[test]
+fn post_messages_posts_every_frame() {
+    let data = require_data!();
+    let (caps, frames) = common::decode(&common::talking_face(&data), "format=NV12", 0, 20);
+    let mut h = harness(&[("post-messages", "true")]);
+    h.set_src_caps(caps);
+    let bus = gst::Bus::new();
+    h.element().unwrap().set_bus(Some(&bus));
+    pump(&mut h, &frames);
+    let messages: Vec<String> = std::iter::from_fn(|| bus.pop())
+        .filter_map(|m| match m.view() {
+            gst::MessageView::Element(e) => e
+                .structure()
+                .filter(|s| s.name() == "facecompose")
+                .map(|s| s.get::<String>("state").unwrap()),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(messages.len(), frames.len(), "{messages:?}");
+    assert!(messages.iter().any(|s| s == "searching"));
+    assert!(messages.iter().any(|s| s == "tracking"));
+}
+
+/// `overlay` draws the tracked landmarks (green) or the synthesized ones (magenta) where
+/// the meta says they are.
+#[test]
+fn overlay_draws_the_landmarks() {
+    let data = require_data!();
+    let (caps, frames) = common::decode(&common::talking_face(&data), "format=RGB", 0, 20);
+    let info = gst_video::VideoInfo::from_caps(&caps).unwrap();
+    for (overlay, field, colour) in [
+        ("tracked", "landmarks", [0u8, 255, 0]),
+        ("synthesized", "synthesized", [255, 0, 255]),
+    ] {
+        let mut h = harness(&[("overlay", overlay)]);
+        h.set_src_caps(caps.clone());
+        let (_, out) = pump(&mut h, &frames)
+            .into_iter()
+            .rev()
+            .find(|(_, o)| face_meta(o).is_some())
+            .expect("a tracked frame");
+        let (_, params) = face_meta(&out).unwrap();
+        let map = out.map_readable().unwrap();
+        let stride = info.stride()[0] as usize;
+        let pts = points(&params, field);
+        let hits = pts
+            .chunks_exact(2)
+            .filter(|p| {
+                let (x, y) = (p[0].round() as usize, p[1].round() as usize);
+                map[y * stride + 3 * x..y * stride + 3 * x + 3] == colour
+            })
+            .count();
+        assert!(hits >= 60, "{overlay}: {hits} of 68 landmarks drawn");
+    }
+}
