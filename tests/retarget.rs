@@ -127,6 +127,12 @@ fn generic_tracking_estimates_the_neutral_online() {
         "without the estimate the identity leaks: {leak} px"
     );
 
+    // New donors for the same person keep the estimate.
+    let other: Donors = Component::ALL.map(|_| Some("big-eyes".to_string()));
+    let mut renamed = Retargeter::new(&b, "generic", &other).unwrap();
+    renamed.adopt_neutral(&generic);
+    assert!(renamed.neutral().is_complete());
+
     // Calibrating again starts over from the next frames.
     generic.calibrate();
     assert_eq!(generic.neutral().frames(), 0);

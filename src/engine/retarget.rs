@@ -230,6 +230,13 @@ impl Retargeter {
         &self.neutral
     }
 
+    /// Takes over `other`'s neutral estimate (the same person, new donors).
+    pub fn adopt_neutral(&mut self, other: &Retargeter) {
+        if other.neutral.estimate.len() == self.neutral.estimate.len() {
+            self.neutral = other.neutral.clone();
+        }
+    }
+
     /// Starts the neutral estimate again (a new track, or the `calibrate` request).
     pub fn calibrate(&mut self) {
         self.neutral.restart();

@@ -236,7 +236,11 @@ impl Engine {
             return Ok(true);
         }
         check_names(&bundle, names)?;
-        let retargeters = Engine::retargeters(&bundle, names, tuning)?;
+        let mut retargeters = Engine::retargeters(&bundle, names, tuning)?;
+        // New donors, same person: the neutral estimated so far still holds.
+        for ((_, new), (_, old)) in retargeters.iter_mut().zip(&self.retargeters) {
+            new.adopt_neutral(old);
+        }
         let reset = names.identity != self.names.identity;
         if reset {
             self.tracker = Tracker::with_fitters(
