@@ -4,28 +4,62 @@
 use glam::Vec2;
 
 use super::scheme::{Component, Scheme};
-use super::shape::centroid;
 
-/// The points of component `c` of `shape` (bare face: jaw then the centers of
-/// [`Component::FEATURES`]), and their center.
-pub fn component_points(scheme: &Scheme, shape: &[Vec2], c: Component) -> (Vec<Vec2>, Vec2) {
-    let mut pts: Vec<Vec2> = scheme.points(c).iter().map(|&i| shape[i]).collect();
+/// The center of component `c` of `shape`: the centroid of its points (bare face: of the
+/// jaw points then the centers of [`Component::FEATURES`]), summed in f64 as
+/// [`centroid`](super::shape::centroid) does. Allocates nothing.
+pub fn component_center(scheme: &Scheme, shape: &[Vec2], c: Component) -> Vec2 {
+    let (mut sx, mut sy, mut n) = (0.0f64, 0.0f64, 0usize);
+    for &i in scheme.points(c) {
+        sx += shape[i].x as f64;
+        sy += shape[i].y as f64;
+        n += 1;
+    }
     if c == Component::BareFace {
         for f in Component::FEATURES {
-            let fp: Vec<Vec2> = scheme.points(f).iter().map(|&i| shape[i]).collect();
-            pts.push(centroid(&fp));
+            let p = component_center(scheme, shape, f);
+            sx += p.x as f64;
+            sy += p.y as f64;
+            n += 1;
         }
     }
-    let center = centroid(&pts);
-    (pts, center)
+    if n == 0 {
+        return Vec2::ZERO;
+    }
+    Vec2::new((sx / n as f64) as f32, (sy / n as f64) as f32)
+}
+
+/// Component `c` of `shape` centered on its center, as `(x1, y1, …)` in the first
+/// `2 · scheme.component_len(c)` values of `out` (bare face: the jaw, then the feature
+/// centers); returns the center. Allocates nothing.
+pub fn centered_component_into(
+    scheme: &Scheme,
+    shape: &[Vec2],
+    c: Component,
+    out: &mut [f32],
+) -> Vec2 {
+    let center = component_center(scheme, shape, c);
+    let idx = scheme.points(c);
+    for (k, &i) in idx.iter().enumerate() {
+        let p = shape[i] - center;
+        out[2 * k] = p.x;
+        out[2 * k + 1] = p.y;
+    }
+    if c == Component::BareFace {
+        for (m, f) in Component::FEATURES.iter().enumerate() {
+            let p = component_center(scheme, shape, *f) - center;
+            out[2 * (idx.len() + m)] = p.x;
+            out[2 * (idx.len() + m) + 1] = p.y;
+        }
+    }
+    center
 }
 
 /// Component `c` of `shape` centered on its center, as `(x1, y1, …)`.
 pub fn centered_component(scheme: &Scheme, shape: &[Vec2], c: Component) -> Vec<f64> {
-    let (pts, center) = component_points(scheme, shape, c);
-    pts.iter()
-        .flat_map(|p| [(p.x - center.x) as f64, (p.y - center.y) as f64])
-        .collect()
+    let mut out = vec![0.0f32; 2 * scheme.component_len(c)];
+    centered_component_into(scheme, shape, c, &mut out);
+    out.into_iter().map(f64::from).collect()
 }
 
 #[cfg(test)]

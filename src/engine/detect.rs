@@ -40,11 +40,16 @@ impl FaceBox {
     /// Of `faces`, the one that overlaps this (ground-truth) box most, if its IoU is at
     /// least 0.3: the detection that found this face.
     pub fn best_match(&self, faces: &[FaceBox]) -> Option<FaceBox> {
+        self.best_overlap(faces, 0.3)
+    }
+
+    /// Of `faces`, the one that overlaps this box most, if its IoU is at least `min_iou`.
+    pub fn best_overlap(&self, faces: &[FaceBox], min_iou: f32) -> Option<FaceBox> {
         faces
             .iter()
             .copied()
             .max_by(|a, b| a.iou(self).total_cmp(&b.iou(self)))
-            .filter(|b| b.iou(self) >= 0.3)
+            .filter(|b| b.iou(self) >= min_iou)
     }
 
     /// Intersection over union.

@@ -9,8 +9,8 @@
 //! - `ΔP = Φ^newᵀ · ΔF`: the expression in the donor's eigen-shapes (eq. 7, right);
 //! - `F^new_φ = S^new_φ,0 + Φ^new · ΔP` (eq. 8).
 //!
-//! The bare face (jaw plus the four feature centers) is retargeted first; its result
-//! gives the jaw and the centers at which the four features are placed. The tracked
+//! The bare face (jaw plus the four feature centers) is retargeted like the others; its
+//! result gives the jaw and the centers at which the four features are placed. The tracked
 //! global similarity `N(·; q)` (the least-squares similarity of the bundle's reference
 //! onto the tracked shape) takes the result back to the image. When the generic model
 //! tracks, `S^tr_φ,0` is the tracked person's own neutral, estimated online
@@ -25,6 +25,7 @@
 use glam::Vec2;
 use nalgebra::DMatrix;
 
+use super::component::centered_component_into;
 use super::model::{Bundle, GENERIC};
 use super::scheme::{Component, Scheme};
 use super::shape::Similarity;
@@ -142,7 +143,7 @@ pub struct Retargeter {
 
 /// Number of values of component `c` in a row (bare face: jaw plus four centers).
 fn component_values(scheme: &Scheme, c: Component) -> usize {
-    2 * (scheme.points(c).len() + if c == Component::BareFace { 4 } else { 0 })
+    2 * scheme.component_len(c)
 }
 
 impl Retargeter {
@@ -242,41 +243,13 @@ impl Retargeter {
         self.neutral.restart();
     }
 
-    /// Cuts the tracked shape (normalized frame) into centered components: fills
-    /// `self.row` and `self.centers` (features first, so the bare face finds their
-    /// centers).
+    /// Cuts the tracked shape (normalized frame) into centered components, as training
+    /// cut them: fills `self.row` and `self.centers`.
     fn cut(&mut self) {
         for c in Component::ALL {
-            let off = self.offsets[c.index()];
-            let idx = self.scheme.points(c);
-            let mut center = Vec2::ZERO;
-            let mut n = 0.0;
-            for &i in idx {
-                center += self.normalized[i];
-                n += 1.0;
-            }
-            if c == Component::BareFace {
-                for f in Component::FEATURES {
-                    center += self.centers[f.index()];
-                    n += 1.0;
-                }
-            }
-            center /= n;
-            let row = &mut self.row[off..self.offsets[c.index() + 1]];
-            for (k, &i) in idx.iter().enumerate() {
-                let p = self.normalized[i] - center;
-                row[2 * k] = p.x;
-                row[2 * k + 1] = p.y;
-            }
-            if c == Component::BareFace {
-                let base = 2 * idx.len();
-                for (k, f) in Component::FEATURES.iter().enumerate() {
-                    let p = self.centers[f.index()] - center;
-                    row[base + 2 * k] = p.x;
-                    row[base + 2 * k + 1] = p.y;
-                }
-            }
-            self.centers[c.index()] = center;
+            let (a, b) = (self.offsets[c.index()], self.offsets[c.index() + 1]);
+            self.centers[c.index()] =
+                centered_component_into(&self.scheme, &self.normalized, c, &mut self.row[a..b]);
         }
     }
 

@@ -145,6 +145,10 @@ pub const DRIFT_SCALE: f32 = 1.3;
 /// detection's has drifted.
 pub const DRIFT_SHIFT: f32 = 0.3;
 
+/// A detection is of the tracked face when its IoU with the tracked shape's box is more
+/// than 0.05 (the smallest f32 above it, as `best_overlap` takes an inclusive bound).
+const DRIFT_MIN_IOU: f32 = f32::from_bits(0.05f32.to_bits() + 1);
+
 /// The largest number of pyramid octaves kept.
 const OCTAVES: usize = 6;
 
@@ -366,14 +370,10 @@ impl Tracker {
             return false;
         }
         let tracked = FaceBox::of_points(&self.fit.shape);
-        let Some(d) = detections
-            .iter()
-            .filter(|d| d.iou(&tracked) > 0.05)
-            .max_by(|a, b| a.iou(&tracked).total_cmp(&b.iou(&tracked)))
-        else {
+        let Some(d) = tracked.best_overlap(detections, DRIFT_MIN_IOU) else {
             return false;
         };
-        let p = self.box_to_pose.pose(d);
+        let p = self.box_to_pose.pose(&d);
         let ratio = (self.fit.pose.scale() / p.scale()) as f32;
         let shift = Vec2::new(
             (self.fit.pose.tx - p.tx) as f32,

@@ -843,9 +843,8 @@ fn process(
         let Ok(data) = frame.plane_data(0) else {
             return TrackState::Searching;
         };
-        // While a face is tracked and no detection is due, only the luma around it is
-        // needed (the fitter samples nowhere else): RGB and UYVY frames convert that
-        // region only.
+        // While searching, detect every `detection-interval`; while tracking, every
+        // `redetection-interval`, to catch a track that drifts off the face.
         let searching = state.engine.tracker.needs_detection();
         let interval_ms = if searching {
             state.tuning.detection_interval_ms
@@ -858,6 +857,9 @@ fn process(
                 .last_request
                 .is_none_or(|t| time - t >= interval || time < t)
             && !state.detection.busy();
+        // While a face is tracked and no detection is due, only the luma around it is
+        // needed (the fitter samples nowhere else): RGB and UYVY frames convert that
+        // region only.
         let region = if searching || due || state.luma.len() != width * height {
             (0, 0, width, height)
         } else {
@@ -902,8 +904,6 @@ fn process(
             return TrackState::Searching;
         };
         let engine = &mut state.engine;
-        // While searching, detect every `detection-interval`; while tracking, every
-        // `redetection-interval`, to catch a track that drifts off the face.
         let boxes: Option<Vec<FaceBox>> = state.detection.take_result().map(|(b, _)| b);
         if due && state.detection.request(&view, time) {
             state.last_request = Some(time);

@@ -11,7 +11,7 @@ use std::time::Instant;
 use gst::prelude::*;
 use serde::Serialize;
 
-use super::video::appsink_pipeline;
+use super::video::{appsink_pipeline, bus_error};
 
 /// What a transcode measured.
 #[derive(Clone, Debug, Serialize)]
@@ -167,16 +167,6 @@ pub fn transcode(
         width,
         height,
     })
-}
-
-/// The first error message on the pipeline's bus, if any.
-fn bus_error(pipeline: &gst::Pipeline) -> Option<String> {
-    let bus = pipeline.bus()?;
-    bus.pop_filtered(&[gst::MessageType::Error])
-        .and_then(|m| match m.view() {
-            gst::MessageView::Error(e) => Some(e.error().to_string()),
-            _ => None,
-        })
 }
 
 /// One frame of a figure: its index, the input, the output, and the output's face meta

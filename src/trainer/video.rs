@@ -155,6 +155,16 @@ pub fn appsink_pipeline(description: &str) -> Result<(gst::Pipeline, gst_app::Ap
     Ok((pipeline, sink))
 }
 
+/// The first error message on the pipeline's bus, if any.
+pub fn bus_error(pipeline: &gst::Pipeline) -> Option<String> {
+    let bus = pipeline.bus()?;
+    bus.pop_filtered(&[gst::MessageType::Error])
+        .and_then(|m| match m.view() {
+            gst::MessageView::Error(e) => Some(e.error().to_string()),
+            _ => None,
+        })
+}
+
 /// Decodes `video` to grey frames and hands each to `f(index, view, pts seconds)`.
 pub fn decode_grey(video: &Path, mut f: impl FnMut(u64, &ImageView, f64)) -> Result<u64, String> {
     let (pipeline, sink) = appsink_pipeline(&format!(
@@ -193,13 +203,7 @@ pub fn decode_grey(video: &Path, mut f: impl FnMut(u64, &ImageView, f64)) -> Res
         f(index, &view, pts as f64 / 1e9);
         count += 1;
     };
-    let bus_error = pipeline.bus().and_then(|bus| {
-        bus.pop_filtered(&[gst::MessageType::Error])
-            .and_then(|m| match m.view() {
-                gst::MessageView::Error(e) => Some(e.error().to_string()),
-                _ => None,
-            })
-    });
+    let bus_error = bus_error(&pipeline);
     let _ = pipeline.set_state(gst::State::Null);
     if let Some(e) = bus_error {
         return Err(format!("{}: {e}", video.display()));
