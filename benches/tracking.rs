@@ -118,6 +118,15 @@ fn bench(c: &mut Criterion) {
             )
         })
     });
+    // The regressor from the box frame of a tracked face.
+    if let Some(regressor) = bundle.regressor.clone() {
+        let pose = facecompose::engine::shape::Similarity::align(&regressor.mean, &start.shape);
+        let mut ws = Default::default();
+        let mut shape = Vec::new();
+        c.bench_function("shape regression 640x480", |b| {
+            b.iter(|| regressor.predict_into(&views, &pose, &mut ws, &mut shape))
+        });
+    }
 }
 
 criterion_group!(benches, bench);

@@ -229,3 +229,73 @@ fn write_corpus() {
     std::fs::create_dir_all(&seeds).unwrap();
     std::fs::write(seeds.join("small.fcb"), &bytes).unwrap();
 }
+
+/// A small bundle with a box → shape regressor trained on its synthetic faces (the
+/// detector finds no face in them, so `train` would make none).
+fn bundle_with_regressor() -> Bundle {
+    use facecompose::engine::detect::{FaceBox, pose_from_landmark_box};
+    use facecompose::engine::image::Pyramid;
+    use facecompose::engine::regress::{RegressionOptions, RegressionSample, train};
+    let mut b = small_bundle();
+    let samples = common::synthetic_samples(12, 7);
+    let pyramids: Vec<Pyramid> = samples
+        .iter()
+        .map(|s| Pyramid::new(s.image.to_gray(), 3))
+        .collect();
+    let inputs: Vec<RegressionSample> = samples
+        .iter()
+        .zip(&pyramids)
+        .map(|(s, p)| RegressionSample {
+            pyramid: p.octaves.iter().map(|o| o.view()).collect(),
+            pose: pose_from_landmark_box(&b.reference, &FaceBox::of_points(&s.shape)),
+            truth: &s.shape,
+        })
+        .collect();
+    let options = RegressionOptions {
+        stages: 3,
+        trees: 4,
+        depth: 3,
+        features: 30,
+        oversampling: 3,
+        ..RegressionOptions::default()
+    };
+    let (r, report) = train(&inputs, &options, &|| ()).unwrap();
+    // Every stage explains some of what is left.
+    let residuals = &report.residual_per_stage;
+    assert!(
+        residuals.windows(2).all(|w| w[1] < w[0]),
+        "training residuals {residuals:?}"
+    );
+    b.regressor = Some(std::sync::Arc::new(r));
+    b
+}
+
+#[test]
+fn a_regressor_round_trips_and_its_indices_are_checked() {
+    let b = bundle_with_regressor();
+    let bytes = b.to_bytes();
+    let back = Bundle::from_bytes(&bytes).unwrap();
+    assert_eq!(
+        back, b,
+        "leaves are trained at the precision they are stored at"
+    );
+    assert_eq!(back.to_bytes(), bytes);
+
+    let mut bad = b.clone();
+    let r = std::sync::Arc::make_mut(bad.regressor.as_mut().unwrap());
+    r.stages[1].splits[9].a = 30;
+    let e = Bundle::from_bytes(&bad.to_bytes()).unwrap_err();
+    assert!(e.to_string().contains("regressor.pairs"), "{e}");
+
+    let mut bad = b.clone();
+    let r = std::sync::Arc::make_mut(bad.regressor.as_mut().unwrap());
+    r.stages[0].anchors[5] = 68;
+    let e = Bundle::from_bytes(&bad.to_bytes()).unwrap_err();
+    assert!(e.to_string().contains("regressor.anchors"), "{e}");
+
+    let mut bad = b.clone();
+    let r = std::sync::Arc::make_mut(bad.regressor.as_mut().unwrap());
+    r.stages[2].leaves[1] = f32::INFINITY;
+    let e = Bundle::from_bytes(&bad.to_bytes()).unwrap_err();
+    assert!(e.to_string().contains("regressor.leaves"), "{e}");
+}

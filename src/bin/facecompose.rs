@@ -14,6 +14,7 @@ use facecompose::engine::annotation::AnnotationFormat;
 use facecompose::engine::fit::FitOptions;
 use facecompose::engine::model::{Bundle, GENERIC, Identity};
 use facecompose::engine::scheme::Component;
+use facecompose::engine::track::TrackerOptions;
 use facecompose::engine::train::{IdentitySamples, Progress, train};
 use facecompose::trainer::eval::{normalized_error, reconstruct, summarize};
 use facecompose::trainer::manifest::{Skipped, expand, read_landmarks, read_manifest, read_set};
@@ -123,12 +124,21 @@ enum Eval {
         /// Whose AAM fits (default: generic).
         #[arg(long, default_value = GENERIC)]
         identity: String,
-        /// Iterations per pyramid level, at most (0: score the starting shape).
-        #[arg(long, default_value_t = FitOptions::default().max_iterations)]
-        iterations: u32,
-        /// Similarity-only iterations at the first level.
-        #[arg(long, default_value_t = FitOptions::default().pose_iterations)]
-        pose_iterations: u32,
+        /// Iterations per pyramid level, at most (0: score the starting shape; default:
+        /// the tracker's on acquisition from that start).
+        #[arg(long)]
+        iterations: Option<u32>,
+        /// Similarity-only iterations at the first level (default: the tracker's).
+        #[arg(long)]
+        pose_iterations: Option<u32>,
+        /// The pyramid level the fit starts at (default: the tracker's; from the box the
+        /// coarsest, from the regressor the finest).
+        #[arg(long)]
+        first_level: Option<usize>,
+        /// Where a fit starts: `regression` (the bundle's box → shape regressor, where it
+        /// has one) or `box` (the mean shape laid on the detector's box).
+        #[arg(long, value_enum, default_value_t = Start::Regression)]
+        start: Start,
         /// Only the images of DIR whose file name matches this glob.
         #[arg(long, default_value = "*")]
         pattern: String,
@@ -386,6 +396,14 @@ fn inspect(path: &Path, as_json: bool) -> Result<()> {
         "levels": bundle.levels,
         "generic": identity_json(&bundle, &bundle.generic),
         "identities": bundle.identities.iter().map(|i| identity_json(&bundle, i)).collect::<Vec<_>>(),
+        "box_to_pose": bundle.box_to_pose,
+        "regressor": bundle.regressor.as_deref().map(|r| json!({
+            "stages": r.stages.len(),
+            "trees": r.n_trees(),
+            "depth": r.depth,
+            "coefficients": r.n_coeffs(),
+            "images": r.images,
+        })),
         "training": bundle.training,
     });
     if as_json {
@@ -435,6 +453,17 @@ fn inspect(path: &Path, as_json: bool) -> Result<()> {
         );
     }
     println!("  (* = uses the generic basis)");
+    match bundle.regressor.as_deref() {
+        Some(r) => println!(
+            "  box → shape regressor: {} stages × {} trees of depth {}, {} coefficients, from {} images",
+            r.stages.len(),
+            r.n_trees(),
+            r.depth,
+            r.n_coeffs(),
+            r.images
+        ),
+        None => println!("  no box → shape regressor: fits start from the box's pose"),
+    }
     Ok(())
 }
 
@@ -573,26 +602,35 @@ fn eval_video(
     Ok(())
 }
 
+/// Where an image fit starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum Start {
+    Regression,
+    Box,
+}
+
 fn eval_images(
     bundle: &Path,
     dir: &Path,
     pattern: &str,
     identity: &str,
     options: &FitOptions,
+    regress: bool,
     as_json: bool,
 ) -> Result<()> {
     let b = Bundle::load(bundle)?;
-    let r = facecompose::trainer::eval::eval_images(&b, identity, dir, pattern, options)
+    let r = facecompose::trainer::eval::eval_images(&b, identity, dir, pattern, options, regress)
         .map_err(anyhow::Error::msg)?;
     if as_json {
         println!("{}", serde_json::to_string_pretty(&r)?);
         return Ok(());
     }
     println!(
-        "{} images ({} detected), '{}': NME mean {:.4}, median {:.4}, failures (>0.10) {:.1} %, AUC@0.08 {:.3}, {:.1} fits/s",
+        "{} images ({} detected), '{}' from the {}: NME mean {:.4}, median {:.4}, failures (>0.10) {:.1} %, AUC@0.08 {:.3}, {:.1} fits/s",
         r.images,
         r.detected,
         r.identity,
+        r.start,
         r.nme_mean,
         r.nme_median,
         100.0 * r.failure_rate,
@@ -730,16 +768,26 @@ fn run() -> Result<()> {
                     identity,
                     iterations,
                     pose_iterations,
+                    first_level,
+                    start,
                     pattern,
                     json,
                 },
         } => {
-            let options = FitOptions {
-                max_iterations: iterations,
-                pose_iterations,
-                ..FitOptions::default()
+            let regress = start == Start::Regression;
+            let tracker = TrackerOptions::default();
+            let base = if regress {
+                tracker.acquire_regressed
+            } else {
+                tracker.acquire
             };
-            eval_images(&bundle, &dir, &pattern, &identity, &options, json)
+            let options = FitOptions {
+                max_iterations: iterations.unwrap_or(base.max_iterations),
+                pose_iterations: pose_iterations.unwrap_or(base.pose_iterations),
+                first_level: first_level.or(base.first_level),
+                ..base
+            };
+            eval_images(&bundle, &dir, &pattern, &identity, &options, regress, json)
         }
         Command::Eval {
             what:

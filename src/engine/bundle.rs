@@ -32,9 +32,11 @@ use serde::{Deserialize, Serialize};
 
 use super::detect::BoxToPose;
 use super::frame::ReferenceFrame;
+use super::half;
 use super::mesh::{Mesh, signed_area2};
 use super::model::{Aam, AppearanceLevel, Bundle, ComponentAsm, GENERIC, Identity, ShapeModel};
 use super::pca::{LinearModel, orthonormality_error};
+use super::regress::{ShapeRegressor, Split, Stage};
 use super::scheme::{Component, Scheme};
 
 /// The file format this build writes and reads.
@@ -84,7 +86,22 @@ struct Header {
     /// Detector box → initial pose, when the trainer could measure it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     detector: Option<BoxToPose>,
+    /// The detector box → shape regressor's dimensions, when there is one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    regressor: Option<RegressorHeader>,
     training: serde_json::Value,
+}
+
+#[derive(Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RegressorHeader {
+    stages: usize,
+    trees: usize,
+    depth: u32,
+    features: usize,
+    coefficients: usize,
+    scale: f32,
+    images: u32,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -111,6 +128,14 @@ fn f32_tensor(shape: Vec<usize>, values: impl IntoIterator<Item = f32>) -> Tenso
     }
 }
 
+fn u32_tensor(shape: Vec<usize>, values: impl IntoIterator<Item = u32>) -> Tensor {
+    Tensor {
+        dtype: Dtype::U32,
+        shape,
+        bytes: values.into_iter().flat_map(u32::to_le_bytes).collect(),
+    }
+}
+
 fn points_tensor(points: &[Vec2]) -> Tensor {
     f32_tensor(
         vec![points.len(), 2],
@@ -134,6 +159,68 @@ fn add_linear(t: &mut BTreeMap<String, Tensor>, prefix: &str, m: &LinearModel, w
     t.insert(
         format!("{prefix}.eigenvalues"),
         f32_tensor(vec![m.eigenvalues.len()], m.eigenvalues.iter().copied()),
+    );
+}
+
+/// `regressor.*`: the mean and basis, and per stage (S), tree (T), split (2^d − 1) and
+/// leaf (2^d) the feature anchors and offsets, split pairs and thresholds, and leaf
+/// outputs.
+fn add_regressor(t: &mut BTreeMap<String, Tensor>, r: &ShapeRegressor) {
+    let (s, n_trees) = (r.stages.len(), r.n_trees());
+    let p = r.stages[0].anchors.len();
+    let splits = (1usize << r.depth) - 1;
+    let k = r.n_coeffs();
+    t.insert("regressor.mean".into(), points_tensor(&r.mean));
+    t.insert("regressor.basis".into(), basis_tensor(&r.basis));
+    t.insert(
+        "regressor.anchors".into(),
+        u32_tensor(
+            vec![s, p],
+            r.stages
+                .iter()
+                .flat_map(|s| s.anchors.iter().map(|&a| a as u32)),
+        ),
+    );
+    t.insert(
+        "regressor.offsets".into(),
+        f32_tensor(
+            vec![s, p, 2],
+            r.stages
+                .iter()
+                .flat_map(|s| s.offsets.iter().flat_map(|o| [o.x, o.y])),
+        ),
+    );
+    t.insert(
+        "regressor.pairs".into(),
+        u32_tensor(
+            vec![s, n_trees, splits, 2],
+            r.stages
+                .iter()
+                .flat_map(|s| s.splits.iter().flat_map(|x| [x.a as u32, x.b as u32])),
+        ),
+    );
+    t.insert(
+        "regressor.thresholds".into(),
+        f32_tensor(
+            vec![s, n_trees, splits],
+            r.stages
+                .iter()
+                .flat_map(|s| s.splits.iter().map(|x| x.threshold)),
+        ),
+    );
+    // Half precision: a leaf moves a shape by thousandths of its size, and its 11-bit
+    // mantissa keeps that to a few parts in 10⁴ (checked by the round-trip test).
+    t.insert(
+        "regressor.leaves".into(),
+        Tensor {
+            dtype: Dtype::F16,
+            shape: vec![s, n_trees, splits + 1, k],
+            bytes: r
+                .stages
+                .iter()
+                .flat_map(|s| s.leaves.iter().flat_map(|&v| half::bits(v).to_le_bytes()))
+                .collect(),
+        },
     );
 }
 
@@ -194,6 +281,15 @@ impl Bundle {
             generic: ih(&self.generic),
             identities: self.identities.iter().map(ih).collect(),
             detector: (self.box_to_pose.images > 0).then_some(self.box_to_pose),
+            regressor: self.regressor.as_deref().map(|r| RegressorHeader {
+                stages: r.stages.len(),
+                trees: r.n_trees(),
+                depth: r.depth,
+                features: r.stages.first().map_or(0, |s| s.anchors.len()),
+                coefficients: r.n_coeffs(),
+                scale: r.scale,
+                images: r.images,
+            }),
             training: self.training.clone(),
         };
         let mut t = BTreeMap::new();
@@ -213,6 +309,9 @@ impl Bundle {
             },
         );
         add_identity(&mut t, GENERIC, &self.generic);
+        if let Some(r) = &self.regressor {
+            add_regressor(&mut t, r);
+        }
         for (k, id) in self.identities.iter().enumerate() {
             add_identity(&mut t, &format!("identity.{k}"), id);
         }
@@ -619,6 +718,110 @@ impl<'a> Reader<'a> {
         })
     }
 
+    fn u32s(&mut self, name: &str, shape: &[Option<usize>]) -> Result<Vec<u32>, BundleError> {
+        let (_, data) = self.tensor(name, Dtype::U32, shape)?;
+        Ok(data
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
+    }
+
+    /// The box → shape regressor of `h`'s dimensions, every index checked in range.
+    fn regressor(&mut self, h: &RegressorHeader, l: usize) -> Result<ShapeRegressor, BundleError> {
+        let at = "header: regressor";
+        let valid = (1..=8).contains(&h.depth)
+            && (1..=100).contains(&h.stages)
+            && (1..=10_000).contains(&h.trees)
+            && (2..=65_535).contains(&h.features)
+            && (1..=2 * l).contains(&h.coefficients)
+            && h.scale.is_finite()
+            && h.scale > 0.0;
+        if !valid {
+            return fail(
+                at,
+                format!(
+                    "dimensions out of range: {} stages, {} trees, depth {}, {} features, {} coefficients, scale {}",
+                    h.stages, h.trees, h.depth, h.features, h.coefficients, h.scale
+                ),
+            );
+        }
+        let (s, t, p, k) = (h.stages, h.trees, h.features, h.coefficients);
+        let splits = (1usize << h.depth) - 1;
+        let mean = self.points("regressor.mean", l)?;
+        let (basis, _) = {
+            let name = "regressor.basis";
+            let (_, v) = self.f32s(name, &[Some(k), Some(2 * l)])?;
+            let basis = DMatrix::from_column_slice(2 * l, k, &v);
+            let err = orthonormality_error(&basis);
+            if err > ORTHONORMAL_TOLERANCE {
+                return fail(
+                    name,
+                    format!("basis is not orthonormal (|BᵀB − I| = {err:.2e})"),
+                );
+            }
+            (basis, ())
+        };
+        let anchors = self.u32s("regressor.anchors", &[Some(s), Some(p)])?;
+        if let Some(i) = anchors.iter().position(|&a| a as usize >= l) {
+            return fail(
+                "regressor.anchors",
+                format!("entry {i} is landmark {} of {l}", anchors[i]),
+            );
+        }
+        let (_, offsets) = self.f32s("regressor.offsets", &[Some(s), Some(p), Some(2)])?;
+        let pairs = self.u32s(
+            "regressor.pairs",
+            &[Some(s), Some(t), Some(splits), Some(2)],
+        )?;
+        if let Some(i) = pairs.iter().position(|&a| a as usize >= p) {
+            return fail(
+                "regressor.pairs",
+                format!("entry {i} is feature {} of {p}", pairs[i]),
+            );
+        }
+        let (_, thresholds) =
+            self.f32s("regressor.thresholds", &[Some(s), Some(t), Some(splits)])?;
+        let name = "regressor.leaves";
+        let (_, data) = self.tensor(
+            name,
+            Dtype::F16,
+            &[Some(s), Some(t), Some(splits + 1), Some(k)],
+        )?;
+        let leaves: Vec<f32> = data
+            .chunks_exact(2)
+            .map(|c| half::value(u16::from_le_bytes([c[0], c[1]])))
+            .collect();
+        check_finite(name, &leaves)?;
+        let stages = (0..s)
+            .map(|si| Stage {
+                anchors: anchors[si * p..(si + 1) * p]
+                    .iter()
+                    .map(|&a| a as u16)
+                    .collect(),
+                offsets: offsets[si * p * 2..(si + 1) * p * 2]
+                    .chunks_exact(2)
+                    .map(|c| Vec2::new(c[0], c[1]))
+                    .collect(),
+                splits: (si * t * splits..(si + 1) * t * splits)
+                    .map(|x| Split {
+                        a: pairs[2 * x] as u16,
+                        b: pairs[2 * x + 1] as u16,
+                        threshold: thresholds[x],
+                    })
+                    .collect(),
+                leaves: leaves[si * t * (splits + 1) * k..(si + 1) * t * (splits + 1) * k].to_vec(),
+            })
+            .collect();
+        Ok(ShapeRegressor {
+            mean,
+            basis,
+            depth: h.depth,
+            scale: h.scale,
+            images: h.images,
+            stages,
+        })
+    }
+
     fn bundle(mut self) -> Result<Bundle, BundleError> {
         let l = self.scheme.n_points;
         let reference = self.points("reference", l)?;
@@ -670,6 +873,10 @@ impl<'a> Reader<'a> {
                 })?;
             identities.push(id);
         }
+        let regressor = match self.header.regressor {
+            Some(h) => Some(std::sync::Arc::new(self.regressor(&h, l)?)),
+            None => None,
+        };
         let mut extra: Vec<String> = self
             .st
             .names()
@@ -693,6 +900,7 @@ impl<'a> Reader<'a> {
             generic,
             identities,
             box_to_pose: self.header.detector.unwrap_or(BoxToPose::FALLBACK),
+            regressor,
             training: self.header.training,
         })
     }

@@ -84,6 +84,8 @@ pub struct Bundle {
     pub identities: Vec<Identity>,
     /// Detector box → initial pose.
     pub box_to_pose: BoxToPose,
+    /// Detector box → starting shape, when the trainer built one.
+    pub regressor: Option<std::sync::Arc<super::regress::ShapeRegressor>>,
     /// Free-form facts about training (options, variance retained), for `inspect`.
     pub training: serde_json::Value,
 }

@@ -16,6 +16,7 @@ use super::detect::{BoxToPose, FaceBox};
 use super::fit::{Fit, FitOptions, FitWorkspace, Fitter};
 use super::image::{ImageView, OwnedImage, half_into};
 use super::model::{Bundle, GENERIC};
+use super::regress::{RegressionWorkspace, ShapeRegressor};
 use super::shape::{Similarity, centroid};
 
 /// Where the tracker is.
@@ -63,8 +64,20 @@ impl Default for Smoothing {
 pub struct TrackerOptions {
     /// A fit with a larger normalized residual loses the track.
     pub loss_threshold: f32,
-    /// Fitting on the frame where a face is found.
+    /// Fitting on the frame where a face is found, from the detector's box.
     pub acquire: FitOptions,
+    /// Fitting on the frame where a face is found, from the shape that the bundle's
+    /// box → shape regressor gives (where it has one): already near the face, so the fit
+    /// refines at the finest level.
+    pub acquire_regressed: FitOptions,
+    /// While the generic model tracks, start each frame's fit from the last shape
+    /// refined by this many of the regressor's last stages (0: from the last shape
+    /// itself). Faces in the wild are where the generic AAM alone drifts; 3 of 10
+    /// stages gave the lowest error on the talking-face video (see the closing note of
+    /// the fitting work).
+    pub refine_stages: usize,
+    /// Fitting each tracked frame from the regressor's refined shape.
+    pub track_refined: FitOptions,
     /// Fitting each tracked frame.
     pub track: FitOptions,
     /// Largest scale change from one frame to the next that is still the same face.
@@ -81,6 +94,23 @@ impl Default for TrackerOptions {
         TrackerOptions {
             loss_threshold: 0.6,
             acquire: FitOptions::default(),
+            acquire_regressed: FitOptions {
+                max_iterations: 10,
+                pose_iterations: 0,
+                first_level: Some(0),
+                ..FitOptions::default()
+            },
+            refine_stages: 3,
+            // Measured on the talking-face video (generic): from the coarsest level with
+            // 4 iterations NME 0.0303; from level 1 with 2, 0.0297 at 1.4× the speed;
+            // from level 0 alone it drifts.
+            track_refined: FitOptions {
+                max_iterations: 2,
+                tolerance: 0.1,
+                pose_iterations: 0,
+                first_level: Some(1),
+                score_iterations: false,
+            },
             track: FitOptions {
                 max_iterations: 4,
                 tolerance: 0.1,
@@ -152,6 +182,17 @@ const DRIFT_MIN_IOU: f32 = f32::from_bits(0.05f32.to_bits() + 1);
 /// The largest number of pyramid octaves kept.
 const OCTAVES: usize = 6;
 
+/// Where a fit starts.
+#[derive(Clone, Copy, Debug)]
+enum Start {
+    /// The mean shape at a pose.
+    Pose(Similarity),
+    /// The last frame's shape parameters at a pose.
+    Last(Similarity),
+    /// The regressor's shape (`Tracker::regressed`).
+    Regressed,
+}
+
 /// A face tracker over one stream.
 pub struct Tracker {
     fitters: Vec<(String, Arc<Fitter>)>,
@@ -159,6 +200,10 @@ pub struct Tracker {
     fixed: Option<usize>,
     current: usize,
     box_to_pose: BoxToPose,
+    regressor: Option<Arc<ShapeRegressor>>,
+    regression_ws: RegressionWorkspace,
+    regressed: Vec<Vec2>,
+    refine_start: Vec<Vec2>,
     options: TrackerOptions,
     state: TrackState,
     fit: Fit,
@@ -238,6 +283,10 @@ impl Tracker {
             fitters,
             fixed,
             box_to_pose: bundle.box_to_pose,
+            regressor: bundle.regressor.clone(),
+            regression_ws: RegressionWorkspace::default(),
+            regressed: Vec::new(),
+            refine_start: Vec::new(),
             options,
             state: TrackState::Searching,
             fit: Fit::default(),
@@ -309,33 +358,74 @@ impl Tracker {
         self.octaves.truncate(n);
     }
 
-    /// Fits fitter `k` from `pose` into `self.candidate`.
-    fn fit_with(
-        &mut self,
-        k: usize,
-        frame: &ImageView,
-        pose: Similarity,
-        params_from_last: bool,
-        options: FitOptions,
-    ) {
+    /// The pyramid views of `frame` and the kept octaves.
+    fn views<'a>(&'a self, frame: &ImageView<'a>) -> ([ImageView<'a>; OCTAVES], usize) {
         let mut views = [*frame; OCTAVES];
         let n = 1 + self.octaves.len();
         for (v, o) in views[1..n].iter_mut().zip(&self.octaves) {
             *v = o.view();
         }
-        self.start.clear();
-        if params_from_last {
-            self.start.extend_from_slice(&self.fit.params);
+        (views, n)
+    }
+
+    /// The regressor's shape into `self.regressed`: with `from_box`, every stage from the
+    /// mean in that box frame (a face just found); without, while the generic model
+    /// tracks, the last [`TrackerOptions::refine_stages`] stages from the last shape moved
+    /// by the motion since. False when nothing was regressed.
+    fn regress(&mut self, frame: &ImageView, from_box: Option<&Similarity>) -> bool {
+        let Some(r) = self.regressor.clone() else {
+            return false;
+        };
+        let stages = self.options.refine_stages.min(r.stages.len());
+        if from_box.is_none() && (stages == 0 || self.fitters[self.current].0 != GENERIC) {
+            return false;
         }
-        let fitter = &self.fitters[k].1;
+        let mut regressed = std::mem::take(&mut self.regressed);
+        let mut ws = std::mem::take(&mut self.regression_ws);
+        let mut start = std::mem::take(&mut self.refine_start);
+        let (views, n) = self.views(frame);
+        match from_box {
+            Some(pose) => r.predict_into(&views[..n], pose, &mut ws, &mut regressed),
+            None => {
+                start.clear();
+                start.extend(self.fit.shape.iter().map(|&p| p + self.velocity));
+                let first = r.stages.len() - stages;
+                r.refine_into(&views[..n], &start, first, &mut ws, &mut regressed);
+            }
+        }
+        self.refine_start = start;
+        self.regressed = regressed;
+        self.regression_ws = ws;
+        true
+    }
+
+    /// Fits fitter `k` into `self.candidate` from `start`.
+    fn fit_with(&mut self, k: usize, frame: &ImageView, start: Start, options: FitOptions) {
+        let fitter = self.fitters[k].1.clone();
+        let mut params = std::mem::take(&mut self.start);
+        params.clear();
+        let pose = match start {
+            Start::Pose(pose) => pose,
+            Start::Last(pose) => {
+                params.extend_from_slice(&self.fit.params);
+                pose
+            }
+            Start::Regressed => fitter.project(&self.regressed, &mut params),
+        };
+        let mut ws = std::mem::take(&mut self.ws);
+        let mut candidate = std::mem::take(&mut self.candidate);
+        let (views, n) = self.views(frame);
         fitter.fit_into(
             &views[..n],
             pose,
-            &self.start,
+            &params,
             &options,
-            &mut self.ws,
-            &mut self.candidate,
+            &mut ws,
+            &mut candidate,
         );
+        self.ws = ws;
+        self.candidate = candidate;
+        self.start = params;
     }
 
     fn plausible(&self, frame: &ImageView, previous: Option<&Similarity>) -> bool {
@@ -414,8 +504,12 @@ impl Tracker {
                 let mut pose = previous;
                 pose.tx += self.velocity.x as f64;
                 pose.ty += self.velocity.y as f64;
-                let options = self.options.track;
-                self.fit_with(self.current, frame, pose, true, options);
+                let (start, options) = if self.regress(frame, None) {
+                    (Start::Regressed, self.options.track_refined)
+                } else {
+                    (Start::Last(pose), self.options.track)
+                };
+                self.fit_with(self.current, frame, start, options);
                 if self.plausible(frame, Some(&previous)) {
                     self.velocity = Vec2::new(
                         (self.candidate.pose.tx - previous.tx) as f32,
@@ -438,14 +532,18 @@ impl Tracker {
                     return self.state;
                 };
                 let pose = self.box_to_pose.pose(best);
-                let options = self.options.acquire;
+                let (start, options) = if self.regress(frame, Some(&pose)) {
+                    (Start::Regressed, self.options.acquire_regressed)
+                } else {
+                    (Start::Pose(pose), self.options.acquire)
+                };
                 let candidates: Vec<usize> = match self.fixed {
                     Some(k) => vec![k],
                     None => (0..self.fitters.len()).collect(),
                 };
                 let mut chosen: Option<(usize, Fit)> = None;
                 for k in candidates {
-                    self.fit_with(k, frame, pose, false, options);
+                    self.fit_with(k, frame, start, options);
                     if self.plausible(frame, None)
                         && chosen
                             .as_ref()

@@ -14,6 +14,7 @@ use super::image::{OwnedImage, Pyramid};
 use super::mesh::{Mesh, MeshError};
 use super::model::{Aam, AppearanceLevel, Bundle, ComponentAsm, GENERIC, Identity, ShapeModel};
 use super::pca::{LinearModel, orthonormalize, pca};
+use super::regress::{RegressionOptions, RegressionReport, RegressionSample, ShapeRegressor};
 use super::scheme::{Component, Scheme};
 use super::shape::{Similarity, procrustes, to_vector};
 
@@ -37,6 +38,9 @@ pub struct TrainOptions {
     pub min_aam_images: usize,
     /// An identity with fewer images uses the generic component bases.
     pub min_component_images: usize,
+    /// A cascaded shape regressor from the detector box to the starting shape, trained
+    /// on the generic images (none when unset).
+    pub regression: Option<RegressionOptions>,
 }
 
 impl Default for TrainOptions {
@@ -51,6 +55,7 @@ impl Default for TrainOptions {
             levels: 3,
             min_aam_images: 5,
             min_component_images: 3,
+            regression: None,
         }
     }
 }
@@ -389,39 +394,73 @@ pub struct TrainReport {
     pub identities: Vec<IdentityReport>,
     /// The detector box → pose relation, if the detector found faces to learn it from.
     pub box_to_pose: Option<BoxToPose>,
+    /// The box → shape regressor's training, if one was trained.
+    pub regressor: Option<RegressionReport>,
 }
 
-/// At most this many generic images (evenly spread) teach the box → pose relation.
+/// At most this many generic images (evenly spread) teach the box → pose relation when
+/// no regressor is trained (a regressor needs every image's box).
 const DETECTOR_SAMPLES: usize = 400;
 
-/// Runs the face detector on training images and relates its box to the pose that
-/// takes `reference` onto each image's landmarks (detections overlapping the
-/// landmarks' box by IoU ≥ 0.3 only).
-fn learn_box_to_pose(
+/// Runs the face detector on every `step`-th sample and keeps, per sample where it finds
+/// the face, the detection overlapping the landmarks' box most (IoU ≥ 0.3).
+fn detect_samples(
     samples: &[Prepared],
-    reference: &[Vec2],
+    step: usize,
     progress: &dyn Progress,
-) -> Option<BoxToPose> {
-    let step = samples.len().div_ceil(DETECTOR_SAMPLES).max(1);
-    let chosen: Vec<&Prepared> = samples.iter().step_by(step).collect();
-    let pairs: Vec<(FaceBox, Similarity)> = chosen
+) -> Vec<(usize, FaceBox)> {
+    let chosen: Vec<usize> = (0..samples.len()).step_by(step.max(1)).collect();
+    chosen
         .par_chunks(32)
         .flat_map_iter(|chunk| {
             let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
-            let found: Vec<(FaceBox, Similarity)> = chunk
+            let found: Vec<(usize, FaceBox)> = chunk
                 .iter()
-                .filter_map(|s| {
+                .filter_map(|&i| {
+                    let s = &samples[i];
                     let truth = FaceBox::of_points(s.image_shape);
                     let faces = detector.detect(&s.grey.octaves[0].view());
                     progress.advance(1);
-                    let best = truth.best_match(&faces)?;
-                    Some((best, Similarity::align(reference, s.image_shape)))
+                    Some((i, truth.best_match(&faces)?))
                 })
                 .collect();
             found
         })
+        .collect()
+}
+
+/// Relates the detector's box to the pose that takes `reference` onto each detected
+/// sample's landmarks.
+fn learn_box_to_pose(
+    samples: &[Prepared],
+    found: &[(usize, FaceBox)],
+    reference: &[Vec2],
+) -> Option<BoxToPose> {
+    let pairs: Vec<(FaceBox, Similarity)> = found
+        .iter()
+        .map(|&(i, b)| (b, Similarity::align(reference, samples[i].image_shape)))
         .collect();
     BoxToPose::learn(&pairs)
+}
+
+/// Trains the box → shape regressor on the detected samples, each laid in its box's frame.
+fn learn_regressor(
+    samples: &[Prepared],
+    found: &[(usize, FaceBox)],
+    box_to_pose: &BoxToPose,
+    o: &RegressionOptions,
+    progress: &dyn Progress,
+) -> Option<(ShapeRegressor, RegressionReport)> {
+    let inputs: Vec<RegressionSample> = found
+        .iter()
+        .map(|&(i, b)| RegressionSample {
+            pyramid: samples[i].grey.octaves.iter().map(|o| o.view()).collect(),
+            pose: box_to_pose.pose(&b),
+            truth: samples[i].image_shape,
+        })
+        .collect();
+    progress.stage("box → shape regressor", (o.stages * o.trees) as u64);
+    super::regress::train(&inputs, o, &|| progress.advance(1))
 }
 
 /// Trains a bundle. Without `generic` samples, the generic models use every identity's.
@@ -495,15 +534,27 @@ pub fn train(
         out.push(identity);
         reports.push(report);
     }
+    let step = if o.regression.is_some() {
+        1
+    } else {
+        generic_set.len().div_ceil(DETECTOR_SAMPLES)
+    };
     progress.stage(
-        "detector box → pose",
-        DETECTOR_SAMPLES.min(generic_set.len()) as u64,
+        "detector boxes",
+        generic_set.len().div_ceil(step.max(1)) as u64,
     );
-    let box_to_pose = learn_box_to_pose(generic_set, &gpa.mean, progress);
+    let found = detect_samples(generic_set, step, progress);
+    let box_to_pose = learn_box_to_pose(generic_set, &found, &gpa.mean);
+    let regression = match (&o.regression, &box_to_pose) {
+        (Some(ro), Some(b2p)) => learn_regressor(generic_set, &found, b2p, ro, progress),
+        _ => None,
+    };
+    let (regressor, regression_report) = regression.unzip();
     let report = TrainReport {
         generic: generic_report,
         identities: reports,
         box_to_pose,
+        regressor: regression_report,
     };
     let training = serde_json::json!({
         "options": o,
@@ -519,6 +570,7 @@ pub fn train(
             generic: generic_identity,
             identities: out,
             box_to_pose: box_to_pose.unwrap_or(BoxToPose::FALLBACK),
+            regressor: regressor.map(std::sync::Arc::new),
             training,
         },
         report,

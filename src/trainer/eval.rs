@@ -85,6 +85,8 @@ pub fn auc(errors: &[f64], limit: f64) -> f64 {
 #[derive(Clone, Debug, Serialize)]
 pub struct ImagesReport {
     pub identity: String,
+    /// Where the fits started.
+    pub start: &'static str,
     pub images: usize,
     /// Images where the detector found the face (fitted from its box).
     pub detected: usize,
@@ -108,6 +110,7 @@ pub fn eval_images(
     dir: &std::path::Path,
     pattern: &str,
     options: &crate::engine::fit::FitOptions,
+    regress: bool,
 ) -> Result<ImagesReport, String> {
     let pattern =
         glob::Pattern::new(pattern).map_err(|e| format!("bad pattern '{pattern}': {e}"))?;
@@ -127,6 +130,7 @@ pub fn eval_images(
         .as_ref()
         .ok_or_else(|| format!("identity '{identity}' has no AAM to fit"))?;
     let fitter = Fitter::new(aam, &bundle.mesh, bundle.frame_scale);
+    let regressor = bundle.regressor.as_deref().filter(|_| regress);
     let mut images: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| format!("{}: {e}", dir.display()))?
         .flatten()
@@ -170,7 +174,15 @@ pub fn eval_images(
                         }
                     };
                     let start = Instant::now();
-                    let fit = fitter.fit(&views, pose, &[], options, &mut ws);
+                    let mut params = Vec::new();
+                    let pose = match (&regressor, &found) {
+                        (Some(r), Some(_)) => {
+                            let shape = r.predict(&views, &pose);
+                            fitter.project(&shape, &mut params)
+                        }
+                        _ => pose,
+                    };
+                    let fit = fitter.fit(&views, pose, &params, options, &mut ws);
                     let seconds = start.elapsed().as_secs_f64();
                     Some(One {
                         nme: normalized_error(&bundle.scheme, &fit.shape, &s.shape),
@@ -189,6 +201,11 @@ pub fn eval_images(
     let seconds: f64 = ok.iter().map(|r| r.seconds).sum();
     Ok(ImagesReport {
         identity: identity.to_string(),
+        start: if regressor.is_some() {
+            "box → shape regressor"
+        } else {
+            "detector box"
+        },
         images: ok.len(),
         detected: det.len(),
         nme_mean: s.nme_mean,

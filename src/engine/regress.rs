@@ -1,0 +1,607 @@
+//! Cascaded shape regression from a detector box: the starting shape of a fit.
+//!
+//! The project-out AAM converges only from near the face; from a detector box on a face
+//! in the wild it starts too far away. An ensemble of regression trees (Kazemi & Sullivan,
+//! CVPR 2014) closes that distance: a cascade of stages, each reading grey levels at
+//! points fixed relative to the current shape estimate and adding the outputs of its
+//! trees (each tree compares pairs of those grey levels) to the estimate. Shapes live in
+//! the box's frame — the normalized frame laid onto the image by the detector box →
+//! pose relation — and the trees' outputs are coefficients on a PCA basis of the
+//! training shapes in that frame, so that every estimate is a combination of real
+//! shapes.
+
+use glam::Vec2;
+use nalgebra::DMatrix;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::image::{ImageView, octave_for_ratio};
+use super::pca::pca;
+use super::shape::Similarity;
+
+/// How the cascade is trained.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RegressionOptions {
+    /// Stages of the cascade (the feature points move with the estimate between stages).
+    pub stages: usize,
+    /// Trees per stage.
+    pub trees: usize,
+    /// Splits from root to leaf.
+    pub depth: u32,
+    /// Feature points per stage.
+    pub features: usize,
+    /// Random split candidates tried per node.
+    pub candidates: usize,
+    /// Starting shapes per training image (the mean, then other images' shapes).
+    pub oversampling: usize,
+    /// Fraction of a leaf's mean residual that the leaf stores (learning rate).
+    pub shrinkage: f32,
+    /// Pairs of feature points farther apart than this fraction of the mean shape's width
+    /// are rarely chosen: the chance of a pair is `exp(−distance / (locality · width))`.
+    pub locality: f32,
+    /// Shape variance the PCA basis of the outputs keeps.
+    pub variance: f64,
+    pub seed: u64,
+}
+
+impl Default for RegressionOptions {
+    fn default() -> Self {
+        RegressionOptions {
+            stages: 10,
+            trees: 250,
+            depth: 4,
+            features: 400,
+            candidates: 20,
+            oversampling: 10,
+            shrinkage: 0.1,
+            locality: 0.1,
+            variance: 0.995,
+            seed: 0x5eed_face,
+        }
+    }
+}
+
+/// A split: go left when `grey[a] − grey[b] > threshold`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Split {
+    pub a: u16,
+    pub b: u16,
+    pub threshold: f32,
+}
+
+/// One stage: its feature points (an anchor landmark and an offset from it in the mean
+/// shape's frame) and its trees, of fixed depth `d`, stored one after the other (so that
+/// a prediction reads memory in order): each tree's `2^d − 1` splits in breadth-first
+/// order (node `n`'s children are `2n + 1` and `2n + 2`), and its `2^d` leaves of `K`
+/// coefficients each.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Stage {
+    pub anchors: Vec<u16>,
+    pub offsets: Vec<Vec2>,
+    pub splits: Vec<Split>,
+    pub leaves: Vec<f32>,
+}
+
+/// A trained cascade.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ShapeRegressor {
+    /// The mean training shape in the box's frame: the estimate before the first stage.
+    pub mean: Vec<Vec2>,
+    /// 2L × K orthonormal: the trees' outputs are coefficients on these columns.
+    pub basis: DMatrix<f32>,
+    pub depth: u32,
+    /// The median face scale (pose scale, image pixels per normalized unit) of the
+    /// training images: faces larger than this are read from a coarser octave.
+    pub scale: f32,
+    /// Training images.
+    pub images: u32,
+    pub stages: Vec<Stage>,
+}
+
+/// Buffers reused between predictions, so that a prediction allocates nothing.
+#[derive(Clone, Debug, Default)]
+pub struct RegressionWorkspace {
+    coeffs: Vec<f32>,
+    shape: Vec<Vec2>,
+    grey: Vec<f32>,
+}
+
+/// A small deterministic generator (SplitMix64): training is reproducible.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    fn below(&mut self, n: usize) -> usize {
+        (self.next() % n.max(1) as u64) as usize
+    }
+
+    /// Uniform in [0, 1).
+    fn unit(&mut self) -> f32 {
+        (self.next() >> 40) as f32 / (1u64 << 24) as f32
+    }
+}
+
+/// `mean + basis · coeffs`, written into `out`.
+fn shape_from(mean: &[Vec2], basis: &DMatrix<f32>, coeffs: &[f32], out: &mut Vec<Vec2>) {
+    out.clear();
+    out.extend_from_slice(mean);
+    for (j, &c) in coeffs.iter().enumerate() {
+        if c == 0.0 {
+            continue;
+        }
+        let col = basis.column(j);
+        for (i, p) in out.iter_mut().enumerate() {
+            p.x += col[2 * i] * c;
+            p.y += col[2 * i + 1] * c;
+        }
+    }
+}
+
+/// Grey levels at a stage's feature points for the estimate `shape` (box frame), the box
+/// frame laid on the image by `pose`.
+fn read_features(
+    stage: &Stage,
+    mean: &[Vec2],
+    shape: &[Vec2],
+    pose: &Similarity,
+    view: &ImageView,
+    f: f32,
+    out: &mut [f32],
+) {
+    // The offsets turn and scale with the estimate (its similarity to the mean).
+    let t = Similarity::align(mean, shape);
+    let (a, b) = (t.a as f32, t.b as f32);
+    for ((&k, d), g) in stage.anchors.iter().zip(&stage.offsets).zip(out.iter_mut()) {
+        let p = shape[k as usize] + Vec2::new(a * d.x - b * d.y, b * d.x + a * d.y);
+        let q = (pose.apply(p) + Vec2::splat(0.5)) * f - Vec2::splat(0.5);
+        *g = view.sample1(q.x, q.y);
+    }
+}
+
+/// The octave (of `octaves`) to read for a face at `pose` when the training faces had
+/// scale `scale`, and the factor from image coordinates into it.
+fn octave(pose: &Similarity, scale: f32, octaves: usize) -> (usize, f32) {
+    let o = octave_for_ratio(pose.scale() as f32 / scale.max(1e-6), octaves);
+    (o, 1.0 / (1u32 << o) as f32)
+}
+
+impl ShapeRegressor {
+    pub fn n_coeffs(&self) -> usize {
+        self.basis.ncols()
+    }
+
+    /// Trees per stage.
+    pub fn n_trees(&self) -> usize {
+        self.stages
+            .first()
+            .map_or(0, |s| s.splits.len() / ((1usize << self.depth) - 1))
+    }
+
+    /// The face's landmarks in image pixels, regressed from the box frame laid by `pose`
+    /// (the detector box → pose relation). `pyramid[o]` is the grey image at 1/2^o.
+    pub fn predict_into(
+        &self,
+        pyramid: &[ImageView],
+        pose: &Similarity,
+        ws: &mut RegressionWorkspace,
+        out: &mut Vec<Vec2>,
+    ) {
+        ws.coeffs.clear();
+        ws.coeffs.resize(self.n_coeffs(), 0.0);
+        self.run(pyramid, pose, 0, ws, out);
+    }
+
+    /// Refines `shape` (image pixels: a face tracked on the last frame) by the stages
+    /// from `first_stage` on, in the box frame that lays the mean onto it; the result in
+    /// `out`. The last stages were trained on the small residuals that a shape this
+    /// close leaves, so a tracked face needs only those.
+    pub fn refine_into(
+        &self,
+        pyramid: &[ImageView],
+        shape: &[Vec2],
+        first_stage: usize,
+        ws: &mut RegressionWorkspace,
+        out: &mut Vec<Vec2>,
+    ) {
+        let pose = Similarity::align(&self.mean, shape);
+        let inv = pose.inverse();
+        ws.coeffs.clear();
+        ws.coeffs.extend(self.basis.column_iter().map(|col| {
+            shape
+                .iter()
+                .zip(&self.mean)
+                .enumerate()
+                .map(|(i, (p, m))| {
+                    let d = inv.apply(*p) - *m;
+                    col[2 * i] * d.x + col[2 * i + 1] * d.y
+                })
+                .sum::<f32>()
+        }));
+        self.run(pyramid, &pose, first_stage, ws, out);
+    }
+
+    /// The stages from `first` on, from the estimate `ws.coeffs` in the box frame `pose`.
+    fn run(
+        &self,
+        pyramid: &[ImageView],
+        pose: &Similarity,
+        first: usize,
+        ws: &mut RegressionWorkspace,
+        out: &mut Vec<Vec2>,
+    ) {
+        let k = self.n_coeffs();
+        let (o, f) = octave(pose, self.scale, pyramid.len());
+        let view = &pyramid[o];
+        for stage in self.stages.iter().skip(first) {
+            shape_from(&self.mean, &self.basis, &ws.coeffs, &mut ws.shape);
+            ws.grey.resize(stage.anchors.len(), 0.0);
+            read_features(stage, &self.mean, &ws.shape, pose, view, f, &mut ws.grey);
+            let n_splits = (1usize << self.depth) - 1;
+            let grey = &ws.grey;
+            for (splits, leaves) in stage
+                .splits
+                .chunks_exact(n_splits)
+                .zip(stage.leaves.chunks_exact((n_splits + 1) * k))
+            {
+                let mut n = 0usize;
+                for _ in 0..self.depth {
+                    let s = splits[n];
+                    let right = grey[s.a as usize] - grey[s.b as usize] <= s.threshold;
+                    n = 2 * n + 1 + right as usize;
+                }
+                let leaf = n - n_splits;
+                for (c, v) in ws.coeffs.iter_mut().zip(&leaves[leaf * k..(leaf + 1) * k]) {
+                    *c += v;
+                }
+            }
+        }
+        shape_from(&self.mean, &self.basis, &ws.coeffs, &mut ws.shape);
+        out.clear();
+        out.extend(ws.shape.iter().map(|&p| pose.apply(p)));
+    }
+
+    pub fn predict(&self, pyramid: &[ImageView], pose: &Similarity) -> Vec<Vec2> {
+        let mut out = Vec::new();
+        self.predict_into(pyramid, pose, &mut RegressionWorkspace::default(), &mut out);
+        out
+    }
+}
+
+/// One training image: its grey pyramid, the pose its detector box gives, and its
+/// landmarks in image pixels.
+pub struct RegressionSample<'a> {
+    pub pyramid: Vec<ImageView<'a>>,
+    pub pose: Similarity,
+    pub truth: &'a [Vec2],
+}
+
+/// What training reports: the mean shape error (normalized units of the box frame)
+/// of the training estimates after each stage.
+#[derive(Clone, Debug, Serialize)]
+pub struct RegressionReport {
+    pub images: usize,
+    pub instances: usize,
+    pub coefficients: usize,
+    pub variance_retained: f64,
+    pub residual_per_stage: Vec<f64>,
+}
+
+/// Trains the cascade on `samples` (Kazemi & Sullivan's algorithm: greedy splits chosen
+/// among random candidates by the residual sum of squares they explain, leaves the mean
+/// residual scaled by the shrinkage). `progress` is called once per tree.
+pub fn train(
+    samples: &[RegressionSample],
+    o: &RegressionOptions,
+    progress: &(dyn Fn() + Sync),
+) -> Option<(ShapeRegressor, RegressionReport)> {
+    let n_img = samples.len();
+    if n_img < 2 || o.depth == 0 || o.depth > 8 || o.features < 2 || o.features > 65535 {
+        return None;
+    }
+    let l = samples[0].truth.len();
+    // The truths in the box frame, their mean and PCA basis, and their coefficients.
+    let boxed: Vec<Vec<Vec2>> = samples
+        .iter()
+        .map(|s| {
+            let inv = s.pose.inverse();
+            s.truth.iter().map(|&p| inv.apply(p)).collect()
+        })
+        .collect();
+    let rows = DMatrix::<f64>::from_fn(n_img, 2 * l, |i, j| {
+        let p = boxed[i][j / 2];
+        (if j % 2 == 0 { p.x } else { p.y }) as f64
+    });
+    let fit = pca(&rows, o.variance, 2 * l);
+    let mean: Vec<Vec2> = fit
+        .model
+        .mean
+        .as_slice()
+        .chunks_exact(2)
+        .map(|c| Vec2::new(c[0], c[1]))
+        .collect();
+    let basis = fit.model.basis.clone();
+    let k = basis.ncols();
+    let truth_coeffs: Vec<Vec<f32>> = boxed
+        .iter()
+        .map(|s| {
+            (0..k)
+                .map(|j| {
+                    let col = basis.column(j);
+                    s.iter()
+                        .zip(&mean)
+                        .enumerate()
+                        .map(|(i, (p, m))| col[2 * i] * (p.x - m.x) + col[2 * i + 1] * (p.y - m.y))
+                        .sum()
+                })
+                .collect()
+        })
+        .collect();
+    let mut scales: Vec<f32> = samples.iter().map(|s| s.pose.scale() as f32).collect();
+    scales.sort_by(f32::total_cmp);
+    let scale = scales[scales.len() / 2];
+
+    // Training instances: (image, residual = truth − estimate in coefficients).
+    let mut rng = Rng(o.seed);
+    let r = o.oversampling.max(1);
+    let mut image_of = Vec::with_capacity(n_img * r);
+    let mut residual = Vec::with_capacity(n_img * r * k);
+    for i in 0..n_img {
+        for j in 0..r {
+            image_of.push(i);
+            let start = if j == 0 {
+                None
+            } else {
+                let mut other = rng.below(n_img - 1);
+                if other >= i {
+                    other += 1;
+                }
+                Some(other)
+            };
+            residual.extend(
+                truth_coeffs[i]
+                    .iter()
+                    .enumerate()
+                    .map(|(c, t)| t - start.map_or(0.0, |o| truth_coeffs[o][c])),
+            );
+        }
+    }
+    let n = image_of.len();
+    let lo = mean.iter().fold(Vec2::splat(f32::MAX), |m, p| m.min(*p));
+    let hi = mean.iter().fold(Vec2::splat(f32::MIN), |m, p| m.max(*p));
+    let width = (hi.x - lo.x).max(1e-6);
+    let n_splits = (1usize << o.depth) - 1;
+    let n_leaves = 1usize << o.depth;
+    let p = o.features;
+    let mut stages = Vec::with_capacity(o.stages);
+    let mut report = Vec::new();
+    let mut grey = vec![0.0f32; n * p];
+    for _ in 0..o.stages {
+        // Feature points uniform over the mean shape's box, anchored at the nearest
+        // landmark.
+        let mut anchors = Vec::with_capacity(p);
+        let mut offsets = Vec::with_capacity(p);
+        let mut points = Vec::with_capacity(p);
+        for _ in 0..p {
+            let u = Vec2::new(
+                lo.x + rng.unit() * (hi.x - lo.x),
+                lo.y + rng.unit() * (hi.y - lo.y),
+            );
+            let (a, m) = mean
+                .iter()
+                .enumerate()
+                .min_by(|x, y| x.1.distance_squared(u).total_cmp(&y.1.distance_squared(u)))
+                .expect("the mean has points");
+            anchors.push(a as u16);
+            offsets.push(u - *m);
+            points.push(u);
+        }
+        let mut stage = Stage {
+            anchors,
+            offsets,
+            splits: Vec::with_capacity(o.trees * n_splits),
+            leaves: Vec::with_capacity(o.trees * n_leaves * k),
+        };
+        // Everyone's grey levels at the current estimates.
+        grey.par_chunks_mut(p)
+            .zip(residual.par_chunks(k))
+            .zip(image_of.par_iter())
+            .for_each_init(
+                || (Vec::new(), Vec::new()),
+                |(coeffs, shape), ((g, res), &img)| {
+                    let s = &samples[img];
+                    coeffs.clear();
+                    coeffs.extend(truth_coeffs[img].iter().zip(res).map(|(t, r)| t - r));
+                    shape_from(&mean, &basis, coeffs, shape);
+                    let (oct, f) = octave(&s.pose, scale, s.pyramid.len());
+                    read_features(&stage, &mean, shape, &s.pose, &s.pyramid[oct], f, g);
+                },
+            );
+        for _ in 0..o.trees {
+            let (splits, leaves) =
+                fit_tree(&grey, &mut residual, n, p, k, &points, width, o, &mut rng);
+            debug_assert_eq!(splits.len(), n_splits);
+            debug_assert_eq!(leaves.len(), n_leaves * k);
+            stage.splits.extend(splits);
+            stage.leaves.extend(leaves);
+            progress();
+        }
+        let rms = (residual.iter().map(|v| (*v as f64).powi(2)).sum::<f64>() / n as f64).sqrt();
+        report.push(rms / l as f64);
+        stages.push(stage);
+    }
+    Some((
+        ShapeRegressor {
+            mean,
+            basis,
+            depth: o.depth,
+            scale,
+            images: n_img as u32,
+            stages,
+        },
+        RegressionReport {
+            images: n_img,
+            instances: n,
+            coefficients: k,
+            variance_retained: fit.variance_retained,
+            residual_per_stage: report,
+        },
+    ))
+}
+
+/// A random split candidate: a pair of feature points, near ones more likely, and a
+/// threshold uniform in ±64 grey levels.
+fn candidate(points: &[Vec2], width: f32, o: &RegressionOptions, rng: &mut Rng) -> Split {
+    let lambda = (o.locality * width).max(1e-6);
+    loop {
+        let a = rng.below(points.len());
+        let b = rng.below(points.len());
+        if a == b {
+            continue;
+        }
+        if (-points[a].distance(points[b]) / lambda).exp() > rng.unit() {
+            return Split {
+                a: a as u16,
+                b: b as u16,
+                threshold: (rng.unit() * 128.0) - 64.0,
+            };
+        }
+    }
+}
+
+/// Grows one tree on the residuals (N × K) from the grey levels (N × P), level by level,
+/// subtracts its leaves from the residuals, and returns its splits and leaves.
+#[allow(clippy::too_many_arguments)]
+fn fit_tree(
+    grey: &[f32],
+    residual: &mut [f32],
+    n: usize,
+    p: usize,
+    k: usize,
+    points: &[Vec2],
+    width: f32,
+    o: &RegressionOptions,
+    rng: &mut Rng,
+) -> (Vec<Split>, Vec<f32>) {
+    let c = o.candidates.max(1);
+    let mut node = vec![0u32; n];
+    let mut splits = Vec::with_capacity((1 << o.depth) - 1);
+    for level in 0..o.depth {
+        let first = (1usize << level) - 1;
+        let count = 1usize << level;
+        let cands: Vec<Split> = (0..count * c)
+            .map(|_| candidate(points, width, o, rng))
+            .collect();
+        // Per node: residual sum and count; per candidate: the left side's.
+        let width_acc = count * k + count + count * c * k + count * c;
+        let acc = (0..n)
+            .into_par_iter()
+            .with_min_len(2048)
+            .fold(
+                || vec![0.0f32; width_acc],
+                |mut acc, i| {
+                    let nd = node[i] as usize - first;
+                    let r = &residual[i * k..(i + 1) * k];
+                    let g = &grey[i * p..(i + 1) * p];
+                    let (tot, rest) = acc.split_at_mut(count * k);
+                    let (cnt, rest) = rest.split_at_mut(count);
+                    let (lsum, lcnt) = rest.split_at_mut(count * c * k);
+                    for (t, v) in tot[nd * k..(nd + 1) * k].iter_mut().zip(r) {
+                        *t += v;
+                    }
+                    cnt[nd] += 1.0;
+                    for j in 0..c {
+                        let s = cands[nd * c + j];
+                        if g[s.a as usize] - g[s.b as usize] > s.threshold {
+                            let at = (nd * c + j) * k;
+                            for (t, v) in lsum[at..at + k].iter_mut().zip(r) {
+                                *t += v;
+                            }
+                            lcnt[nd * c + j] += 1.0;
+                        }
+                    }
+                    acc
+                },
+            )
+            .reduce(
+                || vec![0.0f32; width_acc],
+                |mut a, b| {
+                    a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                    a
+                },
+            );
+        let (tot, rest) = acc.split_at(count * k);
+        let (cnt, rest) = rest.split_at(count);
+        let (lsum, lcnt) = rest.split_at(count * c * k);
+        let mut chosen = Vec::with_capacity(count);
+        for nd in 0..count {
+            let t = &tot[nd * k..(nd + 1) * k];
+            let mut best = (f32::MIN, cands[nd * c]);
+            for j in 0..c {
+                let at = (nd * c + j) * k;
+                let l = &lsum[at..at + k];
+                let nl = lcnt[nd * c + j];
+                let nr = cnt[nd] - nl;
+                let mut score = 0.0;
+                if nl > 0.0 {
+                    score += l.iter().map(|v| v * v).sum::<f32>() / nl;
+                }
+                if nr > 0.0 {
+                    score += l.iter().zip(t).map(|(a, b)| (b - a) * (b - a)).sum::<f32>() / nr;
+                }
+                if score > best.0 {
+                    best = (score, cands[nd * c + j]);
+                }
+            }
+            chosen.push(best.1);
+        }
+        node.par_iter_mut().enumerate().for_each(|(i, nd)| {
+            let s = chosen[*nd as usize - first];
+            let g = &grey[i * p..(i + 1) * p];
+            *nd = if g[s.a as usize] - g[s.b as usize] > s.threshold {
+                2 * *nd + 1
+            } else {
+                2 * *nd + 2
+            };
+        });
+        splits.extend(chosen);
+    }
+    let n_leaves = 1usize << o.depth;
+    let first_leaf = splits.len();
+    let mut leaves = vec![0.0f32; n_leaves * k];
+    let mut counts = vec![0.0f32; n_leaves];
+    for i in 0..n {
+        let leaf = node[i] as usize - first_leaf;
+        counts[leaf] += 1.0;
+        for (t, v) in leaves[leaf * k..(leaf + 1) * k]
+            .iter_mut()
+            .zip(&residual[i * k..(i + 1) * k])
+        {
+            *t += v;
+        }
+    }
+    // Leaves are stored at half precision: the residuals move by what will be stored.
+    for (leaf, &cnt) in counts.iter().enumerate() {
+        let scale = if cnt > 0.0 { o.shrinkage / cnt } else { 0.0 };
+        leaves[leaf * k..(leaf + 1) * k]
+            .iter_mut()
+            .for_each(|v| *v = super::half::round(*v * scale));
+    }
+    residual
+        .par_chunks_mut(k)
+        .zip(node.par_iter())
+        .for_each(|(r, &nd)| {
+            let leaf = nd as usize - first_leaf;
+            for (x, v) in r.iter_mut().zip(&leaves[leaf * k..(leaf + 1) * k]) {
+                *x -= v;
+            }
+        });
+    (splits, leaves)
+}
