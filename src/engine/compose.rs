@@ -325,80 +325,134 @@ fn warp_triangle<const N: usize>(
     let col_y = (f2 * e1.x - f1 * e2.x) * inv; // ∂src/∂y
     let maxx = (region.width - 1) as f32;
     let maxy = (region.height - 1) as f32;
-    let lo_y = d
-        .iter()
-        .map(|p| p.y)
-        .fold(f32::MAX, f32::min)
-        .ceil()
-        .max(0.0);
-    let hi_y = d
-        .iter()
-        .map(|p| p.y)
-        .fold(f32::MIN, f32::max)
-        .floor()
-        .min(maxy);
+    let lo_y = ceil(d.iter().map(|p| p.y).fold(f32::MAX, f32::min)).max(0.0);
+    let hi_y = floor(d.iter().map(|p| p.y).fold(f32::MIN, f32::max)).min(maxy);
     // (NaN corners give NaN bounds: nothing to draw.)
     if lo_y.is_nan() || hi_y.is_nan() || lo_y > hi_y {
         return;
     }
+    // Each edge's x as a function of y, once per triangle: (y range, x at its start,
+    // slope); horizontal edges span their two ends.
+    let edges = [0, 1, 2].map(|k| {
+        let (a, b) = (d[k], d[(k + 1) % 3]);
+        let (top, bottom) = if a.y <= b.y { (a, b) } else { (b, a) };
+        let dy = bottom.y - top.y;
+        let slope = if dy.abs() < 1e-9 {
+            f32::NAN
+        } else {
+            (bottom.x - top.x) / dy
+        };
+        (top, bottom, slope)
+    });
     const EPS: f32 = 1e-4;
+    let fix = |v: f32| (v * 65536.0) as i64;
+    let (dsx, dsy) = (fix(col_x.x), fix(col_x.y));
+    let (mx, my) = (fix(maxx), fix(maxy));
+    let (ps, stride) = (region.pixel_stride, region.stride);
     for y in lo_y as usize..=hi_y as usize {
         let yf = y as f32;
         // The span of this row inside the triangle: intersect it with each edge.
         let (mut xl, mut xr) = (f32::MAX, f32::MIN);
-        for k in 0..3 {
-            let (a, b) = (d[k], d[(k + 1) % 3]);
-            if (a.y <= yf && yf <= b.y) || (b.y <= yf && yf <= a.y) {
-                if (b.y - a.y).abs() < 1e-9 {
-                    xl = xl.min(a.x.min(b.x));
-                    xr = xr.max(a.x.max(b.x));
+        for (top, bottom, slope) in &edges {
+            if top.y <= yf && yf <= bottom.y {
+                if slope.is_nan() {
+                    xl = xl.min(top.x.min(bottom.x));
+                    xr = xr.max(top.x.max(bottom.x));
                 } else {
-                    let x = a.x + (yf - a.y) * (b.x - a.x) / (b.y - a.y);
+                    let x = top.x + (yf - top.y) * slope;
                     xl = xl.min(x);
                     xr = xr.max(x);
                 }
             }
         }
-        let xl = (xl - EPS).ceil().max(0.0);
-        let xr = (xr + EPS).floor().min(maxx);
+        let xl = ceil(xl - EPS).max(0.0);
+        let xr = floor(xr + EPS).min(maxx);
         if xl.is_nan() || xr.is_nan() || xl > xr {
             continue;
         }
         let (xa, xb) = (xl as usize, xr as usize);
         let p = s[0] + col_x * (xl - d[0].x) + col_y * (yf - d[0].y);
         // The source point in 16.16 fixed point, stepped along the row.
-        let fix = |v: f32| (v * 65536.0) as i64;
         let (mut sx, mut sy) = (fix(p.x), fix(p.y));
-        let (dsx, dsy) = (fix(col_x.x), fix(col_x.y));
-        let (mx, my) = (fix(maxx), fix(maxy));
         let base = (out.y0 + y) * out.stride + out.x0 * out.pixel_stride;
-        let (ps, stride) = (region.pixel_stride, region.stride);
-        for x in xa..=xb {
-            let cx = sx.clamp(0, mx);
-            let cy = sy.clamp(0, my);
-            sx += dsx;
-            sy += dsy;
-            let (ix, iy) = ((cx >> 16) as usize, (cy >> 16) as usize);
-            let fx = ((cx >> (16 - FRAC_BITS)) as u32) & (ONE - 1);
-            let fy = ((cy >> (16 - FRAC_BITS)) as u32) & (ONE - 1);
-            // The region copy has one more row and column than the region, so the
-            // neighbours of the last pixel exist.
-            let i = iy * stride + ix * ps;
-            let r = &region.data[i..i + stride + 2 * ps];
-            let o = base + x * out.pixel_stride;
-            for off in offsets {
-                let p00 = r[off] as u32;
-                let p10 = r[off + ps] as u32;
-                let p01 = r[off + stride] as u32;
-                let p11 = r[off + stride + ps] as u32;
-                let top = p00 * (ONE - fx) + p10 * fx;
-                let bottom = p01 * (ONE - fx) + p11 * fx;
-                let v = (top * (ONE - fy) + bottom * fy + (1 << (2 * FRAC_BITS - 1)))
-                    >> (2 * FRAC_BITS);
-                data[o + off] = v as u8;
+        // This row's destination samples, from the first pixel's to the last's.
+        let last = offsets.iter().copied().max().unwrap_or(0);
+        let row = &mut data[base + xa * out.pixel_stride..=base + xb * out.pixel_stride + last];
+        let n = (xb - xa) as i64;
+        // Where the whole span reads inside the region (the usual case), no clamping.
+        let inside = |v: i64, m: i64| (0..=m).contains(&v);
+        let (ex, ey) = (sx + n * dsx, sy + n * dsy);
+        if inside(sx, mx) && inside(ex, mx) && inside(sy, my) && inside(ey, my) {
+            for o in (0..=(xb - xa) * out.pixel_stride).step_by(out.pixel_stride) {
+                let (cx, cy) = (sx, sy);
+                sx += dsx;
+                sy += dsy;
+                blend::<N>(region, row, o, offsets, cx, cy, ps, stride);
+            }
+        } else {
+            for o in (0..=(xb - xa) * out.pixel_stride).step_by(out.pixel_stride) {
+                let (cx, cy) = (sx.clamp(0, mx), sy.clamp(0, my));
+                sx += dsx;
+                sy += dsy;
+                blend::<N>(region, row, o, offsets, cx, cy, ps, stride);
             }
         }
     }
+}
+
+/// Writes `row[o + offset]` for each channel with the bilinear sample of `region` at
+/// the 16.16 fixed-point point (`cx`, `cy`), which lies inside the region.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn blend<const N: usize>(
+    region: &Region,
+    row: &mut [u8],
+    o: usize,
+    offsets: [usize; N],
+    cx: i64,
+    cy: i64,
+    ps: usize,
+    stride: usize,
+) {
+    let (ix, iy) = ((cx >> 16) as usize, (cy >> 16) as usize);
+    let fx = ((cx >> (16 - FRAC_BITS)) as u32) & (ONE - 1);
+    let fy = ((cy >> (16 - FRAC_BITS)) as u32) & (ONE - 1);
+    // The region copy has one more row and column than the region, so the neighbours
+    // of the last pixel exist.
+    let i = iy * stride + ix * ps;
+    let r = &region.data[i..i + stride + 2 * ps];
+    let (r0, r1) = r.split_at(stride);
+    for off in offsets {
+        let p00 = r0[off] as u32;
+        let p10 = r0[off + ps] as u32;
+        let p01 = r1[off] as u32;
+        let p11 = r1[off + ps] as u32;
+        let top = p00 * (ONE - fx) + p10 * fx;
+        let bottom = p01 * (ONE - fx) + p11 * fx;
+        let v = (top * (ONE - fy) + bottom * fy + (1 << (2 * FRAC_BITS - 1))) >> (2 * FRAC_BITS);
+        row[o + off] = v as u8;
+    }
+}
+
+/// `v.ceil()` for the finite values the warp's bounds take (NaN stays NaN), without a
+/// call into libm where the target has no rounding instruction.
+#[inline]
+fn ceil(v: f32) -> f32 {
+    if v.is_nan() || v.abs() >= 8_388_608.0 {
+        return v;
+    }
+    let t = v as i32 as f32;
+    if t < v { t + 1.0 } else { t }
+}
+
+/// `v.floor()` as [`ceil`].
+#[inline]
+fn floor(v: f32) -> f32 {
+    if v.is_nan() || v.abs() >= 8_388_608.0 {
+        return v;
+    }
+    let t = v as i32 as f32;
+    if t > v { t - 1.0 } else { t }
 }
 
 /// Sets the samples of the plane pixel under frame point `p` (and its neighbours within

@@ -497,12 +497,21 @@ impl Fitter {
         );
         let mut sum = 0.0f32;
         let mut sum2 = 0.0f32;
-        for (i, px) in frame.pixels.iter().enumerate() {
-            let [a, b, c] = ws.corners[px.triangle as usize];
+        // Local slices, so that the loop keeps its pointers in registers.
+        let corners = &ws.corners[..];
+        let (warped, error) = (&mut ws.warped[..], &mut ws.error[..]);
+        for (((px, w), e), t) in frame
+            .pixels
+            .iter()
+            .zip(warped.iter_mut())
+            .zip(error.iter_mut())
+            .zip(&level.template)
+        {
+            let [a, b, c] = corners[px.triangle as usize];
             let q = a * px.weights[0] + b * px.weights[1] + c * px.weights[2];
-            let g = view.sample1(q.x, q.y) / 255.0;
-            ws.warped[i] = g;
-            ws.error[i] = g - level.template[i];
+            let g = view.sample1(q.x, q.y) * (1.0 / 255.0);
+            *w = g;
+            *e = g - t;
             sum += g;
             sum2 += g * g;
         }

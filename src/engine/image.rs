@@ -219,6 +219,17 @@ impl OwnedImage {
 /// `src` at half size by 2×2 box averaging, into `out` (reusing its buffer: no
 /// allocation once it has held an image of this size).
 pub fn half_into(src: &ImageView, out: &mut OwnedImage) {
+    half_region_into(src, out, (0, 0, src.width, src.height));
+}
+
+/// As [`half_into`], but only the output pixels over `(x0, y0, x1, y1)` of `src` are
+/// written (the rest of `out` keeps what it had): a tracked face needs only its
+/// surroundings.
+pub fn half_region_into(
+    src: &ImageView,
+    out: &mut OwnedImage,
+    (x0, y0, x1, y1): (usize, usize, usize, usize),
+) {
     let w = (src.width / 2).max(1);
     let h = (src.height / 2).max(1);
     let ch = src.channels;
@@ -226,29 +237,31 @@ pub fn half_into(src: &ImageView, out: &mut OwnedImage) {
     out.height = h;
     out.channels = ch;
     out.data.resize(w * h * ch, 0);
-    let row_len = src.width * ch;
-    for (y, dst) in out.data.chunks_exact_mut(w * ch).enumerate() {
-        let (y0, y1) = (2 * y, (2 * y + 1).min(src.height - 1));
-        let r0 = &src.data[y0 * src.stride..y0 * src.stride + row_len];
-        let r1 = &src.data[y1 * src.stride..y1 * src.stride + row_len];
-        if ch == 1 && src.width >= 2 * w {
-            for ((d, a), b) in dst
-                .iter_mut()
-                .zip(r0.chunks_exact(2))
-                .zip(r1.chunks_exact(2))
-            {
+    let (ox0, ox1) = ((x0 / 2).min(w), x1.div_ceil(2).min(w));
+    let (oy0, oy1) = ((y0 / 2).min(h), y1.div_ceil(2).min(h));
+    if ox0 >= ox1 || oy0 >= oy1 {
+        return;
+    }
+    for y in oy0..oy1 {
+        let dst = &mut out.data[(y * w + ox0) * ch..(y * w + ox1) * ch];
+        let (r0, r1) = (2 * y, (2 * y + 1).min(src.height - 1));
+        let r0 = &src.data[r0 * src.stride..r0 * src.stride + src.width * ch];
+        let r1 = &src.data[r1 * src.stride..r1 * src.stride + src.width * ch];
+        if ch == 1 && src.width >= 2 * ox1 {
+            let (a, b) = (&r0[2 * ox0..2 * ox1], &r1[2 * ox0..2 * ox1]);
+            for ((d, a), b) in dst.iter_mut().zip(a.chunks_exact(2)).zip(b.chunks_exact(2)) {
                 *d = ((a[0] as u16 + a[1] as u16 + b[0] as u16 + b[1] as u16 + 2) / 4) as u8;
             }
             continue;
         }
-        for x in 0..w {
-            let (x0, x1) = (2 * x, (2 * x + 1).min(src.width - 1));
+        for x in ox0..ox1 {
+            let (c0, c1) = (2 * x, (2 * x + 1).min(src.width - 1));
             for c in 0..ch {
-                let s = r0[x0 * ch + c] as u32
-                    + r0[x1 * ch + c] as u32
-                    + r1[x0 * ch + c] as u32
-                    + r1[x1 * ch + c] as u32;
-                dst[x * ch + c] = ((s + 2) / 4) as u8;
+                let s = r0[c0 * ch + c] as u32
+                    + r0[c1 * ch + c] as u32
+                    + r1[c0 * ch + c] as u32
+                    + r1[c1 * ch + c] as u32;
+                dst[(x - ox0) * ch + c] = ((s + 2) / 4) as u8;
             }
         }
     }

@@ -14,7 +14,7 @@ use glam::Vec2;
 
 use super::detect::{BoxToPose, FaceBox};
 use super::fit::{Fit, FitOptions, FitWorkspace, Fitter};
-use super::image::{ImageView, OwnedImage, half_into};
+use super::image::{ImageView, OwnedImage, half_region_into};
 use super::model::{Bundle, GENERIC};
 use super::regress::{RegressionWorkspace, ShapeRegressor};
 use super::shape::{Similarity, centroid};
@@ -78,8 +78,12 @@ pub struct TrackerOptions {
     pub refine_stages: usize,
     /// Fitting each tracked frame from the regressor's refined shape.
     pub track_refined: FitOptions,
-    /// Fitting each tracked frame.
+    /// Fitting each tracked frame with a person's own AAM, from the last frame's shape:
+    /// a tight model, so the finest level suffices.
     pub track: FitOptions,
+    /// Fitting each tracked frame with the generic AAM from the last frame's shape (when
+    /// the bundle has no regressor): coarse to fine, or it drifts.
+    pub track_generic: FitOptions,
     /// Largest scale change from one frame to the next that is still the same face.
     pub max_scale_change: f32,
     /// Largest in-plane rotation from one frame to the next (radians).
@@ -111,7 +115,16 @@ impl Default for TrackerOptions {
                 first_level: Some(1),
                 score_iterations: false,
             },
+            // Measured on the talking-face video (franck): finest level ×2 gives the NME of
+            // coarse to fine ×4 (0.0122) at 1.8× the speed.
             track: FitOptions {
+                max_iterations: 2,
+                tolerance: 0.1,
+                pose_iterations: 0,
+                first_level: Some(0),
+                score_iterations: false,
+            },
+            track_generic: FitOptions {
                 max_iterations: 4,
                 tolerance: 0.1,
                 pose_iterations: 0,
@@ -181,6 +194,24 @@ const DRIFT_MIN_IOU: f32 = f32::from_bits(0.05f32.to_bits() + 1);
 
 /// The largest number of pyramid octaves kept.
 const OCTAVES: usize = 6;
+
+/// The region around a tracked shape that a fit (and the regressor) may read: its
+/// bounding box grown by 3/4 of its larger side on each side, clamped to the frame;
+/// `(x0, y0, x1, y1)`, the whole frame for an empty shape.
+pub fn face_region(shape: &[Vec2], width: usize, height: usize) -> (usize, usize, usize, usize) {
+    if shape.is_empty() {
+        return (0, 0, width, height);
+    }
+    let b = FaceBox::of_points(shape);
+    let m = 0.75 * b.width.max(b.height);
+    let clamp = |v: f32, max: usize| (v.max(0.0) as usize).min(max);
+    (
+        clamp(b.x - m, width),
+        clamp(b.y - m, height),
+        clamp(b.x + b.width + m + 1.0, width),
+        clamp(b.y + b.height + m + 1.0, height),
+    )
+}
 
 /// Where a fit starts.
 #[derive(Clone, Copy, Debug)]
@@ -340,8 +371,15 @@ impl Tracker {
         self.smoother.reset();
     }
 
+    /// Octave 0 is the frame itself; the others are kept between frames. While a face
+    /// is tracked only its [`face_region`] is reduced (the fit and the regressor read
+    /// nowhere else); otherwise the whole frame.
     fn build_pyramid(&mut self, frame: &ImageView) {
-        // Octave 0 is the frame itself; the others are kept between frames.
+        let (mut x0, mut y0, mut x1, mut y1) = if self.state == TrackState::Tracking {
+            face_region(&self.fit.shape, frame.width, frame.height)
+        } else {
+            (0, 0, frame.width, frame.height)
+        };
         let mut n = 0;
         let (mut w, mut h) = (frame.width, frame.height);
         while n + 1 < OCTAVES && w >= 32 && h >= 32 {
@@ -350,7 +388,8 @@ impl Tracker {
             }
             let (done, rest) = self.octaves.split_at_mut(n);
             let src = if n == 0 { *frame } else { done[n - 1].view() };
-            half_into(&src, &mut rest[0]);
+            half_region_into(&src, &mut rest[0], (x0, y0, x1, y1));
+            (x0, y0, x1, y1) = (x0 / 2, y0 / 2, x1.div_ceil(2), y1.div_ceil(2));
             w /= 2;
             h /= 2;
             n += 1;
@@ -492,12 +531,12 @@ impl Tracker {
             _ => 1.0 / 25.0,
         };
         self.last_time = Some(time);
-        self.build_pyramid(frame);
         if self.state == TrackState::Tracking && detections.is_some_and(|d| self.disagrees_with(d))
         {
             // The track has drifted off the face the detector sees: acquire again.
             self.state = TrackState::Searching;
         }
+        self.build_pyramid(frame);
         match self.state {
             TrackState::Tracking => {
                 let previous = self.fit.pose;
@@ -506,6 +545,8 @@ impl Tracker {
                 pose.ty += self.velocity.y as f64;
                 let (start, options) = if self.regress(frame, None) {
                     (Start::Regressed, self.options.track_refined)
+                } else if self.fitters[self.current].0 == GENERIC {
+                    (Start::Last(pose), self.options.track_generic)
                 } else {
                     (Start::Last(pose), self.options.track)
                 };

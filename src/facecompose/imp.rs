@@ -22,7 +22,7 @@ use crate::engine::image::ImageView;
 use crate::engine::model::Bundle;
 use crate::engine::retarget::{Donors, Retargeter, Strength};
 use crate::engine::scheme::Component;
-use crate::engine::track::{Smoothing, TrackState, Tracker, TrackerOptions};
+use crate::engine::track::{Smoothing, TrackState, Tracker, TrackerOptions, face_region};
 
 static CAT: LazyLock<gst::DebugCategory> = LazyLock::new(|| {
     gst::DebugCategory::new(
@@ -958,23 +958,6 @@ fn process(
     }
     state.synthesized = synthesized;
     st
-}
-
-/// The region around a tracked shape that the fitter may sample: its bounding box grown
-/// by 3/4 of its larger side on each side, clamped to the frame; `(x0, y0, x1, y1)`.
-fn face_region(shape: &[Vec2], width: usize, height: usize) -> (usize, usize, usize, usize) {
-    if shape.is_empty() {
-        return (0, 0, width, height);
-    }
-    let b = FaceBox::of_points(shape);
-    let m = 0.75 * b.width.max(b.height);
-    let clamp = |v: f32, max: usize| (v.max(0.0) as usize).min(max);
-    (
-        clamp(b.x - m, width),
-        clamp(b.y - m, height),
-        clamp(b.x + b.width + m + 1.0, width),
-        clamp(b.y + b.height + m + 1.0, height),
-    )
 }
 
 /// Fills `region` of the packed `width × height` luma buffer from the frame rows of
