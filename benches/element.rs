@@ -74,7 +74,13 @@ fn bench(c: &mut Criterion) {
                     b.iter_custom(|iterations| {
                         let mut total = Duration::ZERO;
                         let mut timed = 0;
+                        let mut untimed = 0;
                         while timed < iterations {
+                            // A face that stays lost would never give a timed frame.
+                            assert!(
+                                untimed < 2000,
+                                "{w}x{h} {format} {identity}: the face is not kept tracked"
+                            );
                             let buffer = frames[order[next]].copy_deep().expect("copy");
                             next = (next + 1) % order.len();
                             let was = is_tracking(&harness);
@@ -87,7 +93,10 @@ fn bench(c: &mut Criterion) {
                             if was && is {
                                 total += spent;
                                 timed += 1;
-                            } else if !is {
+                            } else {
+                                untimed += 1;
+                            }
+                            if !is {
                                 std::thread::sleep(Duration::from_millis(20));
                             }
                         }

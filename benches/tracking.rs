@@ -118,6 +118,35 @@ fn bench(c: &mut Criterion) {
             )
         })
     });
+    // The composition of that tracked face with the element's default donors: the
+    // retargeting (eqs. 7–8), the fold check, and the warp of a 640×480 luma plane.
+    {
+        use facecompose::engine::compose::{Compositor, Plane};
+        use facecompose::engine::retarget::{Donors, Retargeter};
+        let donors: Donors = facecompose::facecompose::DEFAULT_DONORS.map(|d| Some(d.to_string()));
+        let mut retargeter = Retargeter::new(&bundle, "franck", &donors).expect("retargeter");
+        let mut compositor = Compositor::new(&bundle.reference).expect("compositor");
+        let mut synthesized = Vec::new();
+        let mut luma = frames[frames.len() / 2].clone();
+        c.bench_function("composition 640x480 luma (franck, default donors)", |b| {
+            b.iter(|| {
+                retargeter.retarget(&start.shape, false, &mut synthesized);
+                compositor.prepare(&start.shape, &mut synthesized);
+                let (width, height) = (luma.width, luma.height);
+                let mut plane = Plane {
+                    data: &mut luma.data,
+                    width,
+                    height,
+                    stride: width,
+                    pixel_stride: 1,
+                    offsets: [0; 4],
+                    channels: 1,
+                    log2_sub: (0, 0),
+                };
+                compositor.warp(&mut plane);
+            })
+        });
+    }
     // The regressor from the box frame of a tracked face.
     if let Some(regressor) = bundle.regressor.clone() {
         let pose = facecompose::engine::shape::Similarity::align(&regressor.mean, &start.shape);

@@ -755,3 +755,99 @@ fn overlay_draws_the_landmarks() {
         assert!(hits >= 60, "{overlay}: {hits} of 68 landmarks drawn");
     }
 }
+
+/// The composition does not flicker: with the default donors, frame to frame, the face
+/// region of the output changes hardly more than the input's does (a synthesized shape
+/// that jittered, or a warp that jumped, would add temporal change of its own), and the
+/// synthesized landmarks move with the tracked ones, on the talking face and on the
+/// webcam clip.
+#[test]
+fn the_composition_does_not_flicker() {
+    let data = require_data!();
+    for (clip, first) in [
+        (common::talking_face(&data), 1000),
+        (data.join("clips/webcam-talking-head.webm"), 100),
+    ] {
+        let (caps, buffers) = common::decode(&clip, "format=GRAY8", first, 200);
+        let info = gst_video::VideoInfo::from_caps(&caps).unwrap();
+        let stride = info.stride()[0] as usize;
+        let mut h = harness(&[]);
+        h.set_src_caps(caps);
+        let frames = pump(&mut h, &buffers);
+        let (mut din, mut dout, mut pairs, mut pixels) = (0u64, 0u64, 0usize, 0f64);
+        let mut worst = 0.0f64;
+        let (mut mt, mut ms) = (0.0f64, 0.0f64);
+        for w in frames.windows(2) {
+            let (Some((r0, p0)), Some((r1, p1))) = (face_meta(&w[0].1), face_meta(&w[1].1)) else {
+                continue;
+            };
+            // How far the landmarks move, tracked and synthesized.
+            let motion = |field: &str| {
+                let (a, b) = (points(&p0, field), points(&p1, field));
+                a.chunks(2)
+                    .zip(b.chunks(2))
+                    .map(|(p, q)| (p[0] - q[0]).hypot(p[1] - q[1]))
+                    .sum::<f64>()
+                    / (a.len() / 2) as f64
+            };
+            mt += motion("landmarks");
+            ms += motion("synthesized");
+            // The union of the two frames' face rectangles.
+            let (x0, y0) = (r0.0.min(r1.0) as usize, r0.1.min(r1.1) as usize);
+            let x1 = ((r0.0 + r0.2).max(r1.0 + r1.2) as usize).min(info.width() as usize);
+            let y1 = ((r0.1 + r0.3).max(r1.1 + r1.3) as usize).min(info.height() as usize);
+            let (i0, i1) = (
+                w[0].0.map_readable().unwrap(),
+                w[1].0.map_readable().unwrap(),
+            );
+            let (o0, o1) = (
+                w[0].1.map_readable().unwrap(),
+                w[1].1.map_readable().unwrap(),
+            );
+            let (mut a, mut b) = (0u64, 0u64);
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    let k = y * stride + x;
+                    a += (i1[k] as i32 - i0[k] as i32).unsigned_abs() as u64;
+                    b += (o1[k] as i32 - o0[k] as i32).unsigned_abs() as u64;
+                }
+            }
+            let n = ((x1 - x0) * (y1 - y0)).max(1) as f64;
+            pixels += n;
+            worst = worst.max((b as f64 - a as f64) / n);
+            din += a;
+            dout += b;
+            pairs += 1;
+        }
+        let ratio = dout as f64 / din.max(1) as f64;
+        eprintln!(
+            "{}: {pairs} tracked frame pairs, temporal change per pixel input {:.2}, output \
+             {:.2} (ratio {ratio:.3}), worst excess {worst:.2} grey levels; landmark motion \
+             per frame tracked {:.3} px, synthesized {:.3} px",
+            clip.display(),
+            din as f64 / pixels,
+            dout as f64 / pixels,
+            mt / pairs as f64,
+            ms / pairs as f64,
+        );
+        // Measured: 0.09 and 0.14 grey levels of excess on average, 0.74 and 0.67 at
+        // worst; the tracker before the box → shape regressor jumped once on the webcam
+        // clip (5.05 at worst), a flicker anyone sees.
+        let excess = (dout as f64 - din as f64) / pixels;
+        assert!(pairs >= 150, "{pairs} tracked pairs");
+        assert!(
+            excess <= 0.5,
+            "the output changes {excess:.2} grey levels more per pixel"
+        );
+        assert!(
+            worst <= 2.0,
+            "one frame changes by {worst:.2} more than the input"
+        );
+        assert!(
+            ms <= 1.5 * mt + 0.05 * pairs as f64,
+            "synthesized landmarks move {:.3} px a frame, tracked {:.3}",
+            ms / pairs as f64,
+            mt / pairs as f64
+        );
+    }
+}

@@ -382,19 +382,20 @@ fn warp_triangle<const N: usize>(
         // Where the whole span reads inside the region (the usual case), no clamping.
         let inside = |v: i64, m: i64| (0..=m).contains(&v);
         let (ex, ey) = (sx + n * dsx, sy + n * dsy);
+        let ops = out.pixel_stride;
         if inside(sx, mx) && inside(ex, mx) && inside(sy, my) && inside(ey, my) {
-            for o in (0..=(xb - xa) * out.pixel_stride).step_by(out.pixel_stride) {
+            for k in 0..=xb - xa {
                 let (cx, cy) = (sx, sy);
                 sx += dsx;
                 sy += dsy;
-                blend::<N>(region, row, o, offsets, cx, cy, ps, stride);
+                blend::<N>(region, row, k * ops, offsets, cx, cy, ps, stride);
             }
         } else {
-            for o in (0..=(xb - xa) * out.pixel_stride).step_by(out.pixel_stride) {
+            for k in 0..=xb - xa {
                 let (cx, cy) = (sx.clamp(0, mx), sy.clamp(0, my));
                 sx += dsx;
                 sy += dsy;
-                blend::<N>(region, row, o, offsets, cx, cy, ps, stride);
+                blend::<N>(region, row, k * ops, offsets, cx, cy, ps, stride);
             }
         }
     }
@@ -422,14 +423,17 @@ fn blend<const N: usize>(
     let i = iy * stride + ix * ps;
     let r = &region.data[i..i + stride + 2 * ps];
     let (r0, r1) = r.split_at(stride);
+    let (fx, fy) = (fx as i32, fy as i32);
     for off in offsets {
-        let p00 = r0[off] as u32;
-        let p10 = r0[off + ps] as u32;
-        let p01 = r1[off] as u32;
-        let p11 = r1[off + ps] as u32;
-        let top = p00 * (ONE - fx) + p10 * fx;
-        let bottom = p01 * (ONE - fx) + p11 * fx;
-        let v = (top * (ONE - fy) + bottom * fy + (1 << (2 * FRAC_BITS - 1))) >> (2 * FRAC_BITS);
+        let p00 = r0[off] as i32;
+        let p10 = r0[off + ps] as i32;
+        let p01 = r1[off] as i32;
+        let p11 = r1[off + ps] as i32;
+        // p00·(1 − fx) + p10·fx, one product: exactly the two-product form.
+        let top = (p00 << FRAC_BITS) + (p10 - p00) * fx;
+        let bottom = (p01 << FRAC_BITS) + (p11 - p01) * fx;
+        let v = ((top << FRAC_BITS) + (bottom - top) * fy + (1 << (2 * FRAC_BITS - 1)))
+            >> (2 * FRAC_BITS);
         row[o + off] = v as u8;
     }
 }

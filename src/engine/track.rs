@@ -78,12 +78,10 @@ pub struct TrackerOptions {
     pub refine_stages: usize,
     /// Fitting each tracked frame from the regressor's refined shape.
     pub track_refined: FitOptions,
-    /// Fitting each tracked frame with a person's own AAM, from the last frame's shape:
-    /// a tight model, so the finest level suffices.
+    /// Fitting each tracked frame from the last frame's shape: coarse to fine (the
+    /// finest level alone, 1.8× faster and as accurate on the talking-face video, lost
+    /// the track on 29 % of the frames of its 720p upscale, against 13 %).
     pub track: FitOptions,
-    /// Fitting each tracked frame with the generic AAM from the last frame's shape (when
-    /// the bundle has no regressor): coarse to fine, or it drifts.
-    pub track_generic: FitOptions,
     /// Largest scale change from one frame to the next that is still the same face.
     pub max_scale_change: f32,
     /// Largest in-plane rotation from one frame to the next (radians).
@@ -115,16 +113,7 @@ impl Default for TrackerOptions {
                 first_level: Some(1),
                 score_iterations: false,
             },
-            // Measured on the talking-face video (franck): finest level ×2 gives the NME of
-            // coarse to fine ×4 (0.0122) at 1.8× the speed.
             track: FitOptions {
-                max_iterations: 2,
-                tolerance: 0.1,
-                pose_iterations: 0,
-                first_level: Some(0),
-                score_iterations: false,
-            },
-            track_generic: FitOptions {
                 max_iterations: 4,
                 tolerance: 0.1,
                 pose_iterations: 0,
@@ -545,8 +534,6 @@ impl Tracker {
                 pose.ty += self.velocity.y as f64;
                 let (start, options) = if self.regress(frame, None) {
                     (Start::Regressed, self.options.track_refined)
-                } else if self.fitters[self.current].0 == GENERIC {
-                    (Start::Last(pose), self.options.track_generic)
                 } else {
                     (Start::Last(pose), self.options.track)
                 };
