@@ -66,6 +66,9 @@ pub struct Fitter {
 pub struct FitOptions {
     /// Iterations at most, per level.
     pub max_iterations: u32,
+    /// Iterations at most at the finest level, where they cost most (`None`:
+    /// `max_iterations`).
+    pub finest_iterations: Option<u32>,
     /// Stop a level when the largest vertex update is below this many frame pixels.
     pub tolerance: f32,
     /// Iterations at the first level that update the similarity only.
@@ -81,6 +84,7 @@ impl Default for FitOptions {
     fn default() -> Self {
         FitOptions {
             max_iterations: 20,
+            finest_iterations: None,
             tolerance: 0.02,
             pose_iterations: 5,
             first_level: None,
@@ -420,7 +424,11 @@ impl Fitter {
         }
         for (l, level) in self.levels.iter().enumerate().take(first + 1).rev() {
             converged = false;
-            for it in 0..options.max_iterations {
+            let cap = match (l, options.finest_iterations) {
+                (0, Some(n)) => n,
+                _ => options.max_iterations,
+            };
+            for it in 0..cap {
                 // The pose first: at the first level the first iterations move only the
                 // similarity, which converges from much further away than the full warp.
                 let similarity_only = l == first && it < options.pose_iterations;
