@@ -133,17 +133,7 @@ fn bench(c: &mut Criterion) {
                 retargeter.retarget(&start.shape, false, &mut synthesized);
                 compositor.prepare(&start.shape, &mut synthesized);
                 let (width, height) = (luma.width, luma.height);
-                let mut plane = Plane {
-                    data: &mut luma.data,
-                    width,
-                    height,
-                    stride: width,
-                    pixel_stride: 1,
-                    offsets: [0; 4],
-                    channels: 1,
-                    log2_sub: (0, 0),
-                };
-                compositor.warp(&mut plane);
+                compositor.warp(&mut Plane::grey(&mut luma.data, width, height));
             })
         });
     }

@@ -83,16 +83,7 @@ fn tracked_frames_allocate_nothing() {
             retargeter.retarget(tracker.shape(), true, &mut synthesized);
             compositor.prepare(tracker.shape(), &mut synthesized);
             let (w, h) = (out.width, out.height);
-            compositor.warp(&mut Plane {
-                data: &mut out.data,
-                width: w,
-                height: h,
-                stride: w,
-                pixel_stride: 1,
-                offsets: [0; 4],
-                channels: 1,
-                log2_sub: (0, 0),
-            });
+            compositor.warp(&mut Plane::grey(&mut out.data, w, h));
             s
         };
         frame(5, &mut tracker, &mut rendered[5]);

@@ -569,6 +569,34 @@ impl<'a> Reader<'a> {
         Ok(v.chunks_exact(2).map(|c| Vec2::new(c[0], c[1])).collect())
     }
 
+    /// An orthonormal basis: the F32 tensor `name` of `k` rows of length `dim` (rows
+    /// in the file, columns in memory; any `k` up to `max` when `k` is `None`).
+    fn orthonormal(
+        &mut self,
+        name: &str,
+        k: Option<usize>,
+        dim: usize,
+        max: usize,
+    ) -> Result<DMatrix<f32>, BundleError> {
+        let (shape, v) = self.f32s(name, &[k, Some(dim)])?;
+        let k = shape[0];
+        if k > max {
+            return fail(
+                name,
+                format!("{k} eigen-vectors for a dimension of {dim} (at most {max})"),
+            );
+        }
+        let basis = DMatrix::from_column_slice(dim, k, &v);
+        let err = orthonormality_error(&basis);
+        if err > ORTHONORMAL_TOLERANCE {
+            return fail(
+                name,
+                format!("basis is not orthonormal (|BᵀB − I| = {err:.2e})"),
+            );
+        }
+        Ok(basis)
+    }
+
     /// A basis (rows in the file, columns in memory) of vectors of length `dim`, checked
     /// orthonormal, with its eigenvalues checked non-negative.
     fn basis(
@@ -577,23 +605,8 @@ impl<'a> Reader<'a> {
         dim: usize,
         max: usize,
     ) -> Result<(DMatrix<f32>, Vec<f32>), BundleError> {
-        let name = format!("{prefix}.basis");
-        let (shape, v) = self.f32s(&name, &[None, Some(dim)])?;
-        let k = shape[0];
-        if k > max {
-            return fail(
-                &name,
-                format!("{k} eigen-vectors for a dimension of {dim} (at most {max})"),
-            );
-        }
-        let basis = DMatrix::from_column_slice(dim, k, &v);
-        let err = orthonormality_error(&basis);
-        if err > ORTHONORMAL_TOLERANCE {
-            return fail(
-                &name,
-                format!("basis is not orthonormal (|BᵀB − I| = {err:.2e})"),
-            );
-        }
+        let basis = self.orthonormal(&format!("{prefix}.basis"), None, dim, max)?;
+        let k = basis.ncols();
         let ename = format!("{prefix}.eigenvalues");
         let (_, e) = self.f32s(&ename, &[Some(k)])?;
         if let Some(i) = e.iter().position(|&x| x < 0.0) {
@@ -748,19 +761,7 @@ impl<'a> Reader<'a> {
         let (s, t, p, k) = (h.stages, h.trees, h.features, h.coefficients);
         let splits = (1usize << h.depth) - 1;
         let mean = self.points("regressor.mean", l)?;
-        let (basis, _) = {
-            let name = "regressor.basis";
-            let (_, v) = self.f32s(name, &[Some(k), Some(2 * l)])?;
-            let basis = DMatrix::from_column_slice(2 * l, k, &v);
-            let err = orthonormality_error(&basis);
-            if err > ORTHONORMAL_TOLERANCE {
-                return fail(
-                    name,
-                    format!("basis is not orthonormal (|BᵀB − I| = {err:.2e})"),
-                );
-            }
-            (basis, ())
-        };
+        let basis = self.orthonormal("regressor.basis", Some(k), 2 * l, 2 * l)?;
         let anchors = self.u32s("regressor.anchors", &[Some(s), Some(p)])?;
         if let Some(i) = anchors.iter().position(|&a| a as usize >= l) {
             return fail(

@@ -29,7 +29,21 @@ pub struct Plane<'a> {
     pub log2_sub: (u32, u32),
 }
 
-impl Plane<'_> {
+impl<'a> Plane<'a> {
+    /// A packed one-channel `width × height` plane (a grey image, or a luma plane).
+    pub fn grey(data: &'a mut [u8], width: usize, height: usize) -> Plane<'a> {
+        Plane {
+            data,
+            width,
+            height,
+            stride: width,
+            pixel_stride: 1,
+            offsets: [0; 4],
+            channels: 1,
+            log2_sub: (0, 0),
+        }
+    }
+
     /// Whether the plane's layout fits its data.
     pub fn is_valid(&self) -> bool {
         self.width > 0
@@ -571,17 +585,7 @@ mod tests {
         let (w, h) = (200, 150);
         let mut data: Vec<u8> = (0..w * h).map(|i| (i * 13 % 241) as u8).collect();
         let before = data.clone();
-        let mut plane = Plane {
-            data: &mut data,
-            width: w,
-            height: h,
-            stride: w,
-            pixel_stride: 1,
-            offsets: [0; 4],
-            channels: 1,
-            log2_sub: (0, 0),
-        };
-        c.warp(&mut plane);
+        c.warp(&mut Plane::grey(&mut data, w, h));
         let (_, _, x1, y1) = c.region(w, h);
         assert!(x1 < w && y1 < h);
         assert_ne!(data, before);

@@ -145,6 +145,25 @@ fn shape_from(mean: &[Vec2], basis: &DMatrix<f32>, coeffs: &[f32], out: &mut Vec
     }
 }
 
+/// `basisᵀ (shape − mean)` into `out`, the shape's point `i` given by `point(i)`.
+fn coefficients_into(
+    basis: &DMatrix<f32>,
+    mean: &[Vec2],
+    point: impl Fn(usize) -> Vec2,
+    out: &mut Vec<f32>,
+) {
+    out.clear();
+    out.extend(basis.column_iter().map(|col| {
+        mean.iter()
+            .enumerate()
+            .map(|(i, m)| {
+                let d = point(i) - *m;
+                col[2 * i] * d.x + col[2 * i + 1] * d.y
+            })
+            .sum::<f32>()
+    }));
+}
+
 /// Grey levels at a stage's feature points for the estimate `shape` (box frame), the box
 /// frame laid on the image by `pose`.
 fn read_features(
@@ -213,18 +232,12 @@ impl ShapeRegressor {
     ) {
         let pose = Similarity::align(&self.mean, shape);
         let inv = pose.inverse();
-        ws.coeffs.clear();
-        ws.coeffs.extend(self.basis.column_iter().map(|col| {
-            shape
-                .iter()
-                .zip(&self.mean)
-                .enumerate()
-                .map(|(i, (p, m))| {
-                    let d = inv.apply(*p) - *m;
-                    col[2 * i] * d.x + col[2 * i + 1] * d.y
-                })
-                .sum::<f32>()
-        }));
+        coefficients_into(
+            &self.basis,
+            &self.mean,
+            |i| inv.apply(shape[i]),
+            &mut ws.coeffs,
+        );
         self.run(pyramid, &pose, first_stage, ws, out);
     }
 
@@ -332,16 +345,9 @@ pub fn train(
     let truth_coeffs: Vec<Vec<f32>> = boxed
         .iter()
         .map(|s| {
-            (0..k)
-                .map(|j| {
-                    let col = basis.column(j);
-                    s.iter()
-                        .zip(&mean)
-                        .enumerate()
-                        .map(|(i, (p, m))| col[2 * i] * (p.x - m.x) + col[2 * i + 1] * (p.y - m.y))
-                        .sum()
-                })
-                .collect()
+            let mut c = Vec::with_capacity(k);
+            coefficients_into(&basis, &mean, |i| s[i], &mut c);
+            c
         })
         .collect();
     let mut scales: Vec<f32> = samples.iter().map(|s| s.pose.scale() as f32).collect();
