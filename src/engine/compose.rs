@@ -10,6 +10,7 @@
 
 use glam::Vec2;
 
+use super::bilinear::{PADDING, Region, Span, blend, blend_span};
 use super::mesh::{Mesh, MeshError, signed_area2};
 use super::shape::{Similarity, centroid};
 
@@ -243,7 +244,7 @@ impl Compositor {
         let (bw, bh) = (px1 - px0, py1 - py0);
         let ps = plane.pixel_stride;
         // The source: a copy of the region, with its last column and row repeated once
-        // (the bilinear neighbours of the edge pixels).
+        // (the bilinear neighbours of the edge pixels), and the sampler's padding.
         let row = (bw + 1) * ps;
         self.scratch.clear();
         for y in py0..=py1 {
@@ -253,6 +254,7 @@ impl Compositor {
             let last = self.scratch.len() - ps;
             self.scratch.extend_from_within(last..last + ps);
         }
+        self.scratch.extend_from_slice(&[0; PADDING]);
         let origin = Vec2::new(px0 as f32, py0 as f32);
         let region = Region {
             data: &self.scratch,
@@ -292,15 +294,6 @@ impl Compositor {
     }
 }
 
-/// The copy of the region a warp reads.
-struct Region<'a> {
-    data: &'a [u8],
-    width: usize,
-    height: usize,
-    stride: usize,
-    pixel_stride: usize,
-}
-
 /// Where region pixel (x, y) is in the plane being written.
 struct PlaneRows {
     stride: usize,
@@ -308,10 +301,6 @@ struct PlaneRows {
     x0: usize,
     y0: usize,
 }
-
-/// Fixed-point bits of the bilinear weights.
-const FRAC_BITS: u32 = 8;
-const ONE: u32 = 1 << FRAC_BITS;
 
 /// Writes every pixel whose center lies in the destination triangle `d` (region
 /// coordinates) with the bilinear sample of `region` at the corresponding point of the
@@ -398,12 +387,15 @@ fn warp_triangle<const N: usize>(
         let (ex, ey) = (sx + n * dsx, sy + n * dsy);
         let ops = out.pixel_stride;
         if inside(sx, mx) && inside(ex, mx) && inside(sy, my) && inside(ey, my) {
-            for k in 0..=xb - xa {
-                let (cx, cy) = (sx, sy);
-                sx += dsx;
-                sy += dsy;
-                blend::<N>(region, row, k * ops, offsets, cx, cy, ps, stride);
-            }
+            let span = Span {
+                x: sx,
+                y: sy,
+                dx: dsx,
+                dy: dsy,
+                count: xb - xa + 1,
+                out_stride: ops,
+            };
+            blend_span::<N>(region, row, offsets, &span);
         } else {
             for k in 0..=xb - xa {
                 let (cx, cy) = (sx.clamp(0, mx), sy.clamp(0, my));
@@ -412,43 +404,6 @@ fn warp_triangle<const N: usize>(
                 blend::<N>(region, row, k * ops, offsets, cx, cy, ps, stride);
             }
         }
-    }
-}
-
-/// Writes `row[o + offset]` for each channel with the bilinear sample of `region` at
-/// the 16.16 fixed-point point (`cx`, `cy`), which lies inside the region.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn blend<const N: usize>(
-    region: &Region,
-    row: &mut [u8],
-    o: usize,
-    offsets: [usize; N],
-    cx: i64,
-    cy: i64,
-    ps: usize,
-    stride: usize,
-) {
-    let (ix, iy) = ((cx >> 16) as usize, (cy >> 16) as usize);
-    let fx = ((cx >> (16 - FRAC_BITS)) as u32) & (ONE - 1);
-    let fy = ((cy >> (16 - FRAC_BITS)) as u32) & (ONE - 1);
-    // The region copy has one more row and column than the region, so the neighbours
-    // of the last pixel exist.
-    let i = iy * stride + ix * ps;
-    let r = &region.data[i..i + stride + 2 * ps];
-    let (r0, r1) = r.split_at(stride);
-    let (fx, fy) = (fx as i32, fy as i32);
-    for off in offsets {
-        let p00 = r0[off] as i32;
-        let p10 = r0[off + ps] as i32;
-        let p01 = r1[off] as i32;
-        let p11 = r1[off + ps] as i32;
-        // p00·(1 − fx) + p10·fx, one product: exactly the two-product form.
-        let top = (p00 << FRAC_BITS) + (p10 - p00) * fx;
-        let bottom = (p01 << FRAC_BITS) + (p11 - p01) * fx;
-        let v = ((top << FRAC_BITS) + (bottom - top) * fy + (1 << (2 * FRAC_BITS - 1)))
-            >> (2 * FRAC_BITS);
-        row[o + off] = v as u8;
     }
 }
 

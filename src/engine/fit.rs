@@ -18,12 +18,16 @@ use super::image::{ImageView, octave_for_ratio};
 use super::mesh::Mesh;
 use super::model::{Aam, AppearanceLevel};
 use super::pca::orthonormalize;
+use super::sampling::TriangleRuns;
 use super::shape::Similarity;
 
 /// Precomputed fitting data of one pyramid level.
 #[derive(Clone, Debug)]
 pub struct FitLevel {
+    /// The level's frame, pixels in the bundle's order.
     pub frame: ReferenceFrame,
+    /// The frame's pixels grouped by triangle: the order of every per-pixel vector below.
+    runs: TriangleRuns,
     /// `A0`, grey levels in [0, 1].
     template: Vec<f32>,
     /// P × n steepest-descent images, projected out.
@@ -31,7 +35,7 @@ pub struct FitLevel {
     /// n × n inverse Hessian.
     hessian_inv: DMatrix<f32>,
     /// P × k orthonormal: appearance eigen-textures, `A0` (gain) and a constant (bias).
-    projector: DMatrix<f32>,
+    projector: Columns16,
     /// Frame pixels per normalized unit.
     scale: f32,
     /// Centroid size of the frame's shape, against which a face's size picks the octave.
@@ -136,20 +140,95 @@ fn within(start: &Similarity, pose: &Similarity) -> bool {
     (0.5..=2.0).contains(&r) && moved <= 0.5 * start.scale()
 }
 
-/// `a · b` with eight running sums, so that the compiler can vectorize it.
+/// `a · b` with 32 running sums, so that the compiler can vectorize it; where the
+/// machine has AVX2, the same loop compiled for it (the same sums in the same order, so
+/// the same value).
 #[inline]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+fn dot<T: Copy + Into<f32>>(a: &[T], b: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present.
+        return unsafe { dot_avx2(a, b) };
+    }
+    dot_lanes(a, b)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn dot_avx2<T: Copy + Into<f32>>(a: &[T], b: &[f32]) -> f32 {
+    dot_lanes(a, b)
+}
+
+#[inline(always)]
+fn dot_lanes<T: Copy + Into<f32>>(a: &[T], b: &[f32]) -> f32 {
+    const LANES: usize = 32;
+    let mut acc = [0.0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
     let tail: f32 = ca
         .remainder()
         .iter()
         .zip(cb.remainder())
-        .map(|(x, y)| x * y)
+        .map(|(&x, y)| x.into() * y)
         .sum();
     for (x, y) in ca.zip(cb) {
+        for k in 0..LANES {
+            acc[k] += x[k].into() * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// Columns of unit length stored at 16 bits, one scale per column: the residual's
+/// projection reads every column of the projector twice a tracked frame, and at half
+/// the bytes of `f32` a large appearance model's stay in cache (the relative rounding
+/// of an entry is below 2⁻¹⁵ of the column's largest).
+#[derive(Clone, Debug)]
+struct Columns16 {
+    rows: usize,
+    data: Vec<i16>,
+    scale: Vec<f32>,
+}
+
+impl Columns16 {
+    fn new(m: &DMatrix<f32>) -> Columns16 {
+        let mut data = Vec::with_capacity(m.len());
+        let mut scale = Vec::with_capacity(m.ncols());
+        for c in m.column_iter() {
+            let max = c.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+            let s = if max > 0.0 {
+                max / i16::MAX as f32
+            } else {
+                1.0
+            };
+            data.extend(c.iter().map(|v| (v / s).round() as i16));
+            scale.push(s);
+        }
+        Columns16 {
+            rows: m.nrows(),
+            data,
+            scale,
+        }
+    }
+
+    fn ncols(&self) -> usize {
+        self.scale.len()
+    }
+
+    /// Column `j` · `v`.
+    fn dot(&self, j: usize, v: &[f32]) -> f32 {
+        dot(&self.data[j * self.rows..(j + 1) * self.rows], v) * self.scale[j]
+    }
+}
+
+/// `Σ a` with eight running sums, as [`dot`].
+#[inline]
+fn sum(a: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let ca = a.chunks_exact(8);
+    let tail: f32 = ca.remainder().iter().sum();
+    for x in ca {
         for k in 0..8 {
-            acc[k] += x[k] * y[k];
+            acc[k] += x[k];
         }
     }
     acc.iter().sum::<f32>() + tail
@@ -211,8 +290,13 @@ impl FitLevel {
         eigenvalues: &[f32],
         scale: f32,
     ) -> FitLevel {
-        let frame = level.frame.clone();
-        let template: Vec<f32> = level.model.mean.iter().copied().collect();
+        // Every per-pixel vector in the triangle order that the warp samples in.
+        let (runs, order) = TriangleRuns::new(&level.frame);
+        let frame = ReferenceFrame {
+            pixels: order.iter().map(|&i| level.frame.pixels[i]).collect(),
+            ..level.frame.clone()
+        };
+        let template: Vec<f32> = order.iter().map(|&i| level.model.mean[i]).collect();
         let grad = template_gradient(&frame, &template);
         let n = joint.ncols();
         let p = frame.len();
@@ -235,7 +319,7 @@ impl FitLevel {
             .model
             .basis
             .column_iter()
-            .map(|c| c.map(|v| v as f64).into_owned())
+            .map(|c| DVector::from_iterator(p, order.iter().map(|&i| c[i] as f64)))
             .collect();
         cols.push(DVector::from_iterator(
             p,
@@ -271,11 +355,12 @@ impl FitLevel {
             sd_pose,
             hessian_pose_inv,
             prior,
-            frame,
+            frame: level.frame.clone(),
+            runs,
             template,
             sd,
             hessian_inv,
-            projector,
+            projector: Columns16::new(&projector),
             scale,
         }
     }
@@ -503,30 +588,18 @@ impl Fitter {
                 t.map(|i| (ws.shape[i as usize] + Vec2::splat(0.5)) * f - Vec2::splat(0.5))
             }),
         );
-        let mut sum = 0.0f32;
-        let mut sum2 = 0.0f32;
-        // Local slices, so that the loop keeps its pointers in registers.
-        let corners = &ws.corners[..];
         let (warped, error) = (&mut ws.warped[..], &mut ws.error[..]);
-        for (((px, w), e), t) in frame
-            .pixels
-            .iter()
-            .zip(warped.iter_mut())
-            .zip(error.iter_mut())
-            .zip(&level.template)
-        {
-            let [a, b, c] = corners[px.triangle as usize];
-            let q = a * px.weights[0] + b * px.weights[1] + c * px.weights[2];
-            let g = view.sample1(q.x, q.y) * (1.0 / 255.0);
-            *w = g;
+        level
+            .runs
+            .sample_into(view, &ws.corners, 1.0 / 255.0, warped);
+        for ((e, g), t) in error.iter_mut().zip(&*warped).zip(&level.template) {
             *e = g - t;
-            sum += g;
-            sum2 += g * g;
         }
         if !with_residual {
             return f32::INFINITY;
         }
         let n = frame.len() as f32;
+        let (sum, sum2) = (sum(&ws.warped), dot(&ws.warped, &ws.warped));
         let var = (sum2 / n - (sum / n).powi(2)).max(1e-8);
         // ‖e − Q Qᵀ e‖² = ‖e‖² − ‖Qᵀ e‖² for orthonormal Q.
         let k = level.projector.ncols();
@@ -534,7 +607,7 @@ impl Fitter {
         let e2 = dot(&ws.error, &ws.error);
         let mut c2 = 0.0;
         for j in 0..k {
-            let c = dot(level.projector.column(j).as_slice(), &ws.error);
+            let c = level.projector.dot(j, &ws.error);
             ws.coeffs[j] = c;
             c2 += c * c;
         }

@@ -68,6 +68,12 @@ impl<'a> ImageView<'a> {
         })
     }
 
+    /// The bytes the view reads (at least `stride · (height − 1) + width · channels`).
+    #[inline]
+    pub fn bytes(&self) -> &'a [u8] {
+        self.data
+    }
+
     #[inline]
     pub fn get(&self, x: usize, y: usize, c: usize) -> u8 {
         self.data[y * self.stride + x * self.channels + c]
@@ -225,6 +231,31 @@ pub fn half_into(src: &ImageView, out: &mut OwnedImage) {
 /// As [`half_into`], but only the output pixels over `(x0, y0, x1, y1)` of `src` are
 /// written (the rest of `out` keeps what it had): a tracked face needs only its
 /// surroundings.
+/// One row of a one-channel 2× reduction: `dst[x]` the rounded mean of `a[2x..2x + 2]`
+/// and `b[2x..2x + 2]`; where the machine has AVX2, the same loop compiled for it.
+#[inline]
+fn half_row(dst: &mut [u8], a: &[u8], b: &[u8]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present.
+        return unsafe { half_row_avx2(dst, a, b) };
+    }
+    half_row_lanes(dst, a, b);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn half_row_avx2(dst: &mut [u8], a: &[u8], b: &[u8]) {
+    half_row_lanes(dst, a, b);
+}
+
+#[inline(always)]
+fn half_row_lanes(dst: &mut [u8], a: &[u8], b: &[u8]) {
+    for ((d, a), b) in dst.iter_mut().zip(a.chunks_exact(2)).zip(b.chunks_exact(2)) {
+        *d = ((a[0] as u16 + a[1] as u16 + b[0] as u16 + b[1] as u16 + 2) / 4) as u8;
+    }
+}
+
 pub fn half_region_into(
     src: &ImageView,
     out: &mut OwnedImage,
@@ -248,10 +279,7 @@ pub fn half_region_into(
         let r0 = &src.data[r0 * src.stride..r0 * src.stride + src.width * ch];
         let r1 = &src.data[r1 * src.stride..r1 * src.stride + src.width * ch];
         if ch == 1 && src.width >= 2 * ox1 {
-            let (a, b) = (&r0[2 * ox0..2 * ox1], &r1[2 * ox0..2 * ox1]);
-            for ((d, a), b) in dst.iter_mut().zip(a.chunks_exact(2)).zip(b.chunks_exact(2)) {
-                *d = ((a[0] as u16 + a[1] as u16 + b[0] as u16 + b[1] as u16 + 2) / 4) as u8;
-            }
+            half_row(dst, &r0[2 * ox0..2 * ox1], &r1[2 * ox0..2 * ox1]);
             continue;
         }
         for x in ox0..ox1 {

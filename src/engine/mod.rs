@@ -2,6 +2,7 @@
 //! image warps, shared by the trainer, the benches and the element.
 
 pub mod annotation;
+pub mod bilinear;
 pub mod bundle;
 pub mod component;
 pub mod compose;
@@ -15,6 +16,7 @@ pub mod model;
 pub mod pca;
 pub mod regress;
 pub mod retarget;
+pub mod sampling;
 pub mod scheme;
 pub mod shape;
 pub mod track;

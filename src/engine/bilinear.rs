@@ -1,0 +1,342 @@
+//! The warp's inner loop: one row span of fixed-point bilinear samples, the source point
+//! stepped by a constant 16.16 increment (the map is affine on a triangle). A portable
+//! loop, and on x86-64 with AVX2 the same arithmetic on eight pixels at once, with the
+//! same bytes out.
+
+/// Fixed-point bits of the bilinear weights.
+const FRAC_BITS: u32 = 8;
+const ONE: u32 = 1 << FRAC_BITS;
+/// Bytes a sampled region keeps after its last pixel, so that a vector gather of four
+/// bytes at any sample's neighbours stays inside it.
+pub const PADDING: usize = 4;
+
+/// The pixels a span reads: `width × height` pixels, `pixel_stride` bytes apart, rows
+/// `stride` bytes apart, with one more row and column than that (the bilinear neighbours
+/// of the last pixels) and [`PADDING`] bytes after.
+pub struct Region<'a> {
+    pub data: &'a [u8],
+    pub width: usize,
+    pub height: usize,
+    pub stride: usize,
+    pub pixel_stride: usize,
+}
+
+/// One span: `count` destination pixels `out_stride` bytes apart from the start of `row`,
+/// the first sampled at the 16.16 fixed-point region point (`x`, `y`), each next one
+/// `(dx, dy)` further. Every sampled point lies inside the region (the caller checks the
+/// span's two ends; the points in between lie on the segment).
+pub struct Span {
+    pub x: i64,
+    pub y: i64,
+    pub dx: i64,
+    pub dy: i64,
+    pub count: usize,
+    pub out_stride: usize,
+}
+
+/// Writes the span's samples of channels at byte `offsets` inside each pixel.
+pub fn blend_span<const N: usize>(
+    region: &Region,
+    row: &mut [u8],
+    offsets: [usize; N],
+    span: &Span,
+) {
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if avx2::usable(region) && std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present, and `usable` checked the region's layout that the
+        // gathers' bounds rely on.
+        done = unsafe { avx2::blend_span(region, row, offsets, span) };
+    }
+    let (ps, stride) = (region.pixel_stride, region.stride);
+    let (mut x, mut y) = (
+        span.x + done as i64 * span.dx,
+        span.y + done as i64 * span.dy,
+    );
+    for k in done..span.count {
+        blend::<N>(region, row, k * span.out_stride, offsets, x, y, ps, stride);
+        x += span.dx;
+        y += span.dy;
+    }
+}
+
+/// Writes `row[o + offset]` for each channel with the bilinear sample of `region` at
+/// the 16.16 fixed-point point (`cx`, `cy`), which lies inside the region.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub fn blend<const N: usize>(
+    region: &Region,
+    row: &mut [u8],
+    o: usize,
+    offsets: [usize; N],
+    cx: i64,
+    cy: i64,
+    ps: usize,
+    stride: usize,
+) {
+    let (ix, iy) = ((cx >> 16) as usize, (cy >> 16) as usize);
+    let fx = ((cx >> (16 - FRAC_BITS)) as u32) & (ONE - 1);
+    let fy = ((cy >> (16 - FRAC_BITS)) as u32) & (ONE - 1);
+    // The region has one more row and column than its size, so the neighbours of the
+    // last pixel exist.
+    let i = iy * stride + ix * ps;
+    let r = &region.data[i..i + stride + 2 * ps];
+    let (r0, r1) = r.split_at(stride);
+    let (fx, fy) = (fx as i32, fy as i32);
+    for off in offsets {
+        row[o + off] = lerp2(
+            r0[off] as i32,
+            r0[off + ps] as i32,
+            r1[off] as i32,
+            r1[off + ps] as i32,
+            fx,
+            fy,
+        ) as u8;
+    }
+}
+
+/// Bilinear interpolation of four samples with 8-bit weights, rounded:
+/// p00·(1 − fx) + p10·fx with one product per axis (exactly the two-product form).
+#[inline(always)]
+fn lerp2(p00: i32, p10: i32, p01: i32, p11: i32, fx: i32, fy: i32) -> i32 {
+    let top = (p00 << FRAC_BITS) + (p10 - p00) * fx;
+    let bottom = (p01 << FRAC_BITS) + (p11 - p01) * fx;
+    ((top << FRAC_BITS) + (bottom - top) * fy + (1 << (2 * FRAC_BITS - 1))) >> (2 * FRAC_BITS)
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    use super::{FRAC_BITS, PADDING, Region, Span};
+
+    /// Whether the region's layout suits the vector loop: four-byte gathers at a
+    /// sample's neighbours reach every channel of a pixel of at most four bytes, and
+    /// 16.16 coordinates and byte indices fit 32-bit lanes.
+    pub fn usable(region: &Region) -> bool {
+        let ps = region.pixel_stride;
+        (1..=4).contains(&ps)
+            && region.width < 1 << 14
+            && region.height < 1 << 14
+            && region.stride * (region.height + 1) < 1 << 30
+            && region.data.len() >= region.stride * (region.height + 1) + PADDING
+    }
+
+    /// The whole span, eight pixels at a time, with [`super::blend`]'s arithmetic in
+    /// 32-bit lanes; the last, partial group repeats its last point in the spare lanes
+    /// and writes only its own pixels. Returns how many pixels were written (all).
+    ///
+    /// # Safety
+    /// AVX2 must be present and [`usable`] must hold for `region`; every point of the
+    /// span must lie inside the region.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn blend_span<const N: usize>(
+        region: &Region,
+        row: &mut [u8],
+        offsets: [usize; N],
+        span: &Span,
+    ) -> usize {
+        // The points fit 32 bits: the span's ends lie inside a region under 2^14 pixels
+        // a side, so does every point in between, and a step is at most the region's
+        // size.
+        let (dx, dy) = (span.dx as i32, span.dy as i32);
+        let full = span.count / 8;
+        unsafe {
+            let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            let start = |first: i32, last: i32| {
+                let k = _mm256_min_epi32(
+                    _mm256_add_epi32(lanes, _mm256_set1_epi32(first)),
+                    _mm256_set1_epi32(last),
+                );
+                (
+                    _mm256_add_epi32(
+                        _mm256_set1_epi32(span.x as i32),
+                        _mm256_mullo_epi32(k, _mm256_set1_epi32(dx)),
+                    ),
+                    _mm256_add_epi32(
+                        _mm256_set1_epi32(span.y as i32),
+                        _mm256_mullo_epi32(k, _mm256_set1_epi32(dy)),
+                    ),
+                )
+            };
+            let (mut vx, mut vy) = start(0, 7);
+            let (step_x, step_y) = (_mm256_set1_epi32(dx * 8), _mm256_set1_epi32(dy * 8));
+            for c in 0..full {
+                blend8(region, row, offsets, span.out_stride, c * 8, 8, vx, vy);
+                vx = _mm256_add_epi32(vx, step_x);
+                vy = _mm256_add_epi32(vy, step_y);
+            }
+            let rest = span.count - full * 8;
+            if rest > 0 {
+                let (vx, vy) = start(full as i32 * 8, span.count as i32 - 1);
+                blend8(
+                    region,
+                    row,
+                    offsets,
+                    span.out_stride,
+                    full * 8,
+                    rest,
+                    vx,
+                    vy,
+                );
+            }
+        }
+        span.count
+    }
+
+    /// The samples at the eight 16.16 points (`vx`, `vy`), written for the first `n`
+    /// of them to pixels `first..first + n` of the span.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn blend8<const N: usize>(
+        region: &Region,
+        row: &mut [u8],
+        offsets: [usize; N],
+        out_stride: usize,
+        first: usize,
+        n: usize,
+        vx: __m256i,
+        vy: __m256i,
+    ) {
+        let ps = region.pixel_stride;
+        let stride = region.stride;
+        let base = region.data.as_ptr();
+        // A pixel of one or two bytes has its right neighbour in the same four-byte
+        // gather; wider ones need a second.
+        let pair = ps <= 2;
+        unsafe {
+            let frac = _mm256_set1_epi32((1 << FRAC_BITS) - 1);
+            let byte = _mm256_set1_epi32(0xff);
+            let ix = _mm256_srai_epi32::<16>(vx);
+            let iy = _mm256_srai_epi32::<16>(vy);
+            let fx = _mm256_and_si256(_mm256_srai_epi32::<{ 16 - FRAC_BITS as i32 }>(vx), frac);
+            let fy = _mm256_and_si256(_mm256_srai_epi32::<{ 16 - FRAC_BITS as i32 }>(vy), frac);
+            let i = _mm256_add_epi32(
+                _mm256_mullo_epi32(iy, _mm256_set1_epi32(stride as i32)),
+                _mm256_mullo_epi32(ix, _mm256_set1_epi32(ps as i32)),
+            );
+            // Four bytes from each of the sample's top-left and bottom-left pixels (and,
+            // for wide pixels, from their right neighbours).
+            let mut at = [0i32; 8];
+            _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, i);
+            let load = |o: usize| {
+                let l = |k: usize| (base.add(at[k] as usize + o) as *const i32).read_unaligned();
+                _mm256_setr_epi32(l(0), l(1), l(2), l(3), l(4), l(5), l(6), l(7))
+            };
+            let g00 = load(0);
+            let g01 = load(stride);
+            let (g10, g11) = if pair {
+                (g00, g01)
+            } else {
+                (load(ps), load(stride + ps))
+            };
+            let right = if pair { 8 * ps as i32 } else { 0 };
+            for &off in &offsets {
+                let sh = _mm_cvtsi32_si128(8 * off as i32);
+                let sh_r = _mm_cvtsi32_si128(8 * off as i32 + right);
+                let p00 = _mm256_and_si256(_mm256_srl_epi32(g00, sh), byte);
+                let p01 = _mm256_and_si256(_mm256_srl_epi32(g01, sh), byte);
+                let p10 = _mm256_and_si256(_mm256_srl_epi32(g10, sh_r), byte);
+                let p11 = _mm256_and_si256(_mm256_srl_epi32(g11, sh_r), byte);
+                let top = _mm256_add_epi32(
+                    _mm256_slli_epi32::<{ FRAC_BITS as i32 }>(p00),
+                    _mm256_mullo_epi32(_mm256_sub_epi32(p10, p00), fx),
+                );
+                let bottom = _mm256_add_epi32(
+                    _mm256_slli_epi32::<{ FRAC_BITS as i32 }>(p01),
+                    _mm256_mullo_epi32(_mm256_sub_epi32(p11, p01), fx),
+                );
+                let v = _mm256_srai_epi32::<{ 2 * FRAC_BITS as i32 }>(_mm256_add_epi32(
+                    _mm256_add_epi32(
+                        _mm256_slli_epi32::<{ FRAC_BITS as i32 }>(top),
+                        _mm256_mullo_epi32(_mm256_sub_epi32(bottom, top), fy),
+                    ),
+                    _mm256_set1_epi32(1 << (2 * FRAC_BITS - 1)),
+                ));
+                // Each lane's low byte, in order, in the low eight bytes.
+                let packed = _mm256_permutevar8x32_epi32(
+                    _mm256_shuffle_epi8(
+                        v,
+                        _mm256_setr_epi8(
+                            0, 4, 8, 12, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, 0, 4, 8,
+                            12, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+                        ),
+                    ),
+                    _mm256_setr_epi32(0, 4, 1, 1, 1, 1, 1, 1),
+                );
+                let bytes = (_mm256_extract_epi64::<0>(packed) as u64).to_le_bytes();
+                let o = first * out_stride + off;
+                if out_stride == 1 && n == 8 {
+                    row[o..o + 8].copy_from_slice(&bytes);
+                } else {
+                    for (l, &b) in bytes[..n].iter().enumerate() {
+                        row[o + l * out_stride] = b;
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The vector loop (where the machine has it) writes the portable loop's bytes, for
+    /// every pixel layout the element uses and spans in every direction.
+    #[test]
+    fn every_span_writes_the_portable_loops_bytes() {
+        for ps in 1..=4usize {
+            let (w, h) = (37usize, 23usize);
+            let stride = (w + 1) * ps;
+            let mut data: Vec<u8> = (0..stride * (h + 1) + PADDING)
+                .map(|i| (i.wrapping_mul(2654435761) >> 7) as u8)
+                .collect();
+            data[stride * (h + 1)..].fill(0);
+            let region = Region {
+                data: &data,
+                width: w,
+                height: h,
+                stride,
+                pixel_stride: ps,
+            };
+            let m = |v: usize| ((v - 1) << 16) as i64;
+            let spans = [
+                (0, 0, m(w) / 30, m(h) / 30, 31),
+                (m(w), m(h), -(m(w) / 40), -(m(h) / 50), 41),
+                (m(w) / 3 + 12345, m(h) - 1, 7919, -3, 17),
+                (m(w), 0, -(m(w) / 9), 65536 / 3, 10),
+                (5, 7, 0, 0, 8),
+                (m(w) / 2, m(h) / 2, 40000, 30000, 3),
+                (m(w), m(h), 0, 0, 1),
+            ];
+            for (x, y, dx, dy, count) in spans {
+                let span = Span {
+                    x,
+                    y,
+                    dx,
+                    dy,
+                    count,
+                    out_stride: ps,
+                };
+                let offsets: Vec<usize> = (0..ps).collect();
+                let mut fast = vec![0u8; count * ps];
+                let mut portable = vec![0u8; count * ps];
+                match ps {
+                    1 => blend_span::<1>(&region, &mut fast, [0], &span),
+                    2 => blend_span::<2>(&region, &mut fast, [0, 1], &span),
+                    3 => blend_span::<3>(&region, &mut fast, [0, 1, 2], &span),
+                    _ => blend_span::<4>(&region, &mut fast, [0, 1, 2, 3], &span),
+                }
+                for k in 0..count {
+                    let (cx, cy) = (x + k as i64 * dx, y + k as i64 * dy);
+                    assert!((0..=m(w)).contains(&cx) && (0..=m(h)).contains(&cy));
+                    for &off in &offsets {
+                        blend::<1>(&region, &mut portable, k * ps, [off], cx, cy, ps, stride);
+                    }
+                }
+                assert_eq!(fast, portable, "pixel stride {ps}, span {x} {y} {dx} {dy}");
+            }
+        }
+    }
+}
