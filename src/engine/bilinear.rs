@@ -6,9 +6,10 @@
 /// Fixed-point bits of the bilinear weights.
 const FRAC_BITS: u32 = 8;
 const ONE: u32 = 1 << FRAC_BITS;
-/// Bytes a sampled region keeps after its last pixel, so that a vector gather of four
-/// bytes at any sample's neighbours stays inside it.
-pub const PADDING: usize = 4;
+/// Bytes a sampled region keeps after its last pixel, so that the vector loop's reads
+/// (four bytes at a sample's neighbours, or sixteen from the leftmost of eight) stay
+/// inside it.
+pub const PADDING: usize = 16;
 
 /// The pixels a span reads: `width × height` pixels, `pixel_stride` bytes apart, rows
 /// `stride` bytes apart, with one more row and column than that (the bilinear neighbours
@@ -34,26 +35,69 @@ pub struct Span {
     pub out_stride: usize,
 }
 
-/// Writes the span's samples of channels at byte `offsets` inside each pixel.
+/// Whether spans over `region` take the vector loop on this machine.
+pub fn vector_usable(region: &Region) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        avx2::usable(region) && std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = region;
+        false
+    }
+}
+
+/// Writes the span's samples of channels at byte `offsets` inside each pixel: the
+/// vector loop where [`vector_usable`], else the portable one.
 pub fn blend_span<const N: usize>(
     region: &Region,
     row: &mut [u8],
     offsets: [usize; N],
     span: &Span,
 ) {
-    let mut done = 0;
     #[cfg(target_arch = "x86_64")]
-    if avx2::usable(region) && std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: AVX2 is present, and `usable` checked the region's layout that the
-        // gathers' bounds rely on.
-        done = unsafe { avx2::blend_span(region, row, offsets, span) };
+    if vector_usable(region) {
+        // SAFETY: AVX2 is present and the region suits the vector loop.
+        unsafe { avx2::blend_span_avx2(region, row, offsets, span) };
+        return;
     }
+    blend_span_portable(region, row, offsets, span);
+}
+
+/// As [`blend_span`], the loop chosen by `VECTOR`, for callers that check
+/// [`vector_usable`] once for many spans and compile themselves for AVX2.
+///
+/// # Safety
+/// With `VECTOR`, [`vector_usable`] must hold for `region`, and the caller must be
+/// compiled with AVX2 enabled (it inlines the vector loop).
+#[inline(always)]
+pub unsafe fn blend_span_with<const N: usize, const VECTOR: bool>(
+    region: &Region,
+    row: &mut [u8],
+    offsets: [usize; N],
+    span: &Span,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if VECTOR {
+        // SAFETY: as the caller promised.
+        unsafe { avx2::blend_span(region, row, offsets, span) };
+        return;
+    }
+    blend_span_portable(region, row, offsets, span);
+}
+
+/// The portable loop.
+#[inline(always)]
+fn blend_span_portable<const N: usize>(
+    region: &Region,
+    row: &mut [u8],
+    offsets: [usize; N],
+    span: &Span,
+) {
     let (ps, stride) = (region.pixel_stride, region.stride);
-    let (mut x, mut y) = (
-        span.x + done as i64 * span.dx,
-        span.y + done as i64 * span.dy,
-    );
-    for k in done..span.count {
+    let (mut x, mut y) = (span.x, span.y);
+    for k in 0..span.count {
         blend::<N>(region, row, k * span.out_stride, offsets, x, y, ps, stride);
         x += span.dx;
         y += span.dy;
@@ -122,53 +166,58 @@ mod avx2 {
             && region.data.len() >= region.stride * (region.height + 1) + PADDING
     }
 
-    /// The whole span, eight pixels at a time, with [`super::blend`]'s arithmetic in
-    /// 32-bit lanes; the last, partial group repeats its last point in the spare lanes
-    /// and writes only its own pixels. Returns how many pixels were written (all).
+    /// [`blend_span`] compiled for AVX2.
     ///
     /// # Safety
-    /// AVX2 must be present and [`usable`] must hold for `region`; every point of the
-    /// span must lie inside the region.
+    /// As [`blend_span`].
     #[target_feature(enable = "avx2")]
+    pub unsafe fn blend_span_avx2<const N: usize>(
+        region: &Region,
+        row: &mut [u8],
+        offsets: [usize; N],
+        span: &Span,
+    ) {
+        unsafe { blend_span(region, row, offsets, span) }
+    }
+
+    /// The whole span, eight pixels at a time, with [`super::blend`]'s arithmetic in
+    /// 32-bit lanes; the last, partial group repeats its last point in the spare lanes
+    /// and writes only its own pixels.
+    ///
+    /// # Safety
+    /// AVX2 must be present, the caller compiled for it, and [`usable`] must hold for
+    /// `region`; every point of the span must lie inside the region.
+    #[inline(always)]
     pub unsafe fn blend_span<const N: usize>(
         region: &Region,
         row: &mut [u8],
         offsets: [usize; N],
         span: &Span,
-    ) -> usize {
+    ) {
         // The points fit 32 bits: the span's ends lie inside a region under 2^14 pixels
         // a side, so does every point in between, and a step is at most the region's
         // size.
         let (dx, dy) = (span.dx as i32, span.dy as i32);
         let full = span.count / 8;
         unsafe {
-            let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-            let start = |first: i32, last: i32| {
-                let k = _mm256_min_epi32(
-                    _mm256_add_epi32(lanes, _mm256_set1_epi32(first)),
-                    _mm256_set1_epi32(last),
-                );
-                (
-                    _mm256_add_epi32(
-                        _mm256_set1_epi32(span.x as i32),
-                        _mm256_mullo_epi32(k, _mm256_set1_epi32(dx)),
-                    ),
-                    _mm256_add_epi32(
-                        _mm256_set1_epi32(span.y as i32),
-                        _mm256_mullo_epi32(k, _mm256_set1_epi32(dy)),
-                    ),
-                )
-            };
-            let (mut vx, mut vy) = start(0, 7);
+            let (mut vx, mut vy) = points(span, 0, 7);
             let (step_x, step_y) = (_mm256_set1_epi32(dx * 8), _mm256_set1_epi32(dy * 8));
+            // The first and last point of a group of eight, in 16.16.
+            let ends = |first: usize, last: usize| {
+                let (x, y) = (span.x as i32, span.y as i32);
+                let (a, b) = (first as i32, last as i32);
+                [x + a * dx, y + a * dy, x + b * dx, y + b * dy]
+            };
             for c in 0..full {
-                blend8(region, row, offsets, span.out_stride, c * 8, 8, vx, vy);
+                let e = ends(c * 8, c * 8 + 7);
+                blend8(region, row, offsets, span.out_stride, c * 8, 8, vx, vy, e);
                 vx = _mm256_add_epi32(vx, step_x);
                 vy = _mm256_add_epi32(vy, step_y);
             }
             let rest = span.count - full * 8;
             if rest > 0 {
-                let (vx, vy) = start(full as i32 * 8, span.count as i32 - 1);
+                let (vx, vy) = points(span, full as i32 * 8, span.count as i32 - 1);
+                let e = ends(full * 8, span.count - 1);
                 blend8(
                     region,
                     row,
@@ -178,14 +227,45 @@ mod avx2 {
                     rest,
                     vx,
                     vy,
+                    e,
                 );
             }
         }
-        span.count
+    }
+
+    /// The span's points `first + lane`, the lanes past `last` repeating it.
+    /// (A function, not a closure: closures do not inherit the caller's AVX2.)
+    #[inline(always)]
+    unsafe fn points(span: &Span, first: i32, last: i32) -> (__m256i, __m256i) {
+        unsafe {
+            let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            let k = _mm256_min_epi32(
+                _mm256_add_epi32(lanes, _mm256_set1_epi32(first)),
+                _mm256_set1_epi32(last),
+            );
+            (
+                _mm256_add_epi32(
+                    _mm256_set1_epi32(span.x as i32),
+                    _mm256_mullo_epi32(k, _mm256_set1_epi32(span.dx as i32)),
+                ),
+                _mm256_add_epi32(
+                    _mm256_set1_epi32(span.y as i32),
+                    _mm256_mullo_epi32(k, _mm256_set1_epi32(span.dy as i32)),
+                ),
+            )
+        }
+    }
+
+    /// Four bytes at `base + at[k] + o` in each lane k.
+    #[inline(always)]
+    unsafe fn load(base: *const u8, at: &[i32; 8], o: usize) -> __m256i {
+        let l = |k: usize| unsafe { (base.add(at[k] as usize + o) as *const i32).read_unaligned() };
+        unsafe { _mm256_setr_epi32(l(0), l(1), l(2), l(3), l(4), l(5), l(6), l(7)) }
     }
 
     /// The samples at the eight 16.16 points (`vx`, `vy`), written for the first `n`
-    /// of them to pixels `first..first + n` of the span.
+    /// of them to pixels `first..first + n` of the span. `ends` holds the first and
+    /// the last of the points (x, y, x, y): the points lie on the segment between.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     unsafe fn blend8<const N: usize>(
@@ -197,6 +277,7 @@ mod avx2 {
         n: usize,
         vx: __m256i,
         vy: __m256i,
+        ends: [i32; 4],
     ) {
         let ps = region.pixel_stride;
         let stride = region.stride;
@@ -211,24 +292,41 @@ mod avx2 {
             let iy = _mm256_srai_epi32::<16>(vy);
             let fx = _mm256_and_si256(_mm256_srai_epi32::<{ 16 - FRAC_BITS as i32 }>(vx), frac);
             let fy = _mm256_and_si256(_mm256_srai_epi32::<{ 16 - FRAC_BITS as i32 }>(vy), frac);
-            let i = _mm256_add_epi32(
-                _mm256_mullo_epi32(iy, _mm256_set1_epi32(stride as i32)),
-                _mm256_mullo_epi32(ix, _mm256_set1_epi32(ps as i32)),
-            );
-            // Four bytes from each of the sample's top-left and bottom-left pixels (and,
-            // for wide pixels, from their right neighbours).
-            let mut at = [0i32; 8];
-            _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, i);
-            let load = |o: usize| {
-                let l = |k: usize| (base.add(at[k] as usize + o) as *const i32).read_unaligned();
-                _mm256_setr_epi32(l(0), l(1), l(2), l(3), l(4), l(5), l(6), l(7))
-            };
-            let g00 = load(0);
-            let g01 = load(stride);
-            let (g10, g11) = if pair {
-                (g00, g01)
+            let (lo, hi) = (ends[0].min(ends[2]) >> 16, ends[0].max(ends[2]) >> 16);
+            let (g00, g01, g10, g11) = if ps == 1 && ends[1] >> 16 == ends[3] >> 16 && hi - lo <= 14
+            {
+                // One source row pair and at most sixteen bytes of each (the usual case,
+                // the warp being near the identity): two loads and a byte shuffle, each
+                // lane's two bytes picked by its offset from the leftmost.
+                let at = base.add((ends[1] >> 16) as usize * stride + lo as usize);
+                let r0 = _mm256_broadcastsi128_si256(_mm_loadu_si128(at as *const __m128i));
+                let r1 =
+                    _mm256_broadcastsi128_si256(_mm_loadu_si128(at.add(stride) as *const __m128i));
+                let rel = _mm256_sub_epi32(ix, _mm256_set1_epi32(lo));
+                // Bytes rel and rel + 1 into the lane's two low bytes, zeros above.
+                let pick = _mm256_add_epi32(
+                    _mm256_or_si256(rel, _mm256_slli_epi32::<8>(rel)),
+                    _mm256_set1_epi32(0x8080_0100u32 as i32),
+                );
+                let g00 = _mm256_shuffle_epi8(r0, pick);
+                let g01 = _mm256_shuffle_epi8(r1, pick);
+                (g00, g01, g00, g01)
             } else {
-                (load(ps), load(stride + ps))
+                let i = _mm256_add_epi32(
+                    _mm256_mullo_epi32(iy, _mm256_set1_epi32(stride as i32)),
+                    _mm256_mullo_epi32(ix, _mm256_set1_epi32(ps as i32)),
+                );
+                // Four bytes from each of the sample's top-left and bottom-left pixels
+                // (and, for wide pixels, from their right neighbours).
+                let mut at = [0i32; 8];
+                _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, i);
+                let g00 = load(base, &at, 0);
+                let g01 = load(base, &at, stride);
+                if pair {
+                    (g00, g01, g00, g01)
+                } else {
+                    (g00, g01, load(base, &at, ps), load(base, &at, stride + ps))
+                }
             };
             let right = if pair { 8 * ps as i32 } else { 0 };
             for &off in &offsets {
@@ -268,6 +366,10 @@ mod avx2 {
                 let o = first * out_stride + off;
                 if out_stride == 1 && n == 8 {
                     row[o..o + 8].copy_from_slice(&bytes);
+                } else if out_stride == 1 && n >= 4 {
+                    // Two four-byte stores that overlap, each of the right bytes.
+                    row[o..o + 4].copy_from_slice(&bytes[..4]);
+                    row[o + n - 4..o + n].copy_from_slice(&bytes[n - 4..n]);
                 } else {
                     for (l, &b) in bytes[..n].iter().enumerate() {
                         row[o + l * out_stride] = b;
@@ -309,6 +411,8 @@ mod tests {
                 (5, 7, 0, 0, 8),
                 (m(w) / 2, m(h) / 2, 40000, 30000, 3),
                 (m(w), m(h), 0, 0, 1),
+                (m(w) / 4, m(h) / 4, 30000, 100, 13),
+                (m(w) / 5, m(h) / 3, 70000, -900, 4),
             ];
             for (x, y, dx, dy, count) in spans {
                 let span = Span {

@@ -10,7 +10,7 @@
 
 use glam::Vec2;
 
-use super::bilinear::{PADDING, Region, Span, blend, blend_span};
+use super::bilinear::{PADDING, Region, Span, blend, blend_span_with, vector_usable};
 use super::mesh::{Mesh, MeshError, signed_area2};
 use super::shape::{Similarity, centroid};
 
@@ -91,6 +91,9 @@ pub struct Compositor {
     ring: Vec<Vec2>,
     source: Vec<Vec2>,
     target: Vec<Vec2>,
+    /// The two shapes in the coordinates of the region of the plane being warped.
+    plane_source: Vec<Vec2>,
+    plane_target: Vec<Vec2>,
     pull: Vec<f32>,
     scratch: Vec<u8>,
 }
@@ -119,6 +122,8 @@ impl Compositor {
             ring,
             source: Vec::with_capacity(all.len()),
             target: Vec::with_capacity(all.len()),
+            plane_source: Vec::with_capacity(all.len()),
+            plane_target: Vec::with_capacity(all.len()),
             pull: Vec::with_capacity(all.len()),
             scratch: Vec::new(),
         })
@@ -256,41 +261,87 @@ impl Compositor {
         }
         self.scratch.extend_from_slice(&[0; PADDING]);
         let origin = Vec2::new(px0 as f32, py0 as f32);
-        let region = Region {
-            data: &self.scratch,
-            width: bw,
-            height: bh,
-            stride: row,
-            pixel_stride: ps,
+        self.plane_source.clear();
+        self.plane_source
+            .extend(self.source.iter().map(|&p| plane.to_plane(p) - origin));
+        self.plane_target.clear();
+        self.plane_target
+            .extend(self.target.iter().map(|&p| plane.to_plane(p) - origin));
+        let job = Job {
+            triangles: &self.mesh.triangles,
+            source: &self.plane_source,
+            target: &self.plane_target,
+            region: Region {
+                data: &self.scratch,
+                width: bw,
+                height: bh,
+                stride: row,
+                pixel_stride: ps,
+            },
+            out: PlaneRows {
+                stride: plane.stride,
+                pixel_stride: ps,
+                x0: px0,
+                y0: py0,
+            },
         };
-        let out = PlaneRows {
-            stride: plane.stride,
-            pixel_stride: ps,
-            x0: px0,
-            y0: py0,
-        };
-        for tri in &self.mesh.triangles {
-            let s = tri.map(|i| plane.to_plane(self.source[i as usize]) - origin);
-            let d = tri.map(|i| plane.to_plane(self.target[i as usize]) - origin);
-            if (0..3).all(|k| (s[k] - d[k]).abs().max_element() < STILL) {
-                continue;
-            }
-            let offsets = &plane.offsets;
-            let data = &mut *plane.data;
-            match plane.channels {
-                1 => warp_triangle::<1>(&region, &out, data, [offsets[0]], s, d),
-                2 => warp_triangle::<2>(&region, &out, data, [offsets[0], offsets[1]], s, d),
-                3 => warp_triangle::<3>(
-                    &region,
-                    &out,
-                    data,
-                    [offsets[0], offsets[1], offsets[2]],
-                    s,
-                    d,
-                ),
-                _ => warp_triangle::<4>(&region, &out, data, *offsets, s, d),
-            }
+        let o = plane.offsets;
+        let data = &mut *plane.data;
+        match plane.channels {
+            1 => warp_plane::<1>(&job, data, [o[0]]),
+            2 => warp_plane::<2>(&job, data, [o[0], o[1]]),
+            3 => warp_plane::<3>(&job, data, [o[0], o[1], o[2]]),
+            _ => warp_plane::<4>(&job, data, o),
         }
+    }
+}
+
+/// One plane's warp: the render mesh's triangles with their corners in region
+/// coordinates, the region copy it reads, and where it writes.
+struct Job<'a> {
+    triangles: &'a [[u32; 3]],
+    source: &'a [Vec2],
+    target: &'a [Vec2],
+    region: Region<'a>,
+    out: PlaneRows,
+}
+
+/// Every triangle that moves: compiled for AVX2 with the vector spans where the machine
+/// and the region allow, else portable.
+fn warp_plane<const N: usize>(job: &Job, data: &mut [u8], offsets: [usize; N]) {
+    #[cfg(target_arch = "x86_64")]
+    if vector_usable(&job.region) {
+        // SAFETY: AVX2 is present and the region suits the vector loop.
+        unsafe { warp_plane_avx2::<N>(job, data, offsets) };
+        return;
+    }
+    // SAFETY: the portable loop has no precondition.
+    unsafe { warp_triangles::<N, false>(job, data, offsets) };
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn warp_plane_avx2<const N: usize>(job: &Job, data: &mut [u8], offsets: [usize; N]) {
+    // SAFETY: compiled for AVX2; the caller checked the region.
+    unsafe { warp_triangles::<N, true>(job, data, offsets) };
+}
+
+/// # Safety
+/// As [`blend_span_with`] for `VECTOR`.
+#[inline(always)]
+unsafe fn warp_triangles<const N: usize, const VECTOR: bool>(
+    job: &Job,
+    data: &mut [u8],
+    offsets: [usize; N],
+) {
+    for tri in job.triangles {
+        let s = tri.map(|i| job.source[i as usize]);
+        let d = tri.map(|i| job.target[i as usize]);
+        if (0..3).all(|k| (s[k] - d[k]).abs().max_element() < STILL) {
+            continue;
+        }
+        // SAFETY: passed on.
+        unsafe { warp_triangle::<N, VECTOR>(&job.region, &job.out, data, offsets, s, d) };
     }
 }
 
@@ -306,7 +357,11 @@ struct PlaneRows {
 /// coordinates) with the bilinear sample of `region` at the corresponding point of the
 /// source triangle `s`: row spans, the source point stepped incrementally along a row
 /// (the map is affine on a triangle), fixed-point weights.
-fn warp_triangle<const N: usize>(
+///
+/// # Safety
+/// As [`blend_span_with`] for `VECTOR`.
+#[inline(always)]
+unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
     region: &Region,
     out: &PlaneRows,
     data: &mut [u8],
@@ -328,48 +383,43 @@ fn warp_triangle<const N: usize>(
     let col_y = (f2 * e1.x - f1 * e2.x) * inv; // ∂src/∂y
     let maxx = (region.width - 1) as f32;
     let maxy = (region.height - 1) as f32;
-    let lo_y = ceil(d.iter().map(|p| p.y).fold(f32::MAX, f32::min)).max(0.0);
-    let hi_y = floor(d.iter().map(|p| p.y).fold(f32::MIN, f32::max)).min(maxy);
+    // Rounding: one instruction where compiled for AVX2 (SSE4.1), else without libm.
+    let ceil = |v: f32| if VECTOR { v.ceil() } else { ceil(v) };
+    let floor = |v: f32| if VECTOR { v.floor() } else { floor(v) };
+    // The corners from top to bottom; the long edge v0 → v2 bounds every row on one
+    // side, v0 → v1 and then v1 → v2 on the other. Each edge's x(y) is taken from its
+    // upper end, so that neighbouring triangles agree on their shared edge.
+    let mut v = d;
+    v.sort_unstable_by(|a, b| a.y.total_cmp(&b.y));
+    let [v0, v1, v2] = v;
+    let lo_y = ceil(v0.y).max(0.0);
+    let hi_y = floor(v2.y).min(maxy);
     // (NaN corners give NaN bounds: nothing to draw.)
     if lo_y.is_nan() || hi_y.is_nan() || lo_y > hi_y {
         return;
     }
-    // Each edge's x as a function of y, once per triangle: (y range, x at its start,
-    // slope); horizontal edges span their two ends.
-    let edges = [0, 1, 2].map(|k| {
-        let (a, b) = (d[k], d[(k + 1) % 3]);
-        let (top, bottom) = if a.y <= b.y { (a, b) } else { (b, a) };
-        let dy = bottom.y - top.y;
-        let slope = if dy.abs() < 1e-9 {
-            f32::NAN
-        } else {
-            (bottom.x - top.x) / dy
-        };
-        (top, bottom, slope)
-    });
+    let slope = |a: Vec2, b: Vec2| (b.x - a.x) / (b.y - a.y);
+    let (s02, s01, s12) = (slope(v0, v2), slope(v0, v1), slope(v1, v2));
     const EPS: f32 = 1e-4;
     let fix = |v: f32| (v * 65536.0) as i64;
     let (dsx, dsy) = (fix(col_x.x), fix(col_x.y));
     let (mx, my) = (fix(maxx), fix(maxy));
     let (ps, stride) = (region.pixel_stride, region.stride);
+    let last = offsets.iter().copied().max().unwrap_or(0);
     for y in lo_y as usize..=hi_y as usize {
         let yf = y as f32;
-        // The span of this row inside the triangle: intersect it with each edge.
-        let (mut xl, mut xr) = (f32::MAX, f32::MIN);
-        for (top, bottom, slope) in &edges {
-            if top.y <= yf && yf <= bottom.y {
-                if slope.is_nan() {
-                    xl = xl.min(top.x.min(bottom.x));
-                    xr = xr.max(top.x.max(bottom.x));
-                } else {
-                    let x = top.x + (yf - top.y) * slope;
-                    xl = xl.min(x);
-                    xr = xr.max(x);
-                }
-            }
-        }
-        let xl = ceil(xl - EPS).max(0.0);
-        let xr = floor(xr + EPS).min(maxx);
+        // The span of this row inside the triangle: the long edge and the short one
+        // at this height (a horizontal lower edge ends at its upper corner).
+        let long = v0.x + (yf - v0.y) * s02;
+        let short = if yf < v1.y {
+            v0.x + (yf - v0.y) * s01
+        } else if v2.y > v1.y {
+            v1.x + (yf - v1.y) * s12
+        } else {
+            v1.x
+        };
+        let xl = ceil(long.min(short) - EPS).max(0.0);
+        let xr = floor(long.max(short) + EPS).min(maxx);
         if xl.is_nan() || xr.is_nan() || xl > xr {
             continue;
         }
@@ -379,7 +429,6 @@ fn warp_triangle<const N: usize>(
         let (mut sx, mut sy) = (fix(p.x), fix(p.y));
         let base = (out.y0 + y) * out.stride + out.x0 * out.pixel_stride;
         // This row's destination samples, from the first pixel's to the last's.
-        let last = offsets.iter().copied().max().unwrap_or(0);
         let row = &mut data[base + xa * out.pixel_stride..=base + xb * out.pixel_stride + last];
         let n = (xb - xa) as i64;
         // Where the whole span reads inside the region (the usual case), no clamping.
@@ -395,7 +444,8 @@ fn warp_triangle<const N: usize>(
                 count: xb - xa + 1,
                 out_stride: ops,
             };
-            blend_span::<N>(region, row, offsets, &span);
+            // SAFETY: passed on; both ends, so every point, lie inside the region.
+            unsafe { blend_span_with::<N, VECTOR>(region, row, offsets, &span) };
         } else {
             for k in 0..=xb - xa {
                 let (cx, cy) = (sx.clamp(0, mx), sy.clamp(0, my));
