@@ -7,9 +7,9 @@
 const FRAC_BITS: u32 = 8;
 const ONE: u32 = 1 << FRAC_BITS;
 /// Bytes a sampled region keeps after its last pixel, so that the vector loop's reads
-/// (four bytes at a sample's neighbours, or sixteen from the leftmost of eight) stay
-/// inside it.
-pub const PADDING: usize = 16;
+/// (four bytes at a sample's neighbours, or sixteen pixels from the leftmost of eight)
+/// stay inside it.
+pub const PADDING: usize = 64;
 
 /// The pixels a span reads: `width × height` pixels, `pixel_stride` bytes apart, rows
 /// `stride` bytes apart, with one more row and column than that (the bilinear neighbours
@@ -287,7 +287,6 @@ mod avx2 {
         let pair = ps <= 2;
         unsafe {
             let frac = _mm256_set1_epi32((1 << FRAC_BITS) - 1);
-            let byte = _mm256_set1_epi32(0xff);
             let ix = _mm256_srai_epi32::<16>(vx);
             let iy = _mm256_srai_epi32::<16>(vy);
             let fx = _mm256_and_si256(_mm256_srai_epi32::<{ 16 - FRAC_BITS as i32 }>(vx), frac);
@@ -311,6 +310,26 @@ mod avx2 {
                 let g00 = _mm256_shuffle_epi8(r0, pick);
                 let g01 = _mm256_shuffle_epi8(r1, pick);
                 (g00, g01, g00, g01)
+            } else if ps == 4 && ends[1] >> 16 == ends[3] >> 16 && hi - lo <= 14 {
+                // Four-byte pixels from one source row pair, at most sixteen of each row:
+                // two 32-byte loads a row, each lane's pixel picked by a permute.
+                let at = base.add((ends[1] >> 16) as usize * stride + 4 * lo as usize);
+                let row0 = (
+                    _mm256_loadu_si256(at as *const __m256i),
+                    _mm256_loadu_si256(at.add(32) as *const __m256i),
+                );
+                let row1 = (
+                    _mm256_loadu_si256(at.add(stride) as *const __m256i),
+                    _mm256_loadu_si256(at.add(stride + 32) as *const __m256i),
+                );
+                let rel = _mm256_sub_epi32(ix, _mm256_set1_epi32(lo));
+                let next = _mm256_add_epi32(rel, _mm256_set1_epi32(1));
+                (
+                    pick16(row0, rel),
+                    pick16(row1, rel),
+                    pick16(row0, next),
+                    pick16(row1, next),
+                )
             } else {
                 let i = _mm256_add_epi32(
                     _mm256_mullo_epi32(iy, _mm256_set1_epi32(stride as i32)),
@@ -329,28 +348,38 @@ mod avx2 {
                 }
             };
             let right = if pair { 8 * ps as i32 } else { 0 };
+            let g = [g00, g10, g01, g11];
+            if ps == 4 {
+                // Whole pixels: the channels shifted into place, the other bytes kept
+                // from the destination, lanes past `n` neither read nor written.
+                let mut value = _mm256_setzero_si256();
+                let mut written = 0i32;
+                for &off in &offsets {
+                    value = _mm256_or_si256(
+                        value,
+                        _mm256_sll_epi32(
+                            channel(g, off, right, fx, fy),
+                            _mm_cvtsi32_si128(8 * off as i32),
+                        ),
+                    );
+                    written |= 0xff << (8 * off);
+                }
+                let dst = row[first * 4..].as_mut_ptr() as *mut i32;
+                let lanes = _mm256_cmpgt_epi32(
+                    _mm256_set1_epi32(n as i32),
+                    _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+                );
+                // The row holds whole pixels through its last (see `warp_triangle`).
+                debug_assert!(row.len() >= (first + n) * 4);
+                let keep = _mm256_andnot_si256(
+                    _mm256_set1_epi32(written),
+                    _mm256_maskload_epi32(dst, lanes),
+                );
+                _mm256_maskstore_epi32(dst, lanes, _mm256_or_si256(keep, value));
+                return;
+            }
             for &off in &offsets {
-                let sh = _mm_cvtsi32_si128(8 * off as i32);
-                let sh_r = _mm_cvtsi32_si128(8 * off as i32 + right);
-                let p00 = _mm256_and_si256(_mm256_srl_epi32(g00, sh), byte);
-                let p01 = _mm256_and_si256(_mm256_srl_epi32(g01, sh), byte);
-                let p10 = _mm256_and_si256(_mm256_srl_epi32(g10, sh_r), byte);
-                let p11 = _mm256_and_si256(_mm256_srl_epi32(g11, sh_r), byte);
-                let top = _mm256_add_epi32(
-                    _mm256_slli_epi32::<{ FRAC_BITS as i32 }>(p00),
-                    _mm256_mullo_epi32(_mm256_sub_epi32(p10, p00), fx),
-                );
-                let bottom = _mm256_add_epi32(
-                    _mm256_slli_epi32::<{ FRAC_BITS as i32 }>(p01),
-                    _mm256_mullo_epi32(_mm256_sub_epi32(p11, p01), fx),
-                );
-                let v = _mm256_srai_epi32::<{ 2 * FRAC_BITS as i32 }>(_mm256_add_epi32(
-                    _mm256_add_epi32(
-                        _mm256_slli_epi32::<{ FRAC_BITS as i32 }>(top),
-                        _mm256_mullo_epi32(_mm256_sub_epi32(bottom, top), fy),
-                    ),
-                    _mm256_set1_epi32(1 << (2 * FRAC_BITS - 1)),
-                ));
+                let v = channel(g, off, right, fx, fy);
                 // Each lane's low byte, in order, in the low eight bytes.
                 let packed = _mm256_permutevar8x32_epi32(
                     _mm256_shuffle_epi8(
@@ -376,6 +405,71 @@ mod avx2 {
                     }
                 }
             }
+        }
+    }
+
+    /// The sample of the channel at byte `off` from the four neighbours' bytes
+    /// (`[p00, p10, p01, p11]`, the right ones `right` bits further when they share a
+    /// four-byte read with the left ones).
+    #[inline(always)]
+    unsafe fn channel(
+        g: [__m256i; 4],
+        off: usize,
+        right: i32,
+        fx: __m256i,
+        fy: __m256i,
+    ) -> __m256i {
+        unsafe {
+            let byte = _mm256_set1_epi32(0xff);
+            let sh = _mm_cvtsi32_si128(8 * off as i32);
+            let sh_r = _mm_cvtsi32_si128(8 * off as i32 + right);
+            let p00 = _mm256_and_si256(_mm256_srl_epi32(g[0], sh), byte);
+            let p10 = _mm256_and_si256(_mm256_srl_epi32(g[1], sh_r), byte);
+            let p01 = _mm256_and_si256(_mm256_srl_epi32(g[2], sh), byte);
+            let p11 = _mm256_and_si256(_mm256_srl_epi32(g[3], sh_r), byte);
+            lerp2(p00, p10, p01, p11, fx, fy)
+        }
+    }
+
+    /// [`super::lerp2`] in 32-bit lanes.
+    #[inline(always)]
+    unsafe fn lerp2(
+        p00: __m256i,
+        p10: __m256i,
+        p01: __m256i,
+        p11: __m256i,
+        fx: __m256i,
+        fy: __m256i,
+    ) -> __m256i {
+        unsafe {
+            let top = _mm256_add_epi32(
+                _mm256_slli_epi32::<{ FRAC_BITS as i32 }>(p00),
+                _mm256_mullo_epi32(_mm256_sub_epi32(p10, p00), fx),
+            );
+            let bottom = _mm256_add_epi32(
+                _mm256_slli_epi32::<{ FRAC_BITS as i32 }>(p01),
+                _mm256_mullo_epi32(_mm256_sub_epi32(p11, p01), fx),
+            );
+            _mm256_srai_epi32::<{ 2 * FRAC_BITS as i32 }>(_mm256_add_epi32(
+                _mm256_add_epi32(
+                    _mm256_slli_epi32::<{ FRAC_BITS as i32 }>(top),
+                    _mm256_mullo_epi32(_mm256_sub_epi32(bottom, top), fy),
+                ),
+                _mm256_set1_epi32(1 << (2 * FRAC_BITS - 1)),
+            ))
+        }
+    }
+
+    /// Lane k gets dword `index[k]` (0..16) of the 16 dwords `(lo, hi)`.
+    #[inline(always)]
+    unsafe fn pick16((lo, hi): (__m256i, __m256i), index: __m256i) -> __m256i {
+        unsafe {
+            // The permute reads the index's low three bits.
+            _mm256_blendv_epi8(
+                _mm256_permutevar8x32_epi32(lo, index),
+                _mm256_permutevar8x32_epi32(hi, index),
+                _mm256_cmpgt_epi32(index, _mm256_set1_epi32(7)),
+            )
         }
     }
 }
@@ -412,6 +506,8 @@ mod tests {
                 (m(w) / 2, m(h) / 2, 40000, 30000, 3),
                 (m(w), m(h), 0, 0, 1),
                 (m(w) / 4, m(h) / 4, 30000, 100, 13),
+                (m(w) / 8, m(h) / 2, 98304, 0, 12),
+                (m(w) * 3 / 4, m(h) / 3, -110000, 5, 9),
                 (m(w) / 5, m(h) / 3, 70000, -900, 4),
             ];
             for (x, y, dx, dy, count) in spans {
@@ -423,23 +519,36 @@ mod tests {
                     count,
                     out_stride: ps,
                 };
-                let offsets: Vec<usize> = (0..ps).collect();
-                let mut fast = vec![0u8; count * ps];
-                let mut portable = vec![0u8; count * ps];
-                match ps {
-                    1 => blend_span::<1>(&region, &mut fast, [0], &span),
-                    2 => blend_span::<2>(&region, &mut fast, [0, 1], &span),
-                    3 => blend_span::<3>(&region, &mut fast, [0, 1, 2], &span),
-                    _ => blend_span::<4>(&region, &mut fast, [0, 1, 2, 3], &span),
-                }
-                for k in 0..count {
-                    let (cx, cy) = (x + k as i64 * dx, y + k as i64 * dy);
-                    assert!((0..=m(w)).contains(&cx) && (0..=m(h)).contains(&cy));
-                    for &off in &offsets {
-                        blend::<1>(&region, &mut portable, k * ps, [off], cx, cy, ps, stride);
+                // Every channel of the pixel, and for four-byte pixels also three of the
+                // four (the x formats): the fourth byte is kept.
+                let layouts: Vec<Vec<usize>> = if ps == 4 {
+                    vec![(0..4).collect(), vec![1, 2, 3], vec![0, 1, 2]]
+                } else {
+                    vec![(0..ps).collect()]
+                };
+                for offsets in layouts {
+                    let before: Vec<u8> = (0..count * ps).map(|i| (i * 37 % 256) as u8).collect();
+                    let mut fast = before.clone();
+                    let mut portable = before.clone();
+                    match offsets[..] {
+                        [a] => blend_span::<1>(&region, &mut fast, [a], &span),
+                        [a, b] => blend_span::<2>(&region, &mut fast, [a, b], &span),
+                        [a, b, c] => blend_span::<3>(&region, &mut fast, [a, b, c], &span),
+                        [a, b, c, d] => blend_span::<4>(&region, &mut fast, [a, b, c, d], &span),
+                        _ => unreachable!(),
                     }
+                    for k in 0..count {
+                        let (cx, cy) = (x + k as i64 * dx, y + k as i64 * dy);
+                        assert!((0..=m(w)).contains(&cx) && (0..=m(h)).contains(&cy));
+                        for &off in &offsets {
+                            blend::<1>(&region, &mut portable, k * ps, [off], cx, cy, ps, stride);
+                        }
+                    }
+                    assert_eq!(
+                        fast, portable,
+                        "pixel stride {ps}, channels {offsets:?}, span {x} {y} {dx} {dy}"
+                    );
                 }
-                assert_eq!(fast, portable, "pixel stride {ps}, span {x} {y} {dx} {dy}");
             }
         }
     }

@@ -405,7 +405,6 @@ unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
     let (dsx, dsy) = (fix(col_x.x), fix(col_x.y));
     let (mx, my) = (fix(maxx), fix(maxy));
     let (ps, stride) = (region.pixel_stride, region.stride);
-    let last = offsets.iter().copied().max().unwrap_or(0);
     for y in lo_y as usize..=hi_y as usize {
         let yf = y as f32;
         // The span of this row inside the triangle: the long edge and the short one
@@ -428,8 +427,8 @@ unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
         // The source point in 16.16 fixed point, stepped along the row.
         let (mut sx, mut sy) = (fix(p.x), fix(p.y));
         let base = (out.y0 + y) * out.stride + out.x0 * out.pixel_stride;
-        // This row's destination samples, from the first pixel's to the last's.
-        let row = &mut data[base + xa * out.pixel_stride..=base + xb * out.pixel_stride + last];
+        // This row's destination pixels, whole (the plane holds every byte of each).
+        let row = &mut data[base + xa * out.pixel_stride..base + (xb + 1) * out.pixel_stride];
         let n = (xb - xa) as i64;
         // Where the whole span reads inside the region (the usual case), no clamping.
         let inside = |v: i64, m: i64| (0..=m).contains(&v);

@@ -31,7 +31,7 @@ pub struct FitLevel {
     /// `A0`, grey levels in [0, 1].
     template: Vec<f32>,
     /// P × n steepest-descent images, projected out.
-    sd: DMatrix<f32>,
+    sd: Columns16,
     /// n × n inverse Hessian.
     hessian_inv: DMatrix<f32>,
     /// P × k orthonormal: appearance eigen-textures, `A0` (gain) and a constant (bias).
@@ -44,7 +44,7 @@ pub struct FitLevel {
     prior: Vec<f32>,
     /// P × 4 steepest-descent images of the similarity, lighting projected out, and
     /// their inverse Hessian, for the pose phase.
-    sd_pose: DMatrix<f32>,
+    sd_pose: Columns16,
     hessian_pose_inv: DMatrix<f32>,
 }
 
@@ -178,10 +178,10 @@ fn dot_lanes<T: Copy + Into<f32>>(a: &[T], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
-/// Columns of unit length stored at 16 bits, one scale per column: the residual's
-/// projection reads every column of the projector twice a tracked frame, and at half
-/// the bytes of `f32` a large appearance model's stay in cache (the relative rounding
-/// of an entry is below 2⁻¹⁵ of the column's largest).
+/// Columns stored at 16 bits, one scale per column: the fit reads every column of the
+/// projector and of the steepest-descent images once or twice a tracked frame, and at
+/// half the bytes of `f32` a large model's stay in cache (an entry's rounding is below
+/// 2⁻¹⁶ of the column's largest).
 #[derive(Clone, Debug)]
 struct Columns16 {
     rows: usize,
@@ -352,13 +352,13 @@ impl FitLevel {
             .map(|v| v as f32);
         FitLevel {
             shape_size: super::shape::centroid_size(&frame.shape) as f32,
-            sd_pose,
+            sd_pose: Columns16::new(&sd_pose),
             hessian_pose_inv,
             prior,
             frame: level.frame.clone(),
             runs,
             template,
-            sd,
+            sd: Columns16::new(&sd),
             hessian_inv,
             projector: Columns16::new(&projector),
             scale,
@@ -628,7 +628,7 @@ impl Fitter {
         ws.delta.resize(n, 0.0);
         if similarity_only {
             for j in 0..4 {
-                ws.b[j] = dot(level.sd_pose.column(j).as_slice(), &ws.error);
+                ws.b[j] = level.sd_pose.dot(j, &ws.error);
             }
             for i in 0..4 {
                 ws.delta[i] = (0..4)
@@ -638,7 +638,7 @@ impl Fitter {
             ws.delta[4..].iter_mut().for_each(|d| *d = 0.0);
         } else {
             for j in 0..n {
-                ws.b[j] = dot(level.sd.column(j).as_slice(), &ws.error);
+                ws.b[j] = level.sd.dot(j, &ws.error);
             }
             // The prior pulls p towards the mean: Δ = H⁻¹(SDᵀe + σ²Λ⁻¹ p), the update
             // being subtracted in the inverse compositional step.

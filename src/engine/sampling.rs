@@ -110,10 +110,10 @@ impl<'a> Run<'a> {
     }
 }
 
-/// The portable loop: pixels `from..` of the run.
-fn sample_run_from(view: &ImageView, run: &Run, gain: f32, out: &mut [f32], from: usize) {
+/// The portable loop.
+fn sample_run(view: &ImageView, run: &Run, gain: f32, out: &mut [f32]) {
     if view.width < 2 || view.height < 2 {
-        for (k, o) in out.iter_mut().enumerate().skip(from) {
+        for (k, o) in out.iter_mut().enumerate() {
             let (x, y) = run.point(k);
             *o = view.sample1(x, y) * gain;
         }
@@ -123,7 +123,7 @@ fn sample_run_from(view: &ImageView, run: &Run, gain: f32, out: &mut [f32], from
     let (ch, stride) = (view.channels, view.stride);
     let (maxx, maxy) = ((view.width - 1) as f32, (view.height - 1) as f32);
     let (lastx, lasty) = (view.width - 2, view.height - 2);
-    for (k, o) in out.iter_mut().enumerate().skip(from) {
+    for (k, o) in out.iter_mut().enumerate() {
         let (x, y) = run.point(k);
         // `max` then `min` maps NaN to 0. The left neighbour column stops one short of
         // the border, where the weight of the right one becomes 1: the same value as
@@ -143,18 +143,13 @@ fn sample_run_from(view: &ImageView, run: &Run, gain: f32, out: &mut [f32], from
     }
 }
 
-fn sample_run(view: &ImageView, run: &Run, gain: f32, out: &mut [f32]) {
-    sample_run_from(view, run, gain, out, 0);
-}
-
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::{ImageView, Run, sample_run_from};
+    use super::{ImageView, Run};
 
-    /// The run eight pixels at a time with the portable loop's arithmetic; the last
-    /// pixels (fewer than eight) by the portable loop.
+    /// The run eight pixels at a time with the portable loop's arithmetic.
     ///
     /// # Safety
     /// AVX2 must be present; the view must be at least 2 × 2.
@@ -163,7 +158,6 @@ mod avx2 {
         let data = view.bytes();
         let (ch, stride) = (view.channels, view.stride);
         let n = out.len();
-        let full = n / 8 * 8;
         unsafe {
             let (ax, ay) = (_mm256_set1_ps(run.a.x), _mm256_set1_ps(run.a.y));
             let (e1x, e1y) = (_mm256_set1_ps(run.e1.x), _mm256_set1_ps(run.e1.y));
@@ -179,9 +173,19 @@ mod avx2 {
             let byte = _mm256_set1_epi32(0xff);
             let mut at = [0i32; 8];
             let (mut top, mut bottom) = ([0i32; 8], [0i32; 8]);
-            for k in (0..full).step_by(8) {
-                let w1 = _mm256_loadu_ps(run.w1[k..k + 8].as_ptr());
-                let w2 = _mm256_loadu_ps(run.w2[k..k + 8].as_ptr());
+            for k in (0..n).step_by(8) {
+                // The last group (fewer than eight) repeats its last pixel's weights.
+                let (w1, w2) = if k + 8 <= n {
+                    (
+                        _mm256_loadu_ps(run.w1[k..k + 8].as_ptr()),
+                        _mm256_loadu_ps(run.w2[k..k + 8].as_ptr()),
+                    )
+                } else {
+                    let (mut a, mut b) = ([run.w1[n - 1]; 8], [run.w2[n - 1]; 8]);
+                    a[..n - k].copy_from_slice(&run.w1[k..n]);
+                    b[..n - k].copy_from_slice(&run.w2[k..n]);
+                    (_mm256_loadu_ps(a.as_ptr()), _mm256_loadu_ps(b.as_ptr()))
+                };
                 let x = _mm256_add_ps(
                     _mm256_add_ps(ax, _mm256_mul_ps(e1x, w1)),
                     _mm256_mul_ps(e2x, w2),
@@ -217,10 +221,16 @@ mod avx2 {
                 let top = _mm256_add_ps(p00, _mm256_mul_ps(_mm256_sub_ps(p10, p00), fx));
                 let bottom = _mm256_add_ps(p01, _mm256_mul_ps(_mm256_sub_ps(p11, p01), fx));
                 let v = _mm256_add_ps(top, _mm256_mul_ps(_mm256_sub_ps(bottom, top), fy));
-                _mm256_storeu_ps(out[k..k + 8].as_mut_ptr(), _mm256_mul_ps(v, vgain));
+                let v = _mm256_mul_ps(v, vgain);
+                if k + 8 <= n {
+                    _mm256_storeu_ps(out[k..k + 8].as_mut_ptr(), v);
+                } else {
+                    let mut last = [0.0f32; 8];
+                    _mm256_storeu_ps(last.as_mut_ptr(), v);
+                    out[k..n].copy_from_slice(&last[..n - k]);
+                }
             }
         }
-        sample_run_from(view, run, gain, out, full);
     }
 }
 

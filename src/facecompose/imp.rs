@@ -870,17 +870,19 @@ fn process(
                 ImageView::new(data, width, height, stride0, pixel_stride)
             }
             Luma::FromRgb { pixel_stride, rgb } => {
+                let [r, g, b] = rgb;
+                let grey_row = |src: &[u8], out: &mut [u8]| match pixel_stride {
+                    4 => grey_row::<4>(src, out, [r, g, b]),
+                    _ => grey_row::<3>(src, out, [r, g, b]),
+                };
                 fill_luma(
                     &mut state.luma,
                     data,
-                    stride0,
+                    (stride0, pixel_stride),
                     width,
                     height,
                     region,
-                    |x, row| {
-                        let p = &row[x * pixel_stride..];
-                        planes::grey(p[rgb[0]], p[rgb[1]], p[rgb[2]])
-                    },
+                    grey_row,
                 );
                 ImageView::new(&state.luma, width, height, width, 1)
             }
@@ -891,11 +893,18 @@ fn process(
                 fill_luma(
                     &mut state.luma,
                     data,
-                    stride0,
+                    (stride0, pixel_stride),
                     width,
                     height,
                     region,
-                    |x, row| row[x * pixel_stride + offset],
+                    |src, out| {
+                        for (o, p) in out
+                            .iter_mut()
+                            .zip(src[offset..].iter().step_by(pixel_stride))
+                        {
+                            *o = *p;
+                        }
+                    },
                 );
                 ImageView::new(&state.luma, width, height, width, 1)
             }
@@ -961,25 +970,32 @@ fn process(
 }
 
 /// Fills `region` of the packed `width × height` luma buffer from the frame rows of
-/// `data` (`stride` apart) with `f(x, row)`; sizes the buffer first.
+/// `data` (`stride` apart, pixels `pixel_stride` bytes apart) with `row(src, out)`,
+/// `src` starting at the region's first pixel; sizes the buffer first.
 fn fill_luma(
     luma: &mut Vec<u8>,
     data: &[u8],
-    stride: usize,
+    (stride, pixel_stride): (usize, usize),
     width: usize,
     height: usize,
     (x0, y0, x1, y1): (usize, usize, usize, usize),
-    f: impl Fn(usize, &[u8]) -> u8,
+    row: impl Fn(&[u8], &mut [u8]),
 ) {
     luma.resize(width * height, 0);
+    let x1 = x1.min(width);
+    if x0 >= x1 {
+        return;
+    }
     for y in y0..y1.min(height) {
-        let row = &data[y * stride..];
-        for (x, o) in luma[y * width + x0..y * width + x1.min(width)]
-            .iter_mut()
-            .enumerate()
-        {
-            *o = f(x0 + x, row);
-        }
+        let src = &data[y * stride + x0 * pixel_stride..y * stride + x1 * pixel_stride];
+        row(src, &mut luma[y * width + x0..y * width + x1]);
+    }
+}
+
+/// One row of grey levels from `PS`-byte RGB pixels with red, green and blue at `rgb`.
+fn grey_row<const PS: usize>(src: &[u8], out: &mut [u8], [r, g, b]: [usize; 3]) {
+    for (o, p) in out.iter_mut().zip(src.chunks_exact(PS)) {
+        *o = planes::grey(p[r], p[g], p[b]);
     }
 }
 
