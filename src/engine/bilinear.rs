@@ -291,6 +291,11 @@ mod avx2 {
             let iy = _mm256_srai_epi32::<16>(vy);
             let fx = _mm256_and_si256(_mm256_srai_epi32::<{ 16 - FRAC_BITS as i32 }>(vx), frac);
             let fy = _mm256_and_si256(_mm256_srai_epi32::<{ 16 - FRAC_BITS as i32 }>(vy), frac);
+            // The horizontal weights as 16-bit pairs (1 − fx, fx).
+            let wx = _mm256_or_si256(
+                _mm256_sub_epi32(_mm256_set1_epi32(1 << FRAC_BITS), fx),
+                _mm256_slli_epi32::<16>(fx),
+            );
             let (lo, hi) = (ends[0].min(ends[2]) >> 16, ends[0].max(ends[2]) >> 16);
             let (g00, g01, g10, g11) = if ps == 1 && ends[1] >> 16 == ends[3] >> 16 && hi - lo <= 14
             {
@@ -358,7 +363,7 @@ mod avx2 {
                     value = _mm256_or_si256(
                         value,
                         _mm256_sll_epi32(
-                            channel(g, off, right, fx, fy),
+                            channel(g, off, right, wx, fy),
                             _mm_cvtsi32_si128(8 * off as i32),
                         ),
                     );
@@ -379,7 +384,7 @@ mod avx2 {
                 return;
             }
             for &off in &offsets {
-                let v = channel(g, off, right, fx, fy);
+                let v = channel(g, off, right, wx, fy);
                 // Each lane's low byte, in order, in the low eight bytes.
                 let packed = _mm256_permutevar8x32_epi32(
                     _mm256_shuffle_epi8(
@@ -410,13 +415,13 @@ mod avx2 {
 
     /// The sample of the channel at byte `off` from the four neighbours' bytes
     /// (`[p00, p10, p01, p11]`, the right ones `right` bits further when they share a
-    /// four-byte read with the left ones).
+    /// four-byte read with the left ones), with the horizontal weights `wx` as pairs.
     #[inline(always)]
     unsafe fn channel(
         g: [__m256i; 4],
         off: usize,
         right: i32,
-        fx: __m256i,
+        wx: __m256i,
         fy: __m256i,
     ) -> __m256i {
         unsafe {
@@ -427,29 +432,10 @@ mod avx2 {
             let p10 = _mm256_and_si256(_mm256_srl_epi32(g[1], sh_r), byte);
             let p01 = _mm256_and_si256(_mm256_srl_epi32(g[2], sh), byte);
             let p11 = _mm256_and_si256(_mm256_srl_epi32(g[3], sh_r), byte);
-            lerp2(p00, p10, p01, p11, fx, fy)
-        }
-    }
-
-    /// [`super::lerp2`] in 32-bit lanes.
-    #[inline(always)]
-    unsafe fn lerp2(
-        p00: __m256i,
-        p10: __m256i,
-        p01: __m256i,
-        p11: __m256i,
-        fx: __m256i,
-        fy: __m256i,
-    ) -> __m256i {
-        unsafe {
-            let top = _mm256_add_epi32(
-                _mm256_slli_epi32::<{ FRAC_BITS as i32 }>(p00),
-                _mm256_mullo_epi32(_mm256_sub_epi32(p10, p00), fx),
-            );
-            let bottom = _mm256_add_epi32(
-                _mm256_slli_epi32::<{ FRAC_BITS as i32 }>(p01),
-                _mm256_mullo_epi32(_mm256_sub_epi32(p11, p01), fx),
-            );
+            // p00·(256 − fx) + p10·fx as one multiply-add of 16-bit pairs: the same
+            // integers as the portable one-product form.
+            let top = _mm256_madd_epi16(_mm256_or_si256(p00, _mm256_slli_epi32::<16>(p10)), wx);
+            let bottom = _mm256_madd_epi16(_mm256_or_si256(p01, _mm256_slli_epi32::<16>(p11)), wx);
             _mm256_srai_epi32::<{ 2 * FRAC_BITS as i32 }>(_mm256_add_epi32(
                 _mm256_add_epi32(
                     _mm256_slli_epi32::<{ FRAC_BITS as i32 }>(top),

@@ -8,12 +8,19 @@ use std::thread::JoinHandle;
 use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceBox, FaceDetector};
 use crate::engine::image::ImageView;
 
+/// The longer side a crop around a tracked face is reduced to (by the nearest integer
+/// factor) for the drift check: the face, about 2/5 of the crop, stays some 45 to 85
+/// pixels across, well above the detector's smallest, and the check costs a fraction of
+/// a whole frame's search.
+pub const CROP_SIDE: usize = 160;
+
 #[derive(Default)]
 struct Slot {
     /// A luma image waiting for the worker: data, width, height, and its frame's time.
     request: Option<(Vec<u8>, usize, usize, f64)>,
-    /// Frame pixels per pixel of the queued image.
+    /// Frame pixels per pixel of the queued image, and the frame point of its origin.
     scale: f32,
+    origin: (f32, f32),
     /// Bumped by a discontinuity: a detection started before it is dropped.
     generation: u64,
     /// The last detection's boxes and the time of its frame.
@@ -57,24 +64,48 @@ impl DetectionWorker {
         slot.busy || slot.request.is_some()
     }
 
-    /// Queues a detection on a copy of `luma` (channel 0 of the view) reduced by an
-    /// integer factor to at most about [`DETECTOR_MAX_SIDE`] pixels (the detector works
-    /// at that size anyway, and the copy stays cheap on the streaming thread), unless a
-    /// detection is queued or running. Returns whether it was queued.
-    pub fn request(&self, luma: &ImageView, time: f64) -> bool {
+    /// Queues a detection on a copy of `luma` (channel 0 of the view), or of its `crop`
+    /// (`x0, y0, x1, y1`), reduced by an integer factor: a whole frame to at most about
+    /// [`DETECTOR_MAX_SIDE`] pixels (the detector works at that size anyway, and the
+    /// copy stays cheap on the streaming thread), a crop to about [`CROP_SIDE`]. Unless
+    /// a detection is queued or running; returns whether it was queued.
+    pub fn request(
+        &self,
+        luma: &ImageView,
+        crop: Option<(usize, usize, usize, usize)>,
+        time: f64,
+    ) -> bool {
         let mut slot = self.shared.slot.lock().unwrap_or_else(|e| e.into_inner());
         if slot.busy || slot.request.is_some() {
             return false;
         }
-        let step = (luma.width.max(luma.height) / DETECTOR_MAX_SIDE).max(1);
-        let (w, h) = (luma.width / step, luma.height / step);
+        let (cx0, cy0, cx1, cy1) = match crop {
+            Some((x0, y0, x1, y1)) => (
+                x0.min(luma.width),
+                y0.min(luma.height),
+                x1.min(luma.width),
+                y1.min(luma.height),
+            ),
+            None => (0, 0, luma.width, luma.height),
+        };
+        let (cw, ch) = (cx1.saturating_sub(cx0), cy1.saturating_sub(cy0));
+        let long = cw.max(ch);
+        let step = match crop {
+            Some(_) => (long + CROP_SIDE / 2) / CROP_SIDE,
+            None => long / DETECTOR_MAX_SIDE,
+        }
+        .max(1);
+        let (w, h) = (cw / step, ch / step);
+        if w == 0 || h == 0 {
+            return false;
+        }
         let mut data = std::mem::take(&mut slot.spare);
         data.clear();
         data.reserve(w * h);
         for y in 0..h {
             data.extend((0..w).map(|x| {
                 // The mean of the step × step block (a 2×2 subsample of it).
-                let (x0, y0) = (x * step, y * step);
+                let (x0, y0) = (cx0 + x * step, cy0 + y * step);
                 let (x1, y1) = (x0 + step / 2, y0 + step / 2);
                 let sum = luma.get(x0, y0, 0) as u32
                     + luma.get(x1, y0, 0) as u32
@@ -83,6 +114,7 @@ impl DetectionWorker {
                 ((sum + 2) / 4) as u8
             }));
         }
+        slot.origin = (cx0 as f32, cy0 as f32);
         slot.scale = step as f32;
         slot.request = Some((data, w, h, time));
         self.shared.wake.notify_one();
@@ -109,7 +141,7 @@ impl DetectionWorker {
 fn run(shared: &Shared) {
     let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
     loop {
-        let (data, w, h, time, generation, scale) = {
+        let (data, w, h, time, generation, scale, origin) = {
             let mut slot = shared.slot.lock().unwrap_or_else(|e| e.into_inner());
             loop {
                 if slot.quit {
@@ -117,7 +149,7 @@ fn run(shared: &Shared) {
                 }
                 if let Some((d, w, h, t)) = slot.request.take() {
                     slot.busy = true;
-                    break (d, w, h, t, slot.generation, slot.scale);
+                    break (d, w, h, t, slot.generation, slot.scale, slot.origin);
                 }
                 slot = shared.wake.wait(slot).unwrap_or_else(|e| e.into_inner());
             }
@@ -127,8 +159,8 @@ fn run(shared: &Shared) {
             Err(_) => Vec::new(),
         };
         for f in &mut faces {
-            f.x *= scale;
-            f.y *= scale;
+            f.x = f.x * scale + origin.0;
+            f.y = f.y * scale + origin.1;
             f.width *= scale;
             f.height *= scale;
         }
@@ -151,5 +183,83 @@ impl Drop for DetectionWorker {
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::PathBuf;
+    use std::time::Duration;
+
+    use super::*;
+    use crate::engine::scheme::Scheme;
+    use crate::engine::track::face_region;
+    use crate::trainer::manifest::read_sample;
+
+    fn detect(
+        worker: &DetectionWorker,
+        luma: &ImageView,
+        crop: Option<(usize, usize, usize, usize)>,
+    ) -> Vec<FaceBox> {
+        assert!(worker.request(luma, crop, 0.0));
+        loop {
+            if let Some((faces, _)) = worker.take_result() {
+                return faces;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    /// The drift check's detection on a crop around the face finds the face the whole
+    /// frame's detection finds, in frame pixels.
+    #[test]
+    fn a_crop_around_the_face_finds_the_whole_frames_face() {
+        let data = std::env::var_os("FACECOMPOSE_DATA")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
+        let Ok(entries) = std::fs::read_dir(data.join("faces68/test")) else {
+            eprintln!("SKIPPED: real face data not found at ../shared/data or $FACECOMPOSE_DATA");
+            return;
+        };
+        let mut images: Vec<PathBuf> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|e| e == "jpg" || e == "png"))
+            .collect();
+        images.sort();
+        let worker = DetectionWorker::new().unwrap();
+        let (mut compared, mut agreed) = (0, 0);
+        let (mut whole_s, mut crop_s) = (Vec::new(), Vec::new());
+        for path in images.iter().step_by(12) {
+            let sample = read_sample(&Scheme::ibug68(), path, None, None).unwrap();
+            let grey = sample.image.to_gray();
+            let luma = grey.view();
+            let truth = FaceBox::of_points(&sample.shape);
+            let t = std::time::Instant::now();
+            let whole = detect(&worker, &luma, None);
+            whole_s.push(t.elapsed().as_secs_f64());
+            let Some(face) = truth.best_overlap(&whole, 0.3) else {
+                continue;
+            };
+            compared += 1;
+            let crop = face_region(&sample.shape, luma.width, luma.height);
+            let t = std::time::Instant::now();
+            let cropped = detect(&worker, &luma, Some(crop));
+            crop_s.push(t.elapsed().as_secs_f64());
+            if face.best_overlap(&cropped, 0.5).is_some() {
+                agreed += 1;
+            }
+        }
+        let median = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(0.0) * 1e3
+        };
+        eprintln!(
+            "{agreed} of {compared} faces found again in their crop; median detection {:.1} ms \
+             on the whole frame, {:.1} ms on the crop",
+            median(&mut whole_s),
+            median(&mut crop_s)
+        );
+        assert!(compared >= 30, "{compared} faces compared");
+        assert!(agreed * 10 >= compared * 9, "{agreed} of {compared}");
     }
 }

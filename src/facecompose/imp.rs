@@ -914,7 +914,10 @@ fn process(
         };
         let engine = &mut state.engine;
         let boxes: Option<Vec<FaceBox>> = state.detection.take_result().map(|(b, _)| b);
-        if due && state.detection.request(&view, time) {
+        // While tracking, the drift check looks only around the face: it compares the
+        // track with detections that overlap it (`Tracker::disagrees_with`).
+        let crop = (!searching).then(|| face_region(engine.tracker.shape(), width, height));
+        if due && state.detection.request(&view, crop, time) {
             state.last_request = Some(time);
         }
         engine.tracker.step(&view, time, boxes.as_deref())
