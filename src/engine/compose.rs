@@ -45,6 +45,14 @@ impl<'a> Plane<'a> {
         }
     }
 
+    /// Whether `other` has this plane's size, layout and subsampling.
+    pub fn same_geometry(&self, other: &Plane) -> bool {
+        (self.width, self.height, self.stride, self.pixel_stride)
+            == (other.width, other.height, other.stride, other.pixel_stride)
+            && (self.offsets, self.channels, self.log2_sub)
+                == (other.offsets, other.channels, other.log2_sub)
+    }
+
     /// Whether the plane's layout fits its data.
     pub fn is_valid(&self) -> bool {
         self.width > 0
@@ -95,7 +103,8 @@ pub struct Compositor {
     plane_source: Vec<Vec2>,
     plane_target: Vec<Vec2>,
     pull: Vec<f32>,
-    scratch: Vec<u8>,
+    /// The region copies a warp reads, one per plane warped together.
+    scratch: [Vec<u8>; 2],
 }
 
 impl Compositor {
@@ -125,7 +134,7 @@ impl Compositor {
             plane_source: Vec::with_capacity(all.len()),
             plane_target: Vec::with_capacity(all.len()),
             pull: Vec::with_capacity(all.len()),
-            scratch: Vec::new(),
+            scratch: [Vec::new(), Vec::new()],
         })
     }
 
@@ -233,7 +242,26 @@ impl Compositor {
     /// Warps one plane from the prepared tracked shape to the synthesized one, in place.
     /// Reads and writes only inside [`Compositor::region`] (at the plane's subsampling).
     pub fn warp(&mut self, plane: &mut Plane) {
-        if !plane.is_valid() || self.source.is_empty() {
+        self.warp_shared(&mut [plane]);
+    }
+
+    /// Warps two planes as [`Compositor::warp`]; planes of one geometry (I420's U and
+    /// V: the same size, layout and subsampling) share the rasterization.
+    pub fn warp_pair<'a>(&mut self, a: &mut Plane<'a>, b: &mut Plane<'a>) {
+        if a.same_geometry(b) {
+            self.warp_shared(&mut [a, b]);
+        } else {
+            self.warp(a);
+            self.warp(b);
+        }
+    }
+
+    /// Warps planes of one geometry (one or two).
+    fn warp_shared(&mut self, planes: &mut [&mut Plane]) {
+        let Some(plane) = planes.first() else {
+            return;
+        };
+        if planes.iter().any(|p| !p.is_valid()) || self.source.is_empty() {
             return;
         }
         let (sx, sy) = (plane.log2_sub.0, plane.log2_sub.1);
@@ -248,18 +276,6 @@ impl Compositor {
         }
         let (bw, bh) = (px1 - px0, py1 - py0);
         let ps = plane.pixel_stride;
-        // The source: a copy of the region, with its last column and row repeated once
-        // (the bilinear neighbours of the edge pixels), and the sampler's padding.
-        let row = (bw + 1) * ps;
-        self.scratch.clear();
-        for y in py0..=py1 {
-            let y = y.min(py1 - 1);
-            let s = y * plane.stride + px0 * ps;
-            self.scratch.extend_from_slice(&plane.data[s..s + bw * ps]);
-            let last = self.scratch.len() - ps;
-            self.scratch.extend_from_within(last..last + ps);
-        }
-        self.scratch.extend_from_slice(&[0; PADDING]);
         let origin = Vec2::new(px0 as f32, py0 as f32);
         self.plane_source.clear();
         self.plane_source
@@ -267,63 +283,87 @@ impl Compositor {
         self.plane_target.clear();
         self.plane_target
             .extend(self.target.iter().map(|&p| plane.to_plane(p) - origin));
+        let out = PlaneRows {
+            stride: plane.stride,
+            pixel_stride: ps,
+            x0: px0,
+            y0: py0,
+        };
+        let (channels, o) = (plane.channels, plane.offsets);
+        // The sources: a copy of each plane's region, with its last column and row
+        // repeated once (the bilinear neighbours of the edge pixels), and the sampler's
+        // padding.
+        let row = (bw + 1) * ps;
+        for (plane, scratch) in planes.iter().zip(&mut self.scratch) {
+            scratch.clear();
+            for y in py0..=py1 {
+                let y = y.min(py1 - 1);
+                let s = y * plane.stride + px0 * ps;
+                scratch.extend_from_slice(&plane.data[s..s + bw * ps]);
+                let last = scratch.len() - ps;
+                scratch.extend_from_within(last..last + ps);
+            }
+            scratch.extend_from_slice(&[0; PADDING]);
+        }
+        let region = |data| Region {
+            data,
+            width: bw,
+            height: bh,
+            stride: row,
+            pixel_stride: ps,
+        };
+        let [first, second] = &self.scratch;
+        let regions = [region(first), region(second)];
         let job = Job {
             triangles: &self.mesh.triangles,
             source: &self.plane_source,
             target: &self.plane_target,
-            region: Region {
-                data: &self.scratch,
-                width: bw,
-                height: bh,
-                stride: row,
-                pixel_stride: ps,
-            },
-            out: PlaneRows {
-                stride: plane.stride,
-                pixel_stride: ps,
-                x0: px0,
-                y0: py0,
-            },
+            regions: &regions[..planes.len()],
+            out,
         };
-        let o = plane.offsets;
-        let data = &mut *plane.data;
-        match plane.channels {
-            1 => warp_plane::<1>(&job, data, [o[0]]),
-            2 => warp_plane::<2>(&job, data, [o[0], o[1]]),
-            3 => warp_plane::<3>(&job, data, [o[0], o[1], o[2]]),
-            _ => warp_plane::<4>(&job, data, o),
+        let mut outs: [&mut [u8]; 2] = [&mut [], &mut []];
+        for (slot, plane) in outs.iter_mut().zip(planes.iter_mut()) {
+            *slot = &mut *plane.data;
+        }
+        let outs = &mut outs[..job.regions.len()];
+        match channels {
+            1 => warp_plane::<1>(&job, outs, [o[0]]),
+            2 => warp_plane::<2>(&job, outs, [o[0], o[1]]),
+            3 => warp_plane::<3>(&job, outs, [o[0], o[1], o[2]]),
+            _ => warp_plane::<4>(&job, outs, o),
         }
     }
 }
 
-/// One plane's warp: the render mesh's triangles with their corners in region
-/// coordinates, the region copy it reads, and where it writes.
+/// One geometry's warp: the render mesh's triangles with their corners in region
+/// coordinates, the region copies it reads (one per plane, laid out alike), and where
+/// it writes.
 struct Job<'a> {
     triangles: &'a [[u32; 3]],
     source: &'a [Vec2],
     target: &'a [Vec2],
-    region: Region<'a>,
+    regions: &'a [Region<'a>],
     out: PlaneRows,
 }
 
 /// Every triangle that moves: compiled for AVX2 with the vector spans where the machine
 /// and the region allow, else portable.
-fn warp_plane<const N: usize>(job: &Job, data: &mut [u8], offsets: [usize; N]) {
+fn warp_plane<const N: usize>(job: &Job, outs: &mut [&mut [u8]], offsets: [usize; N]) {
     #[cfg(target_arch = "x86_64")]
-    if vector_usable(&job.region) {
-        // SAFETY: AVX2 is present and the region suits the vector loop.
-        unsafe { warp_plane_avx2::<N>(job, data, offsets) };
+    if job.regions.iter().all(vector_usable) {
+        // SAFETY: AVX2 is present and the regions suit the vector loop.
+        unsafe { warp_plane_avx2::<N>(job, outs, offsets) };
         return;
     }
     // SAFETY: the portable loop has no precondition.
-    unsafe { warp_triangles::<N, false>(job, data, offsets) };
+    unsafe { warp_triangles::<N, false>(job, outs, offsets) };
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn warp_plane_avx2<const N: usize>(job: &Job, data: &mut [u8], offsets: [usize; N]) {
-    // SAFETY: compiled for AVX2; the caller checked the region.
-    unsafe { warp_triangles::<N, true>(job, data, offsets) };
+unsafe fn warp_plane_avx2<const N: usize>(job: &Job, outs: &mut [&mut [u8]], offsets: [usize; N]) {
+    // SAFETY: compiled for AVX2; the caller checked the regions.
+    unsafe { warp_triangles::<N, true>(job, outs, offsets) };
 }
 
 /// # Safety
@@ -331,7 +371,7 @@ unsafe fn warp_plane_avx2<const N: usize>(job: &Job, data: &mut [u8], offsets: [
 #[inline(always)]
 unsafe fn warp_triangles<const N: usize, const VECTOR: bool>(
     job: &Job,
-    data: &mut [u8],
+    outs: &mut [&mut [u8]],
     offsets: [usize; N],
 ) {
     for tri in job.triangles {
@@ -341,7 +381,7 @@ unsafe fn warp_triangles<const N: usize, const VECTOR: bool>(
             continue;
         }
         // SAFETY: passed on.
-        unsafe { warp_triangle::<N, VECTOR>(&job.region, &job.out, data, offsets, s, d) };
+        unsafe { warp_triangle::<N, VECTOR>(job.regions, &job.out, outs, offsets, s, d) };
     }
 }
 
@@ -362,13 +402,16 @@ struct PlaneRows {
 /// As [`blend_span_with`] for `VECTOR`.
 #[inline(always)]
 unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
-    region: &Region,
+    regions: &[Region],
     out: &PlaneRows,
-    data: &mut [u8],
+    outs: &mut [&mut [u8]],
     offsets: [usize; N],
     s: [Vec2; 3],
     d: [Vec2; 3],
 ) {
+    let Some(region) = regions.first() else {
+        return;
+    };
     let area = signed_area2(d[0], d[1], d[2]);
     if area.abs() < 1e-6 || !area.is_finite() {
         return;
@@ -425,10 +468,13 @@ unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
         let (xa, xb) = (xl as usize, xr as usize);
         let p = s[0] + col_x * (xl - d[0].x) + col_y * (yf - d[0].y);
         // The source point in 16.16 fixed point, stepped along the row.
-        let (mut sx, mut sy) = (fix(p.x), fix(p.y));
+        let (sx, sy) = (fix(p.x), fix(p.y));
         let base = (out.y0 + y) * out.stride + out.x0 * out.pixel_stride;
         // This row's destination pixels, whole (the plane holds every byte of each).
-        let row = &mut data[base + xa * out.pixel_stride..base + (xb + 1) * out.pixel_stride];
+        let (start, end) = (
+            base + xa * out.pixel_stride,
+            base + (xb + 1) * out.pixel_stride,
+        );
         let n = (xb - xa) as i64;
         // Where the whole span reads inside the region (the usual case), no clamping.
         let inside = |v: i64, m: i64| (0..=m).contains(&v);
@@ -443,14 +489,22 @@ unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
                 count: xb - xa + 1,
                 out_stride: ops,
             };
-            // SAFETY: passed on; both ends, so every point, lie inside the region.
-            unsafe { blend_span_with::<N, VECTOR>(region, row, offsets, &span) };
+            for (region, data) in regions.iter().zip(outs.iter_mut()) {
+                // SAFETY: passed on; both ends, so every point, lie inside the region.
+                unsafe {
+                    blend_span_with::<N, VECTOR>(region, &mut data[start..end], offsets, &span)
+                };
+            }
         } else {
-            for k in 0..=xb - xa {
-                let (cx, cy) = (sx.clamp(0, mx), sy.clamp(0, my));
-                sx += dsx;
-                sy += dsy;
-                blend::<N>(region, row, k * ops, offsets, cx, cy, ps, stride);
+            for (region, data) in regions.iter().zip(outs.iter_mut()) {
+                let row = &mut data[start..end];
+                let (mut sx, mut sy) = (sx, sy);
+                for k in 0..=xb - xa {
+                    let (cx, cy) = (sx.clamp(0, mx), sy.clamp(0, my));
+                    sx += dsx;
+                    sy += dsy;
+                    blend::<N>(region, row, k * ops, offsets, cx, cy, ps, stride);
+                }
             }
         }
     }
@@ -572,6 +626,32 @@ mod tests {
             (folded[12] - tracked[12]).x > 1.0,
             "pulled back just enough, not all the way"
         );
+    }
+
+    /// Two planes of one geometry warped together get the bytes each gets alone.
+    #[test]
+    fn a_pair_of_planes_warps_as_each_alone() {
+        let reference = square_face();
+        let mut c = Compositor::new(&reference).unwrap();
+        let tracked = Similarity::new(70.0, 0.05, 64.0, 50.0).apply_all(&reference);
+        let mut synth = tracked.clone();
+        synth[12] += Vec2::new(4.0, -3.0);
+        synth[6] += Vec2::new(-2.0, 2.5);
+        c.prepare(&tracked, &mut synth);
+        let (w, h) = (64, 52);
+        let chroma =
+            |seed: usize| -> Vec<u8> { (0..w * h).map(|i| (i * seed % 253) as u8).collect() };
+        let (mut u, mut v) = (chroma(7), chroma(11));
+        let plane = |data| Plane {
+            log2_sub: (1, 1),
+            ..Plane::grey(data, w, h)
+        };
+        let (mut u_alone, mut v_alone) = (u.clone(), v.clone());
+        c.warp(&mut plane(&mut u_alone));
+        c.warp(&mut plane(&mut v_alone));
+        c.warp_pair(&mut plane(&mut u), &mut plane(&mut v));
+        assert_ne!(u, chroma(7));
+        assert_eq!((u, v), (u_alone, v_alone));
     }
 
     #[test]

@@ -953,20 +953,49 @@ fn process(
             0
         };
     }
-    for layout in state.layouts {
-        let stride = frame.plane_stride()[layout.plane as usize] as usize;
-        let Ok(data) = frame.plane_data_mut(layout.plane) else {
-            continue;
+    // Every plane maps (the format has them), so that taking them all cannot fail.
+    let mut strides = [0usize; 4];
+    for (s, &v) in strides.iter_mut().zip(frame.plane_stride()) {
+        *s = v.max(0) as usize;
+    }
+    if (0..frame.n_planes()).any(|p| frame.plane_data_mut(p).is_err()) {
+        state.synthesized = synthesized;
+        return st;
+    }
+    let mut data = frame.planes_data_mut();
+    let size = (width, height);
+    let layouts = state.layouts;
+    let overlay = state.tuning.overlay;
+    let mut i = 0;
+    while i < layouts.len() {
+        let a = layouts[i];
+        // Two planes of one layout (I420's U and V) are warped together (`warp_pair`
+        // checks the rest of their geometry).
+        let alike = |b: &PlaneLayout| {
+            a.plane < b.plane
+                && (a.pixel_stride, a.log2_sub) == (b.pixel_stride, b.log2_sub)
+                && a.samples
+                    .iter()
+                    .map(|s| s.0)
+                    .eq(b.samples.iter().map(|s| s.0))
         };
-        let mut plane = planes::plane(layout, data, width, height, stride);
-        engine.compositor.warp(&mut plane);
-        draw_overlay(
-            engine,
-            &synthesized,
-            state.tuning.overlay,
-            layout,
-            &mut plane,
-        );
+        match layouts.get(i + 1) {
+            Some(b) if alike(b) => {
+                let (lo, hi) = data.split_at_mut(b.plane as usize);
+                let mut pa = plane_of(&a, &mut *lo[a.plane as usize], size, &strides);
+                let mut pb = plane_of(b, &mut *hi[0], size, &strides);
+                engine.compositor.warp_pair(&mut pa, &mut pb);
+                draw_overlay(engine, &synthesized, overlay, &a, &mut pa);
+                draw_overlay(engine, &synthesized, overlay, b, &mut pb);
+                i += 2;
+            }
+            _ => {
+                let mut pa = plane_of(&a, &mut *data[a.plane as usize], size, &strides);
+                engine.compositor.warp(&mut pa);
+                draw_overlay(engine, &synthesized, overlay, &a, &mut pa);
+                i += 1;
+            }
+        }
     }
     state.synthesized = synthesized;
     st
@@ -1000,6 +1029,16 @@ fn grey_row<const PS: usize>(src: &[u8], out: &mut [u8], [r, g, b]: [usize; 3]) 
     for (o, p) in out.iter_mut().zip(src.chunks_exact(PS)) {
         *o = planes::grey(p[r], p[g], p[b]);
     }
+}
+
+/// The compositor's view of the frame plane a layout names.
+fn plane_of<'a>(
+    l: &PlaneLayout,
+    data: &'a mut [u8],
+    (width, height): (usize, usize),
+    strides: &[usize; 4],
+) -> compose::Plane<'a> {
+    planes::plane(l, data, width, height, strides[l.plane as usize])
 }
 
 fn draw_overlay(
