@@ -871,9 +871,8 @@ fn process(
             }
             Luma::FromRgb { pixel_stride, rgb } => {
                 let [r, g, b] = rgb;
-                let grey_row = |src: &[u8], out: &mut [u8]| match pixel_stride {
-                    4 => grey_row::<4>(src, out, [r, g, b]),
-                    _ => grey_row::<3>(src, out, [r, g, b]),
+                let grey_row = |src: &[u8], out: &mut [u8]| {
+                    planes::grey_row(src, out, pixel_stride, [r, g, b])
                 };
                 fill_luma(
                     &mut state.luma,
@@ -1021,13 +1020,6 @@ fn fill_luma(
     for y in y0..y1.min(height) {
         let src = &data[y * stride + x0 * pixel_stride..y * stride + x1 * pixel_stride];
         row(src, &mut luma[y * width + x0..y * width + x1]);
-    }
-}
-
-/// One row of grey levels from `PS`-byte RGB pixels with red, green and blue at `rgb`.
-fn grey_row<const PS: usize>(src: &[u8], out: &mut [u8], [r, g, b]: [usize; 3]) {
-    for (o, p) in out.iter_mut().zip(src.chunks_exact(PS)) {
-        *o = planes::grey(p[r], p[g], p[b]);
     }
 }
 

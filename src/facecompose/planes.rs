@@ -230,3 +230,80 @@ pub fn colour(layout: &PlaneLayout, rgb: [u8; 3]) -> [u8; 4] {
 pub fn grey(r: u8, g: u8, b: u8) -> u8 {
     ((77 * r as u32 + 150 * g as u32 + 29 * b as u32 + 128) >> 8) as u8
 }
+
+/// One row of grey levels ([`grey`]) from `pixel_stride`-byte RGB pixels with red,
+/// green and blue at byte offsets `rgb`: the formats' layouts compiled each with their
+/// offsets (and for AVX2 where the machine has it), so that the loop vectorizes.
+pub fn grey_row(src: &[u8], out: &mut [u8], pixel_stride: usize, rgb: [usize; 3]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present.
+        return unsafe { grey_row_avx2(src, out, pixel_stride, rgb) };
+    }
+    grey_row_layouts(src, out, pixel_stride, rgb);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn grey_row_avx2(src: &[u8], out: &mut [u8], pixel_stride: usize, rgb: [usize; 3]) {
+    grey_row_layouts(src, out, pixel_stride, rgb);
+}
+
+#[inline(always)]
+fn grey_row_layouts(src: &[u8], out: &mut [u8], pixel_stride: usize, rgb: [usize; 3]) {
+    match (pixel_stride, rgb) {
+        (4, [0, 1, 2]) => grey_row_of::<4, 0, 1, 2>(src, out),
+        (4, [2, 1, 0]) => grey_row_of::<4, 2, 1, 0>(src, out),
+        (4, [1, 2, 3]) => grey_row_of::<4, 1, 2, 3>(src, out),
+        (4, [3, 2, 1]) => grey_row_of::<4, 3, 2, 1>(src, out),
+        (3, [0, 1, 2]) => grey_row_of::<3, 0, 1, 2>(src, out),
+        (3, [2, 1, 0]) => grey_row_of::<3, 2, 1, 0>(src, out),
+        (ps, [r, g, b]) => {
+            for (o, p) in out.iter_mut().zip(src.chunks_exact(ps.max(1))) {
+                *o = grey(p[r], p[g], p[b]);
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn grey_row_of<const PS: usize, const R: usize, const G: usize, const B: usize>(
+    src: &[u8],
+    out: &mut [u8],
+) {
+    for (o, p) in out.iter_mut().zip(src.chunks_exact(PS)) {
+        *o = grey(p[R], p[G], p[B]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every layout's row conversion gives each pixel's [`grey`].
+    #[test]
+    fn grey_rows_match_each_pixels_grey() {
+        let src: Vec<u8> = (0..4 * 77).map(|i| (i * 89 % 256) as u8).collect();
+        for (ps, rgb) in [
+            (4, [0, 1, 2]),
+            (4, [2, 1, 0]),
+            (4, [1, 2, 3]),
+            (4, [3, 2, 1]),
+            (3, [0, 1, 2]),
+            (3, [2, 1, 0]),
+            (4, [0, 2, 1]),
+        ] {
+            let n = src.len() / ps;
+            let mut out = vec![0u8; n];
+            grey_row(&src[..n * ps], &mut out, ps, rgb);
+            for (x, &o) in out.iter().enumerate() {
+                let p = &src[x * ps..];
+                assert_eq!(
+                    o,
+                    grey(p[rgb[0]], p[rgb[1]], p[rgb[2]]),
+                    "{ps} {rgb:?} pixel {x}"
+                );
+            }
+        }
+    }
+}
