@@ -54,19 +54,8 @@ impl TriangleRuns {
     pub fn sample_into(&self, view: &ImageView, corners: &[[Vec2; 3]], gain: f32, out: &mut [f32]) {
         let out = &mut out[..self.len()];
         #[cfg(target_arch = "x86_64")]
-        if view.width >= 2 && view.height >= 2 && std::arch::is_x86_feature_detected!("avx2") {
-            for &(t, start, end) in &self.runs {
-                let r = start as usize..end as usize;
-                let run = Run::new(
-                    corners[t as usize],
-                    &self.w1[r.clone()],
-                    &self.w2[r.clone()],
-                );
-                // SAFETY: AVX2 is present; the view is at least 2 × 2.
-                unsafe { avx2::sample_run(view, &run, gain, &mut out[r]) };
-            }
-            return;
-        }
+        let vector =
+            view.width >= 2 && view.height >= 2 && std::arch::is_x86_feature_detected!("avx2");
         for &(t, start, end) in &self.runs {
             let r = start as usize..end as usize;
             let run = Run::new(
@@ -74,6 +63,12 @@ impl TriangleRuns {
                 &self.w1[r.clone()],
                 &self.w2[r.clone()],
             );
+            #[cfg(target_arch = "x86_64")]
+            if vector {
+                // SAFETY: AVX2 is present; the view is at least 2 × 2.
+                unsafe { avx2::sample_run(view, &run, gain, &mut out[r]) };
+                continue;
+            }
             sample_run(view, &run, gain, &mut out[r]);
         }
     }
