@@ -154,7 +154,7 @@ mod avx2 {
 
     use super::{FRAC_BITS, PADDING, Region, Span};
 
-    /// Whether the region's layout suits the vector loop: four-byte gathers at a
+    /// Whether the region's layout suits the vector loop: four-byte reads at a
     /// sample's neighbours reach every channel of a pixel of at most four bytes, and
     /// 16.16 coordinates and byte indices fit 32-bit lanes.
     pub fn usable(region: &Region) -> bool {
@@ -283,7 +283,7 @@ mod avx2 {
         let stride = region.stride;
         let base = region.data.as_ptr();
         // A pixel of one or two bytes has its right neighbour in the same four-byte
-        // gather; wider ones need a second.
+        // read; wider ones need a second.
         let pair = ps <= 2;
         unsafe {
             let frac = _mm256_set1_epi32((1 << FRAC_BITS) - 1);
