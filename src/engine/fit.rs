@@ -220,7 +220,7 @@ impl Columns16 {
     }
 }
 
-/// `Σ a` with eight running sums, as [`dot`].
+/// `Σ a` with eight running sums, so that the compiler can vectorize it.
 #[inline]
 fn sum(a: &[f32]) -> f32 {
     let mut acc = [0.0f32; 8];

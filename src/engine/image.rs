@@ -228,9 +228,6 @@ pub fn half_into(src: &ImageView, out: &mut OwnedImage) {
     half_region_into(src, out, (0, 0, src.width, src.height));
 }
 
-/// As [`half_into`], but only the output pixels over `(x0, y0, x1, y1)` of `src` are
-/// written (the rest of `out` keeps what it had): a tracked face needs only its
-/// surroundings.
 /// One row of a one-channel 2× reduction: `dst[x]` the rounded mean of `a[2x..2x + 2]`
 /// and `b[2x..2x + 2]`; where the machine has AVX2, the same loop compiled for it.
 #[inline]
@@ -256,6 +253,9 @@ fn half_row_lanes(dst: &mut [u8], a: &[u8], b: &[u8]) {
     }
 }
 
+/// As [`half_into`], but only the output pixels over `(x0, y0, x1, y1)` of `src` are
+/// written (the rest of `out` keeps what it had): a tracked face needs only its
+/// surroundings.
 pub fn half_region_into(
     src: &ImageView,
     out: &mut OwnedImage,

@@ -870,10 +870,8 @@ fn process(
                 ImageView::new(data, width, height, stride0, pixel_stride)
             }
             Luma::FromRgb { pixel_stride, rgb } => {
-                let [r, g, b] = rgb;
-                let grey_row = |src: &[u8], out: &mut [u8]| {
-                    planes::grey_row(src, out, pixel_stride, [r, g, b])
-                };
+                let grey_row =
+                    |src: &[u8], out: &mut [u8]| planes::grey_row(src, out, pixel_stride, rgb);
                 fill_luma(
                     &mut state.luma,
                     data,
@@ -913,11 +911,13 @@ fn process(
         };
         let engine = &mut state.engine;
         let boxes: Option<Vec<FaceBox>> = state.detection.take_result().map(|(b, _)| b);
-        // While tracking, the drift check looks only around the face: it compares the
-        // track with detections that overlap it (`Tracker::disagrees_with`).
-        let crop = (!searching).then(|| face_region(engine.tracker.shape(), width, height));
-        if due && state.detection.request(&view, crop, time) {
-            state.last_request = Some(time);
+        if due {
+            // While tracking, the drift check looks only around the face: it compares
+            // the track with detections that overlap it (`Tracker::disagrees_with`).
+            let crop = (!searching).then(|| face_region(engine.tracker.shape(), width, height));
+            if state.detection.request(&view, crop, time) {
+                state.last_request = Some(time);
+            }
         }
         engine.tracker.step(&view, time, boxes.as_deref())
     };
@@ -968,33 +968,23 @@ fn process(
     let mut i = 0;
     while i < layouts.len() {
         let a = layouts[i];
-        // Two planes of one layout (I420's U and V) are warped together (`warp_pair`
-        // checks the rest of their geometry).
-        let alike = |b: &PlaneLayout| {
-            a.plane < b.plane
-                && (a.pixel_stride, a.log2_sub) == (b.pixel_stride, b.log2_sub)
-                && a.samples
-                    .iter()
-                    .map(|s| s.0)
-                    .eq(b.samples.iter().map(|s| s.0))
-        };
-        match layouts.get(i + 1) {
-            Some(b) if alike(b) => {
-                let (lo, hi) = data.split_at_mut(b.plane as usize);
-                let mut pa = plane_of(&a, &mut *lo[a.plane as usize], size, &strides);
-                let mut pb = plane_of(b, &mut *hi[0], size, &strides);
+        // Two planes of one geometry (I420's U and V) are warped together.
+        if let Some(b) = layouts.get(i + 1).filter(|b| a.plane < b.plane) {
+            let (lo, hi) = data.split_at_mut(b.plane as usize);
+            let mut pa = plane_of(&a, &mut *lo[a.plane as usize], size, &strides);
+            let mut pb = plane_of(b, &mut *hi[0], size, &strides);
+            if pa.same_geometry(&pb) {
                 engine.compositor.warp_pair(&mut pa, &mut pb);
                 draw_overlay(engine, &synthesized, overlay, &a, &mut pa);
                 draw_overlay(engine, &synthesized, overlay, b, &mut pb);
                 i += 2;
-            }
-            _ => {
-                let mut pa = plane_of(&a, &mut *data[a.plane as usize], size, &strides);
-                engine.compositor.warp(&mut pa);
-                draw_overlay(engine, &synthesized, overlay, &a, &mut pa);
-                i += 1;
+                continue;
             }
         }
+        let mut pa = plane_of(&a, &mut *data[a.plane as usize], size, &strides);
+        engine.compositor.warp(&mut pa);
+        draw_overlay(engine, &synthesized, overlay, &a, &mut pa);
+        i += 1;
     }
     state.synthesized = synthesized;
     st
