@@ -1,5 +1,6 @@
 //! Per-frame cost of tracking: one fit of a tracked frame, and one tracker step (pyramid,
-//! fit, checks, smoothing; no detection) on 640×480 frames. Uses the talking-face frames
+//! fit, checks, smoothing; no detection) and one composition (retargeting and the warp
+//! of a luma plane, and of an RGBx frame) on 640×480 frames. Uses the talking-face frames
 //! from ../shared/data (or $FACECOMPOSE_DATA), scaled to 640×480; without them, the
 //! generic model's mean face rendered into a 640×480 frame.
 //!
@@ -134,6 +135,26 @@ fn bench(c: &mut Criterion) {
                 compositor.prepare(&start.shape, &mut synthesized);
                 let (width, height) = (luma.width, luma.height);
                 compositor.warp(&mut Plane::grey(&mut luma.data, width, height));
+            })
+        });
+        // The same warp of a four-byte RGBx frame (three channels written, the fourth
+        // kept).
+        let mut rgbx: Vec<u8> = luma.data.iter().flat_map(|&v| [v, v, v, 255]).collect();
+        c.bench_function("composition 640x480 RGBx (franck, default donors)", |b| {
+            b.iter(|| {
+                retargeter.retarget(&start.shape, false, &mut synthesized);
+                compositor.prepare(&start.shape, &mut synthesized);
+                let (width, height) = (luma.width, luma.height);
+                compositor.warp(&mut Plane {
+                    data: &mut rgbx,
+                    width,
+                    height,
+                    stride: width * 4,
+                    pixel_stride: 4,
+                    offsets: [0, 1, 2, 3],
+                    channels: 3,
+                    log2_sub: (0, 0),
+                });
             })
         });
     }

@@ -181,8 +181,9 @@ mod avx2 {
     }
 
     /// The whole span, eight pixels at a time, with [`super::blend`]'s arithmetic in
-    /// 32-bit lanes; the last, partial group repeats its last point in the spare lanes
-    /// and writes only its own pixels.
+    /// 32-bit lanes; a span longer than eight ends with its last eight pixels, one
+    /// shorter is one group that repeats its last point in the spare lanes and writes
+    /// only its own pixels.
     ///
     /// # Safety
     /// AVX2 must be present, the caller compiled for it, and [`usable`] must hold for
@@ -198,36 +199,58 @@ mod avx2 {
         // a side, so does every point in between, and a step is at most the region's
         // size.
         let (dx, dy) = (span.dx as i32, span.dy as i32);
-        let full = span.count / 8;
+        let count = span.count;
+        // The first and last point of a group, in 16.16.
+        let ends = |first: usize, last: usize| {
+            let (x, y) = (span.x as i32, span.y as i32);
+            let (a, b) = (first as i32, last as i32);
+            [x + a * dx, y + a * dy, x + b * dx, y + b * dy]
+        };
+        let out = span.out_stride;
+        if count == 0 {
+            return;
+        }
         unsafe {
-            let (mut vx, mut vy) = points(span, 0, 7);
-            let (step_x, step_y) = (_mm256_set1_epi32(dx * 8), _mm256_set1_epi32(dy * 8));
-            // The first and last point of a group of eight, in 16.16.
-            let ends = |first: usize, last: usize| {
-                let (x, y) = (span.x as i32, span.y as i32);
-                let (a, b) = (first as i32, last as i32);
-                [x + a * dx, y + a * dy, x + b * dx, y + b * dy]
-            };
-            for c in 0..full {
-                let e = ends(c * 8, c * 8 + 7);
-                blend8(region, row, offsets, span.out_stride, c * 8, 8, vx, vy, e);
-                vx = _mm256_add_epi32(vx, step_x);
-                vy = _mm256_add_epi32(vy, step_y);
-            }
-            let rest = span.count - full * 8;
-            if rest > 0 {
-                let (vx, vy) = points(span, full as i32 * 8, span.count as i32 - 1);
-                let e = ends(full * 8, span.count - 1);
+            if count < 8 {
+                // One partial group: the lanes past the last point repeat it.
+                let (vx, vy) = points(span, 0, count as i32 - 1);
                 blend8(
                     region,
                     row,
                     offsets,
-                    span.out_stride,
-                    full * 8,
-                    rest,
+                    out,
+                    0,
+                    count,
                     vx,
                     vy,
-                    e,
+                    ends(0, count - 1),
+                );
+                return;
+            }
+            let (mut vx, mut vy) = points(span, 0, 7);
+            let (step_x, step_y) = (_mm256_set1_epi32(dx * 8), _mm256_set1_epi32(dy * 8));
+            let full = count / 8;
+            for c in 0..full {
+                let e = ends(c * 8, c * 8 + 7);
+                blend8(region, row, offsets, out, c * 8, 8, vx, vy, e);
+                vx = _mm256_add_epi32(vx, step_x);
+                vy = _mm256_add_epi32(vy, step_y);
+            }
+            if count > full * 8 {
+                // The last eight pixels, overlapping the group before: the same points
+                // give the same bytes, and every store is whole.
+                let first = count - 8;
+                let (vx, vy) = points(span, first as i32, count as i32 - 1);
+                blend8(
+                    region,
+                    row,
+                    offsets,
+                    out,
+                    first,
+                    8,
+                    vx,
+                    vy,
+                    ends(first, count - 1),
                 );
             }
         }
@@ -495,6 +518,10 @@ mod tests {
                 (m(w) / 8, m(h) / 2, 98304, 0, 12),
                 (m(w) * 3 / 4, m(h) / 3, -110000, 5, 9),
                 (m(w) / 5, m(h) / 3, 70000, -900, 4),
+                // Groups whose points step down (or up) a source row.
+                (m(w) / 4, m(h) / 4 + 60000, 50000, 3000, 24),
+                (m(w) / 2, m(h) / 2 + 4000, -40000, -2500, 19),
+                (m(w) / 3, m(h) / 3 + 30000, 70000, 9000, 8),
             ];
             for (x, y, dx, dy, count) in spans {
                 let span = Span {

@@ -448,62 +448,79 @@ unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
     let (dsx, dsy) = (fix(col_x.x), fix(col_x.y));
     let (mx, my) = (fix(maxx), fix(maxy));
     let (ps, stride) = (region.pixel_stride, region.stride);
-    for y in lo_y as usize..=hi_y as usize {
-        let yf = y as f32;
-        // The span of this row inside the triangle: the long edge and the short one
-        // at this height (a horizontal lower edge ends at its upper corner).
-        let long = v0.x + (yf - v0.y) * s02;
-        let short = if yf < v1.y {
-            v0.x + (yf - v0.y) * s01
-        } else if v2.y > v1.y {
-            v1.x + (yf - v1.y) * s12
-        } else {
-            v1.x
-        };
-        let xl = ceil(long.min(short) - EPS).max(0.0);
-        let xr = floor(long.max(short) + EPS).min(maxx);
-        if xl.is_nan() || xr.is_nan() || xl > xr {
-            continue;
+    // A horizontal lower edge ends at its upper corner: its x is v1.x on its row.
+    let s12 = if v2.y > v1.y { s12 } else { 0.0 };
+    let (first, last) = (lo_y as usize, hi_y as usize);
+    // Rows are set up eight at a time with no branch (the compiler vectorizes the
+    // batch), then drawn one by one.
+    const BATCH: usize = 8;
+    let mut bounds = [[0i32; BATCH]; 2];
+    let mut start_point = [[0i32; BATCH]; 2];
+    for batch in (first..=last).step_by(BATCH) {
+        for k in 0..BATCH {
+            let yf = (batch + k) as f32;
+            // The span of this row inside the triangle: the long edge and the short
+            // one at this height.
+            let long = v0.x + (yf - v0.y) * s02;
+            let upper = v0.x + (yf - v0.y) * s01;
+            let lower = v1.x + (yf - v1.y) * s12;
+            let short = if yf < v1.y { upper } else { lower };
+            // (Neither bound is NaN: `max` and `min` drop a NaN operand; both lie in
+            // 0..=maxx where the row is not empty.)
+            let xl = ceil(long.min(short) - EPS).max(0.0);
+            let xr = floor(long.max(short) + EPS).min(maxx);
+            let p = s[0] + col_x * (xl - d[0].x) + col_y * (yf - d[0].y);
+            bounds[0][k] = xl as i32;
+            bounds[1][k] = if xl > xr { -1 } else { xr as i32 };
+            // The source point in 16.16 fixed point, stepped along the row (one 2^15
+            // pixels away saturates; its row then takes the clamped path).
+            start_point[0][k] = (p.x * 65536.0) as i32;
+            start_point[1][k] = (p.y * 65536.0) as i32;
         }
-        let (xa, xb) = (xl as usize, xr as usize);
-        let p = s[0] + col_x * (xl - d[0].x) + col_y * (yf - d[0].y);
-        // The source point in 16.16 fixed point, stepped along the row.
-        let (sx, sy) = (fix(p.x), fix(p.y));
-        let base = (out.y0 + y) * out.stride + out.x0 * out.pixel_stride;
-        // This row's destination pixels, whole (the plane holds every byte of each).
-        let (start, end) = (
-            base + xa * out.pixel_stride,
-            base + (xb + 1) * out.pixel_stride,
-        );
-        let n = (xb - xa) as i64;
-        // Where the whole span reads inside the region (the usual case), no clamping.
-        let inside = |v: i64, m: i64| (0..=m).contains(&v);
-        let (ex, ey) = (sx + n * dsx, sy + n * dsy);
-        let ops = out.pixel_stride;
-        if inside(sx, mx) && inside(ex, mx) && inside(sy, my) && inside(ey, my) {
-            let span = Span {
-                x: sx,
-                y: sy,
-                dx: dsx,
-                dy: dsy,
-                count: xb - xa + 1,
-                out_stride: ops,
-            };
-            for (region, data) in regions.iter().zip(outs.iter_mut()) {
-                // SAFETY: passed on; both ends, so every point, lie inside the region.
-                unsafe {
-                    blend_span_with::<N, VECTOR>(region, &mut data[start..end], offsets, &span)
-                };
+        for k in 0..BATCH.min(last + 1 - batch) {
+            let y = batch + k;
+            let (xa, xb) = (bounds[0][k], bounds[1][k]);
+            if xb < xa {
+                continue;
             }
-        } else {
-            for (region, data) in regions.iter().zip(outs.iter_mut()) {
-                let row = &mut data[start..end];
-                let (mut sx, mut sy) = (sx, sy);
-                for k in 0..=xb - xa {
-                    let (cx, cy) = (sx.clamp(0, mx), sy.clamp(0, my));
-                    sx += dsx;
-                    sy += dsy;
-                    blend::<N>(region, row, k * ops, offsets, cx, cy, ps, stride);
+            let (xa, xb) = (xa as usize, xb as usize);
+            let (sx, sy) = (start_point[0][k] as i64, start_point[1][k] as i64);
+            let base = (out.y0 + y) * out.stride + out.x0 * out.pixel_stride;
+            // This row's destination pixels, whole (the plane holds every byte of each).
+            let (start, end) = (
+                base + xa * out.pixel_stride,
+                base + (xb + 1) * out.pixel_stride,
+            );
+            let n = (xb - xa) as i64;
+            // Where the whole span reads inside the region (the usual case), no clamping.
+            let inside = |v: i64, m: i64| (0..=m).contains(&v);
+            let (ex, ey) = (sx + n * dsx, sy + n * dsy);
+            let ops = out.pixel_stride;
+            if inside(sx, mx) && inside(ex, mx) && inside(sy, my) && inside(ey, my) {
+                let span = Span {
+                    x: sx,
+                    y: sy,
+                    dx: dsx,
+                    dy: dsy,
+                    count: xb - xa + 1,
+                    out_stride: ops,
+                };
+                for (region, data) in regions.iter().zip(outs.iter_mut()) {
+                    // SAFETY: passed on; both ends, so every point, lie inside the region.
+                    unsafe {
+                        blend_span_with::<N, VECTOR>(region, &mut data[start..end], offsets, &span)
+                    };
+                }
+            } else {
+                for (region, data) in regions.iter().zip(outs.iter_mut()) {
+                    let row = &mut data[start..end];
+                    let (mut sx, mut sy) = (sx, sy);
+                    for k in 0..=xb - xa {
+                        let (cx, cy) = (sx.clamp(0, mx), sy.clamp(0, my));
+                        sx += dsx;
+                        sy += dsy;
+                        blend::<N>(region, row, k * ops, offsets, cx, cy, ps, stride);
+                    }
                 }
             }
         }
