@@ -3,8 +3,9 @@
 //! loop, and on x86-64 with AVX2 the same arithmetic on eight pixels at once, with the
 //! same bytes out.
 
-/// Fixed-point bits of the bilinear weights.
-const FRAC_BITS: u32 = 8;
+/// Fixed-point bits of the bilinear weights: seven, so that a weight pair (1 − f, f)
+/// fits the vector loop's byte multiply-add and every partial sum 16 bits.
+const FRAC_BITS: u32 = 7;
 const ONE: u32 = 1 << FRAC_BITS;
 /// Bytes a sampled region keeps after its last pixel, so that the vector loop's reads
 /// (four bytes at a sample's neighbours, or sixteen pixels from the leftmost of eight)
@@ -139,13 +140,16 @@ pub fn blend<const N: usize>(
     }
 }
 
-/// Bilinear interpolation of four samples with 8-bit weights, rounded:
-/// p00·(1 − fx) + p10·fx with one product per axis (exactly the two-product form).
+/// Bilinear interpolation of four samples with 7-bit weights: each row exactly
+/// (p00·(1 − fx) + p10·fx, 15 bits), between the rows the difference times fy rounded
+/// to the rows' scale, and the sum rounded to 8 bits: the vector loop's 16-bit
+/// arithmetic (a rounding high multiply), integer for integer.
 #[inline(always)]
 fn lerp2(p00: i32, p10: i32, p01: i32, p11: i32, fx: i32, fy: i32) -> i32 {
     let top = (p00 << FRAC_BITS) + (p10 - p00) * fx;
     let bottom = (p01 << FRAC_BITS) + (p11 - p01) * fx;
-    ((top << FRAC_BITS) + (bottom - top) * fy + (1 << (2 * FRAC_BITS - 1))) >> (2 * FRAC_BITS)
+    let step = ((bottom - top) * (fy << 8) + (1 << 14)) >> 15;
+    (top + step + (1 << (FRAC_BITS - 1))) >> FRAC_BITS
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -314,11 +318,13 @@ mod avx2 {
             let iy = _mm256_srai_epi32::<16>(vy);
             let fx = _mm256_and_si256(_mm256_srai_epi32::<{ 16 - FRAC_BITS as i32 }>(vx), frac);
             let fy = _mm256_and_si256(_mm256_srai_epi32::<{ 16 - FRAC_BITS as i32 }>(vy), frac);
-            // The horizontal weights as 16-bit pairs (1 − fx, fx).
+            // The horizontal weights as byte pairs (1 − fx, fx) in each lane's low half,
+            // the vertical one as fy·2⁸ there (the high multiply's scale).
             let wx = _mm256_or_si256(
                 _mm256_sub_epi32(_mm256_set1_epi32(1 << FRAC_BITS), fx),
-                _mm256_slli_epi32::<16>(fx),
+                _mm256_slli_epi32::<8>(fx),
             );
+            let wy = _mm256_slli_epi32::<8>(fy);
             let (lo, hi) = (ends[0].min(ends[2]) >> 16, ends[0].max(ends[2]) >> 16);
             let (g00, g01, g10, g11) = if ps == 1 && ends[1] >> 16 == ends[3] >> 16 && hi - lo <= 14
             {
@@ -378,36 +384,46 @@ mod avx2 {
             let right = if pair { 8 * ps as i32 } else { 0 };
             let g = [g00, g10, g01, g11];
             if ps == 4 {
-                // Whole pixels: the channels shifted into place, the other bytes kept
-                // from the destination, lanes past `n` neither read nor written.
-                let mut value = _mm256_setzero_si256();
+                // Whole pixels, all four bytes computed at once; the bytes that are not
+                // channels kept from the destination, lanes past `n` neither read nor
+                // written.
+                let value = pixels4(g, wx, wy);
                 let mut written = 0i32;
                 for &off in &offsets {
-                    value = _mm256_or_si256(
-                        value,
-                        _mm256_sll_epi32(
-                            channel(g, off, right, wx, fy),
-                            _mm_cvtsi32_si128(8 * off as i32),
-                        ),
-                    );
                     written |= 0xff << (8 * off);
                 }
+                let written = _mm256_set1_epi32(written);
                 let dst = row[first * 4..].as_mut_ptr() as *mut i32;
+                // The row holds whole pixels through its last (see `warp_triangle`).
+                debug_assert!(row.len() >= (first + n) * 4);
+                if n == 8 {
+                    let keep = _mm256_andnot_si256(written, _mm256_loadu_si256(dst as *const _));
+                    let value = _mm256_and_si256(written, value);
+                    _mm256_storeu_si256(dst as *mut _, _mm256_or_si256(keep, value));
+                    return;
+                }
                 let lanes = _mm256_cmpgt_epi32(
                     _mm256_set1_epi32(n as i32),
                     _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
                 );
-                // The row holds whole pixels through its last (see `warp_triangle`).
-                debug_assert!(row.len() >= (first + n) * 4);
-                let keep = _mm256_andnot_si256(
-                    _mm256_set1_epi32(written),
-                    _mm256_maskload_epi32(dst, lanes),
-                );
+                let keep = _mm256_andnot_si256(written, _mm256_maskload_epi32(dst, lanes));
+                let value = _mm256_and_si256(written, value);
                 _mm256_maskstore_epi32(dst, lanes, _mm256_or_si256(keep, value));
                 return;
             }
             for &off in &offsets {
-                let v = channel(g, off, right, wx, fy);
+                let v = if ps == 1 {
+                    // The pixel and its right neighbour are the lane's two low bytes
+                    // (the only channel is at offset 0).
+                    let pairs = _mm256_set1_epi32(0xffff);
+                    between_rows(
+                        pair_sum(_mm256_and_si256(g00, pairs), wx),
+                        pair_sum(_mm256_and_si256(g01, pairs), wx),
+                        wy,
+                    )
+                } else {
+                    channel(g, off, right, wx, wy)
+                };
                 // Each lane's low byte, in order, in the low eight bytes.
                 let packed = _mm256_permutevar8x32_epi32(
                     _mm256_shuffle_epi8(
@@ -438,34 +454,103 @@ mod avx2 {
 
     /// The sample of the channel at byte `off` from the four neighbours' bytes
     /// (`[p00, p10, p01, p11]`, the right ones `right` bits further when they share a
-    /// four-byte read with the left ones), with the horizontal weights `wx` as pairs.
+    /// four-byte read with the left ones), in each lane's low byte, with the weights
+    /// `wx` and `wy` as [`blend8`] makes them.
     #[inline(always)]
     unsafe fn channel(
         g: [__m256i; 4],
         off: usize,
         right: i32,
         wx: __m256i,
-        fy: __m256i,
+        wy: __m256i,
     ) -> __m256i {
         unsafe {
-            let byte = _mm256_set1_epi32(0xff);
-            let sh = _mm_cvtsi32_si128(8 * off as i32);
-            let sh_r = _mm_cvtsi32_si128(8 * off as i32 + right);
-            let p00 = _mm256_and_si256(_mm256_srl_epi32(g[0], sh), byte);
-            let p10 = _mm256_and_si256(_mm256_srl_epi32(g[1], sh_r), byte);
-            let p01 = _mm256_and_si256(_mm256_srl_epi32(g[2], sh), byte);
-            let p11 = _mm256_and_si256(_mm256_srl_epi32(g[3], sh_r), byte);
-            // p00·(256 − fx) + p10·fx as one multiply-add of 16-bit pairs: the same
-            // integers as the portable one-product form.
-            let top = _mm256_madd_epi16(_mm256_or_si256(p00, _mm256_slli_epi32::<16>(p10)), wx);
-            let bottom = _mm256_madd_epi16(_mm256_or_si256(p01, _mm256_slli_epi32::<16>(p11)), wx);
-            _mm256_srai_epi32::<{ 2 * FRAC_BITS as i32 }>(_mm256_add_epi32(
-                _mm256_add_epi32(
-                    _mm256_slli_epi32::<{ FRAC_BITS as i32 }>(top),
-                    _mm256_mullo_epi32(_mm256_sub_epi32(bottom, top), fy),
+            // Byte `off` of each lane into byte 0, byte `off + right / 8` of the right
+            // neighbours' lanes into byte 1, zeros above.
+            let lanes = _mm256_setr_epi32(0, 4, 8, 12, 0, 4, 8, 12);
+            let none = _mm256_set1_epi32(0x8080_8080u32 as i32);
+            let left = _mm256_or_si256(
+                _mm256_and_si256(none, _mm256_set1_epi32(!0xff)),
+                _mm256_add_epi32(lanes, _mm256_set1_epi32(off as i32)),
+            );
+            let next = _mm256_or_si256(
+                _mm256_and_si256(none, _mm256_set1_epi32(!0xff00)),
+                _mm256_slli_epi32::<8>(_mm256_add_epi32(
+                    lanes,
+                    _mm256_set1_epi32(off as i32 + right / 8),
+                )),
+            );
+            let top = pair_sum(
+                _mm256_or_si256(
+                    _mm256_shuffle_epi8(g[0], left),
+                    _mm256_shuffle_epi8(g[1], next),
                 ),
-                _mm256_set1_epi32(1 << (2 * FRAC_BITS - 1)),
+                wx,
+            );
+            let bottom = pair_sum(
+                _mm256_or_si256(
+                    _mm256_shuffle_epi8(g[2], left),
+                    _mm256_shuffle_epi8(g[3], next),
+                ),
+                wx,
+            );
+            between_rows(top, bottom, wy)
+        }
+    }
+
+    /// Each 16-bit pair of bytes (p, q) as p·w₀ + q·w₁ − 2¹⁴ for the pair's weights
+    /// (w₀ + w₁ = 2⁷): the byte multiply-add takes the samples as signed, so they are
+    /// offset by 128 first (at most 2¹⁴ in magnitude: no saturation).
+    #[inline(always)]
+    unsafe fn pair_sum(pairs: __m256i, weights: __m256i) -> __m256i {
+        unsafe {
+            _mm256_maddubs_epi16(
+                weights,
+                _mm256_xor_si256(pairs, _mm256_set1_epi8(0x80u8 as i8)),
+            )
+        }
+    }
+
+    /// From the rows' 16-bit sums (as [`pair_sum`] leaves them) to each sample, in the
+    /// low byte of each 16-bit lane: [`super::lerp2`]'s last two steps.
+    #[inline(always)]
+    unsafe fn between_rows(top: __m256i, bottom: __m256i, wy: __m256i) -> __m256i {
+        unsafe {
+            let step = _mm256_mulhrs_epi16(_mm256_sub_epi16(bottom, top), wy);
+            let bias = _mm256_set1_epi16((1 << 14) + (1 << (FRAC_BITS - 1)));
+            _mm256_srli_epi16::<{ FRAC_BITS as i32 }>(_mm256_add_epi16(
+                _mm256_add_epi16(top, step),
+                bias,
             ))
+        }
+    }
+
+    /// All four bytes of eight four-byte pixels from their neighbours
+    /// (`[p00, p10, p01, p11]`, a pixel a lane), in pixel order.
+    #[inline(always)]
+    unsafe fn pixels4(g: [__m256i; 4], wx: __m256i, wy: __m256i) -> __m256i {
+        unsafe {
+            // Interleaved with the right neighbour's bytes: pixels 0, 1 | 4, 5 in the
+            // low unpack, 2, 3 | 6, 7 in the high one; each pixel's weights repeated
+            // for its four byte pairs in the same order.
+            let wx2 = _mm256_or_si256(wx, _mm256_slli_epi32::<16>(wx));
+            let wy2 = _mm256_or_si256(wy, _mm256_slli_epi32::<16>(wy));
+            let (wx_lo, wx_hi) = (
+                _mm256_unpacklo_epi32(wx2, wx2),
+                _mm256_unpackhi_epi32(wx2, wx2),
+            );
+            let (wy_lo, wy_hi) = (
+                _mm256_unpacklo_epi32(wy2, wy2),
+                _mm256_unpackhi_epi32(wy2, wy2),
+            );
+            let top_lo = pair_sum(_mm256_unpacklo_epi8(g[0], g[1]), wx_lo);
+            let top_hi = pair_sum(_mm256_unpackhi_epi8(g[0], g[1]), wx_hi);
+            let bottom_lo = pair_sum(_mm256_unpacklo_epi8(g[2], g[3]), wx_lo);
+            let bottom_hi = pair_sum(_mm256_unpackhi_epi8(g[2], g[3]), wx_hi);
+            _mm256_packus_epi16(
+                between_rows(top_lo, bottom_lo, wy_lo),
+                between_rows(top_hi, bottom_hi, wy_hi),
+            )
         }
     }
 
