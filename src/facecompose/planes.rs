@@ -246,7 +246,72 @@ pub fn grey_row(src: &[u8], out: &mut [u8], pixel_stride: usize, rgb: [usize; 3]
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn grey_row_avx2(src: &[u8], out: &mut [u8], pixel_stride: usize, rgb: [usize; 3]) {
+    let [r, g, b] = rgb;
+    if pixel_stride == 4 && r.max(g).max(b) < 4 && r != g && g != b && r != b {
+        // SAFETY: compiled for AVX2.
+        let done = unsafe { grey_row4_avx2(src, out, rgb) };
+        grey_row_layouts(&src[done * 4..], &mut out[done..], pixel_stride, rgb);
+        return;
+    }
     grey_row_layouts(src, out, pixel_stride, rgb);
+}
+
+/// Sixteen four-byte pixels at a time: each pixel's bytes widened to 16 bits and
+/// multiplied by its layout's weights (77, 150, 29 at the red, green and blue offsets,
+/// 0 at the fourth), the pairs summed, rounded and narrowed: [`grey`]'s integers.
+/// Returns how many pixels it wrote (a multiple of sixteen; the caller does the rest).
+///
+/// # Safety
+/// AVX2 must be present and the caller compiled for it.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn grey_row4_avx2(src: &[u8], out: &mut [u8], rgb: [usize; 3]) -> usize {
+    use std::arch::x86_64::*;
+    let n = (src.len() / 4).min(out.len()) / 16 * 16;
+    let mut w = [0i16; 4];
+    for (&o, weight) in rgb.iter().zip([77, 150, 29]) {
+        w[o] = weight;
+    }
+    unsafe {
+        let weights = _mm256_setr_epi16(
+            w[0], w[1], w[2], w[3], w[0], w[1], w[2], w[3], w[0], w[1], w[2], w[3], w[0], w[1],
+            w[2], w[3],
+        );
+        let zero = _mm256_setzero_si256();
+        let half = _mm256_set1_epi32(128);
+        for i in (0..n).step_by(16) {
+            let a = _mm256_loadu_si256(src.as_ptr().add(i * 4) as *const __m256i);
+            let b = _mm256_loadu_si256(src.as_ptr().add(i * 4 + 32) as *const __m256i);
+            let (a, b) = (grey8(a, weights, zero, half), grey8(b, weights, zero, half));
+            // 16-bit: pixels 0–3, 8–11 | 4–7, 12–15; the quarters reordered, then bytes.
+            let words = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packus_epi32(a, b));
+            let bytes = _mm256_packus_epi16(words, words);
+            let bytes = _mm256_permute4x64_epi64::<0b00_00_10_00>(bytes);
+            _mm_storeu_si128(
+                out.as_mut_ptr().add(i) as *mut __m128i,
+                _mm256_castsi256_si128(bytes),
+            );
+        }
+    }
+    n
+}
+
+/// Eight pixels' grey levels, one a 32-bit lane, in pixel order (the unpacks take
+/// pixels 0, 1 | 4, 5 and 2, 3 | 6, 7; the horizontal add puts them back).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn grey8(
+    v: std::arch::x86_64::__m256i,
+    weights: std::arch::x86_64::__m256i,
+    zero: std::arch::x86_64::__m256i,
+    half: std::arch::x86_64::__m256i,
+) -> std::arch::x86_64::__m256i {
+    use std::arch::x86_64::*;
+    unsafe {
+        let lo = _mm256_madd_epi16(_mm256_unpacklo_epi8(v, zero), weights);
+        let hi = _mm256_madd_epi16(_mm256_unpackhi_epi8(v, zero), weights);
+        _mm256_srli_epi32::<8>(_mm256_add_epi32(_mm256_hadd_epi32(lo, hi), half))
+    }
 }
 
 #[inline(always)]
