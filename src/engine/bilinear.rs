@@ -184,8 +184,7 @@ mod avx2 {
         unsafe { blend_span(region, row, offsets, span) }
     }
 
-    /// The whole span, eight pixels at a time, with [`super::blend`]'s arithmetic in
-    /// 32-bit lanes; a span longer than eight ends with its last eight pixels, one
+    /// The whole span, eight pixels at a time, with [`super::blend`]'s integers; a span longer than eight ends with its last eight pixels, one
     /// shorter is one group that repeats its last point in the spare lanes and writes
     /// only its own pixels.
     ///
@@ -467,14 +466,14 @@ mod avx2 {
         unsafe {
             // Byte `off` of each lane into byte 0, byte `off + right / 8` of the right
             // neighbours' lanes into byte 1, zeros above.
+            // (A shuffle index with its high bit set gives a zero.)
             let lanes = _mm256_setr_epi32(0, 4, 8, 12, 0, 4, 8, 12);
-            let none = _mm256_set1_epi32(0x8080_8080u32 as i32);
             let left = _mm256_or_si256(
-                _mm256_and_si256(none, _mm256_set1_epi32(!0xff)),
+                _mm256_set1_epi32(0x8080_8000u32 as i32),
                 _mm256_add_epi32(lanes, _mm256_set1_epi32(off as i32)),
             );
             let next = _mm256_or_si256(
-                _mm256_and_si256(none, _mm256_set1_epi32(!0xff00)),
+                _mm256_set1_epi32(0x8080_0080u32 as i32),
                 _mm256_slli_epi32::<8>(_mm256_add_epi32(
                     lanes,
                     _mm256_set1_epi32(off as i32 + right / 8),
