@@ -184,9 +184,9 @@ mod avx2 {
         unsafe { blend_span(region, row, offsets, span) }
     }
 
-    /// The whole span, eight pixels at a time, with [`super::blend`]'s integers; a span longer than eight ends with its last eight pixels, one
-    /// shorter is one group that repeats its last point in the spare lanes and writes
-    /// only its own pixels.
+    /// The whole span, eight pixels at a time, with [`super::blend`]'s integers; a span
+    /// longer than eight ends with its last eight pixels, one shorter is one group that
+    /// repeats its last point in the spare lanes and writes only its own pixels.
     ///
     /// # Safety
     /// AVX2 must be present, the caller compiled for it, and [`usable`] must hold for
@@ -386,28 +386,26 @@ mod avx2 {
                 // Whole pixels, all four bytes computed at once; the bytes that are not
                 // channels kept from the destination, lanes past `n` neither read nor
                 // written.
-                let value = pixels4(g, wx, wy);
                 let mut written = 0i32;
                 for &off in &offsets {
                     written |= 0xff << (8 * off);
                 }
                 let written = _mm256_set1_epi32(written);
+                let value = _mm256_and_si256(written, pixels4(g, wx, wy));
                 let dst = row[first * 4..].as_mut_ptr() as *mut i32;
                 // The row holds whole pixels through its last (see `warp_triangle`).
                 debug_assert!(row.len() >= (first + n) * 4);
                 if n == 8 {
                     let keep = _mm256_andnot_si256(written, _mm256_loadu_si256(dst as *const _));
-                    let value = _mm256_and_si256(written, value);
                     _mm256_storeu_si256(dst as *mut _, _mm256_or_si256(keep, value));
-                    return;
+                } else {
+                    let lanes = _mm256_cmpgt_epi32(
+                        _mm256_set1_epi32(n as i32),
+                        _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+                    );
+                    let keep = _mm256_andnot_si256(written, _mm256_maskload_epi32(dst, lanes));
+                    _mm256_maskstore_epi32(dst, lanes, _mm256_or_si256(keep, value));
                 }
-                let lanes = _mm256_cmpgt_epi32(
-                    _mm256_set1_epi32(n as i32),
-                    _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
-                );
-                let keep = _mm256_andnot_si256(written, _mm256_maskload_epi32(dst, lanes));
-                let value = _mm256_and_si256(written, value);
-                _mm256_maskstore_epi32(dst, lanes, _mm256_or_si256(keep, value));
                 return;
             }
             for &off in &offsets {

@@ -435,10 +435,10 @@ unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
     let mut v = d;
     v.sort_unstable_by(|a, b| a.y.total_cmp(&b.y));
     let [v0, v1, v2] = v;
+    // (The corners are finite: the area check above returned otherwise.)
     let lo_y = ceil(v0.y).max(0.0);
     let hi_y = floor(v2.y).min(maxy);
-    // (NaN corners give NaN bounds: nothing to draw.)
-    if lo_y.is_nan() || hi_y.is_nan() || lo_y > hi_y {
+    if lo_y > hi_y {
         return;
     }
     let slope = |a: Vec2, b: Vec2| (b.x - a.x) / (b.y - a.y);

@@ -232,8 +232,9 @@ pub fn grey(r: u8, g: u8, b: u8) -> u8 {
 }
 
 /// One row of grey levels ([`grey`]) from `pixel_stride`-byte RGB pixels with red,
-/// green and blue at byte offsets `rgb`: the formats' layouts compiled each with their
-/// offsets (and for AVX2 where the machine has it), so that the loop vectorizes.
+/// green and blue at byte offsets `rgb`: where the machine has AVX2, four-byte pixels
+/// sixteen at a time ([`grey_row4_avx2`]); else, and for the rest, the formats' layouts
+/// compiled each with their offsets, so that the loop vectorizes.
 pub fn grey_row(src: &[u8], out: &mut [u8], pixel_stride: usize, rgb: [usize; 3]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
