@@ -4,7 +4,7 @@
 mod common;
 
 use facecompose::engine::annotation::read_pts;
-use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
+use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceBox, FaceDetector};
 use facecompose::engine::image::OwnedImage;
 use facecompose::engine::track::{TrackState, Tracker, TrackerOptions};
 
@@ -98,4 +98,105 @@ fn reset_forgets_the_track() {
     assert_eq!(tracker.step(&img.view(), 0.04, None), TrackState::Searching);
     let e = Tracker::new(&b, "nobody", TrackerOptions::default()).unwrap_err();
     assert!(e.contains("franck") && e.contains("auto"), "{e}");
+}
+
+/// NME of the tracked shape on talking-face frame `n` (its FGNet points converted).
+fn frame_error(
+    data: &std::path::Path,
+    b: &facecompose::engine::model::Bundle,
+    tracker: &Tracker,
+    n: usize,
+) -> f64 {
+    let truth = read_pts(
+        &data.join(format!("talking-face/points/franck_{n:05}.pts")),
+        false,
+    )
+    .unwrap();
+    let truth = facecompose::engine::annotation::fgnet_to_ibug68(&truth).unwrap();
+    facecompose::trainer::eval::normalized_error(&b.scheme, tracker.shape(), &truth)
+}
+
+/// A generic track started off the face (from a detection box moved by a third of its
+/// width and grown by a fifth) comes back onto it without any detection after the first
+/// frame (each frame's regressor runs from the mean laid on the last shape, so the error
+/// is not carried over): within a few frames it is as close to the truth as a track
+/// acquired from the true detection. With the periodic drift check, the checks agree
+/// with the track once it is back.
+#[test]
+fn a_track_started_off_the_face_comes_back() {
+    let data = require_data!();
+    let b = common::default_bundle();
+    let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
+    let frame =
+        |n: usize| common::grey(&data.join(format!("talking-face/images/franck_{n:05}.jpg")));
+    let first = frame(0);
+    let found = detector.detect(&first.view());
+    let face = *found.first().expect("the detector finds the face");
+    let mut off = face;
+    off.x += off.width / 3.0;
+    off.y -= off.height / 10.0;
+    off.width *= 1.2;
+    off.height *= 1.2;
+    let frames: Vec<OwnedImage> = (1..40).map(frame).collect();
+    let mut run = |start: FaceBox, check: bool| {
+        let mut tracker = Tracker::new(&b, "generic", TrackerOptions::default()).unwrap();
+        assert_eq!(
+            tracker.step(&first.view(), 0.0, Some(&[start])),
+            TrackState::Tracking
+        );
+        let mut errors = vec![frame_error(&data, &b, &tracker, 0)];
+        let mut agreements = Vec::new();
+        for (k, img) in frames.iter().enumerate() {
+            let n = k + 1;
+            // The drift check every half second, as the element does.
+            let boxes = (check && n % 12 == 0).then(|| detector.detect(&img.view()));
+            assert_eq!(
+                tracker.step(&img.view(), n as f64 / 25.0, boxes.as_deref()),
+                TrackState::Tracking,
+                "frame {n}"
+            );
+            if boxes.is_some() {
+                agreements.extend(tracker.disagreement());
+            }
+            errors.push(frame_error(&data, &b, &tracker, n));
+        }
+        (errors, agreements)
+    };
+    let (clean, _) = run(face, false);
+    let (off_track, _) = run(off, false);
+    let (checked, disagreements) = run(off, true);
+    let show = |e: &[f64]| {
+        e.iter()
+            .map(|e| format!("{e:.3}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    eprintln!("from the detection: {}", show(&clean));
+    eprintln!("started off:        {}", show(&off_track));
+    eprintln!(
+        "with drift checks:  {} (disagreements {disagreements:?})",
+        show(&checked)
+    );
+    assert!(
+        off_track[0] > 0.2,
+        "the track did not start off the face: NME {:.3}",
+        off_track[0]
+    );
+    let mean = |e: &[f64]| e.iter().sum::<f64>() / e.len() as f64;
+    // From the fifth frame on, as close as the clean track (within 0.005 on average).
+    for e in [&off_track, &checked] {
+        assert!(
+            mean(&e[5..]) <= mean(&clean[5..]) + 0.005,
+            "off: {:.4}, clean: {:.4}",
+            mean(&e[5..]),
+            mean(&clean[5..])
+        );
+    }
+    assert!(!disagreements.is_empty());
+    assert!(
+        disagreements
+            .iter()
+            .all(|&d| d < facecompose::engine::track::DRIFT_DISTANCE),
+        "{disagreements:?}"
+    );
 }

@@ -114,6 +114,10 @@ enum Eval {
         /// Score only frames A to B (inclusive); every frame is still tracked.
         #[arg(long, value_parser = parse_range)]
         frames: Option<(u64, u64)>,
+        /// How decoded frames are numbered: `decode` (the n-th decoded frame is frame n,
+        /// as ground truth made from a decoder's frames is) or `timestamp` (n / fps s).
+        #[arg(long, value_enum, default_value = "decode")]
+        numbering: facecompose::trainer::video::FrameNumbering,
         #[arg(long)]
         json: bool,
     },
@@ -599,6 +603,21 @@ fn eval_video(
         r.residual_max,
         r.frames_per_second
     );
+    println!(
+        "  drift checks {}, tracks recovered {}; disagreement median {:.3}, max {:.3}",
+        r.drift_checks, r.drift_recoveries, r.disagreement_median, r.disagreement_max
+    );
+    let windows: Vec<String> = r
+        .nme_windows
+        .iter()
+        .map(|w| format!("{:.3}", w.1))
+        .collect();
+    println!(
+        "  NME per {} frames: {} (worst {:.4})",
+        facecompose::trainer::video::WINDOW,
+        windows.join(" "),
+        r.nme_worst_window
+    );
     Ok(())
 }
 
@@ -614,7 +633,7 @@ fn eval_images(
     dir: &Path,
     pattern: &str,
     identity: &str,
-    options: &FitOptions,
+    options: Option<&FitOptions>,
     regress: bool,
     as_json: bool,
 ) -> Result<()> {
@@ -746,6 +765,7 @@ fn run() -> Result<()> {
                     offset,
                     identity,
                     frames,
+                    numbering,
                     json,
                 },
         } => {
@@ -757,6 +777,7 @@ fn run() -> Result<()> {
                 offset: glam::Vec2::new(offset.0, offset.1),
                 identity: &identity,
                 frames,
+                numbering,
             };
             eval_video(&bundle, &o, json)
         }
@@ -776,18 +797,35 @@ fn run() -> Result<()> {
         } => {
             let regress = start == Start::Regression;
             let tracker = TrackerOptions::default();
-            let base = if regress {
-                tracker.acquire_regressed
-            } else {
-                tracker.acquire
+            let base = match (regress, identity == GENERIC) {
+                (true, true) => tracker.generic_fit,
+                (true, false) => Some(tracker.acquire_regressed),
+                (false, _) => Some(tracker.acquire),
             };
-            let options = FitOptions {
-                max_iterations: iterations.unwrap_or(base.max_iterations),
-                pose_iterations: pose_iterations.unwrap_or(base.pose_iterations),
-                first_level: first_level.or(base.first_level),
-                ..base
+            let asked = iterations.is_some() || pose_iterations.is_some() || first_level.is_some();
+            // The tracker's own choice unless fit options are given (from the generic
+            // model's defaults then: the regressor's acquisition fit).
+            let options = match (base, asked) {
+                (None, false) => None,
+                (base, _) => {
+                    let base = base.unwrap_or(tracker.acquire_regressed);
+                    Some(FitOptions {
+                        max_iterations: iterations.unwrap_or(base.max_iterations),
+                        pose_iterations: pose_iterations.unwrap_or(base.pose_iterations),
+                        first_level: first_level.or(base.first_level),
+                        ..base
+                    })
+                }
             };
-            eval_images(&bundle, &dir, &pattern, &identity, &options, regress, json)
+            eval_images(
+                &bundle,
+                &dir,
+                &pattern,
+                &identity,
+                options.as_ref(),
+                regress,
+                json,
+            )
         }
         Command::Eval {
             what:

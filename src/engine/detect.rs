@@ -64,6 +64,86 @@ impl FaceBox {
     }
 }
 
+/// The longer side a crop around a tracked face is reduced to (by the nearest integer
+/// factor) for the drift check: the face, about 2/5 of the crop, stays some 45 to 85
+/// pixels across, well above the detector's smallest, and the check costs a fraction of
+/// a whole frame's search.
+pub const CROP_SIDE: usize = 160;
+
+/// How an image reduced for detection maps back to the frame it came from.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Reduction {
+    pub width: usize,
+    pub height: usize,
+    /// Frame pixels per pixel of the reduced image.
+    pub scale: f32,
+    /// The frame point of the reduced image's origin.
+    pub origin: (f32, f32),
+}
+
+impl Reduction {
+    /// Writes into `out` a copy of `luma` (channel 0), or of its `crop` (`x0, y0, x1,
+    /// y1`), reduced by an integer factor: a whole frame to at most about
+    /// [`DETECTOR_MAX_SIDE`] pixels (the detector works at that size anyway, and the copy
+    /// stays cheap), a crop to about [`CROP_SIDE`]. `None` when nothing is left.
+    pub fn reduce(
+        luma: &ImageView,
+        crop: Option<(usize, usize, usize, usize)>,
+        out: &mut Vec<u8>,
+    ) -> Option<Reduction> {
+        let (cx0, cy0, cx1, cy1) = match crop {
+            Some((x0, y0, x1, y1)) => (
+                x0.min(luma.width),
+                y0.min(luma.height),
+                x1.min(luma.width),
+                y1.min(luma.height),
+            ),
+            None => (0, 0, luma.width, luma.height),
+        };
+        let (cw, ch) = (cx1.saturating_sub(cx0), cy1.saturating_sub(cy0));
+        let long = cw.max(ch);
+        let step = match crop {
+            Some(_) => (long + CROP_SIDE / 2) / CROP_SIDE,
+            None => long / DETECTOR_MAX_SIDE,
+        }
+        .max(1);
+        let (w, h) = (cw / step, ch / step);
+        if w == 0 || h == 0 {
+            return None;
+        }
+        out.clear();
+        out.reserve(w * h);
+        for y in 0..h {
+            out.extend((0..w).map(|x| {
+                // The mean of the step × step block (a 2×2 subsample of it).
+                let (x0, y0) = (cx0 + x * step, cy0 + y * step);
+                let (x1, y1) = (x0 + step / 2, y0 + step / 2);
+                let sum = luma.get(x0, y0, 0) as u32
+                    + luma.get(x1, y0, 0) as u32
+                    + luma.get(x0, y1, 0) as u32
+                    + luma.get(x1, y1, 0) as u32;
+                ((sum + 2) / 4) as u8
+            }));
+        }
+        Some(Reduction {
+            width: w,
+            height: h,
+            scale: step as f32,
+            origin: (cx0 as f32, cy0 as f32),
+        })
+    }
+
+    /// Boxes found in the reduced image, moved into the frame's pixels.
+    pub fn to_frame(&self, faces: &mut [FaceBox]) {
+        for f in faces {
+            f.x = f.x * self.scale + self.origin.0;
+            f.y = f.y * self.scale + self.origin.1;
+            f.width *= self.scale;
+            f.height *= self.scale;
+        }
+    }
+}
+
 /// The frontal face detector. Detection is slow (tenths of a second on a VGA frame), so
 /// it runs on a copy of the luma scaled so that its longer side is at most `max_side`,
 /// and it owns its buffers: a caller may run it on a thread of its own.

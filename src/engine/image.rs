@@ -214,6 +214,23 @@ impl OwnedImage {
         }
     }
 
+    /// The image flipped left to right (pixel `x` goes to `width − 1 − x`).
+    pub fn mirrored(&self) -> OwnedImage {
+        let c = self.channels;
+        let mut data = Vec::with_capacity(self.data.len());
+        for row in self.data.chunks_exact((self.width * c).max(1)) {
+            for px in row.chunks_exact(c.max(1)).rev() {
+                data.extend_from_slice(px);
+            }
+        }
+        OwnedImage {
+            data,
+            width: self.width,
+            height: self.height,
+            channels: c,
+        }
+    }
+
     /// Half size by 2×2 box averaging (odd trailing rows and columns are dropped).
     pub fn half(&self) -> OwnedImage {
         let mut out = OwnedImage::new(0, 0, self.channels);

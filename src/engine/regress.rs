@@ -42,6 +42,9 @@ pub struct RegressionOptions {
     pub locality: f32,
     /// Shape variance the PCA basis of the outputs keeps.
     pub variance: f64,
+    /// Train on every image and on its mirror image too (where the landmark scheme says
+    /// how its points swap under a flip).
+    pub mirror: bool,
     pub seed: u64,
 }
 
@@ -57,6 +60,7 @@ impl Default for RegressionOptions {
             shrinkage: 0.1,
             locality: 0.1,
             variance: 0.995,
+            mirror: true,
             seed: 0x5eed_face,
         }
     }
@@ -215,45 +219,21 @@ impl ShapeRegressor {
     ) {
         ws.coeffs.clear();
         ws.coeffs.resize(self.n_coeffs(), 0.0);
-        self.run(pyramid, pose, 0, ws, out);
+        self.run(pyramid, pose, ws, out);
     }
 
-    /// Refines `shape` (image pixels: a face tracked on the last frame) by the stages
-    /// from `first_stage` on, in the box frame that lays the mean onto it; the result in
-    /// `out`. The last stages were trained on the small residuals that a shape this
-    /// close leaves, so a tracked face needs only those.
-    pub fn refine_into(
-        &self,
-        pyramid: &[ImageView],
-        shape: &[Vec2],
-        first_stage: usize,
-        ws: &mut RegressionWorkspace,
-        out: &mut Vec<Vec2>,
-    ) {
-        let pose = Similarity::align(&self.mean, shape);
-        let inv = pose.inverse();
-        coefficients_into(
-            &self.basis,
-            &self.mean,
-            |i| inv.apply(shape[i]),
-            &mut ws.coeffs,
-        );
-        self.run(pyramid, &pose, first_stage, ws, out);
-    }
-
-    /// The stages from `first` on, from the estimate `ws.coeffs` in the box frame `pose`.
+    /// Every stage, from the estimate `ws.coeffs` in the box frame `pose`.
     fn run(
         &self,
         pyramid: &[ImageView],
         pose: &Similarity,
-        first: usize,
         ws: &mut RegressionWorkspace,
         out: &mut Vec<Vec2>,
     ) {
         let k = self.n_coeffs();
         let (o, f) = octave(pose, self.scale, pyramid.len());
         let view = &pyramid[o];
-        for stage in self.stages.iter().skip(first) {
+        for stage in &self.stages {
             shape_from(&self.mean, &self.basis, &ws.coeffs, &mut ws.shape);
             ws.grey.resize(stage.anchors.len(), 0.0);
             read_features(stage, &self.mean, &ws.shape, pose, view, f, &mut ws.grey);

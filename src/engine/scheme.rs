@@ -61,10 +61,42 @@ pub struct Scheme {
     pub components: [Vec<usize>; 5],
     /// Outer corner of the subject's right eye, then of the left eye.
     pub outer_eye_corners: (usize, usize),
+    /// The point each point becomes when the face is flipped left to right (`None`:
+    /// not known for this scheme; training then does not add mirrored images).
+    pub mirror: Option<Vec<usize>>,
 }
 
 fn range(a: usize, b: usize) -> Vec<usize> {
     (a..=b).collect()
+}
+
+/// iBUG 68 under a left-right flip: the jaw reversed, the brows swapped, the bridge
+/// kept, the nostrils reversed, the eyes swapped corner for corner, the lips reversed
+/// about their center line.
+fn ibug68_mirror() -> Vec<usize> {
+    let mut m: Vec<usize> = (0..68).collect();
+    let mut pair = |a: usize, b: usize| {
+        m[a] = b;
+        m[b] = a;
+    };
+    for i in 0..8 {
+        pair(i, 16 - i);
+    }
+    for i in 0..5 {
+        pair(17 + i, 26 - i);
+    }
+    pair(31, 35);
+    pair(32, 34);
+    for (a, b) in [(36, 45), (37, 44), (38, 43), (39, 42), (40, 47), (41, 46)] {
+        pair(a, b);
+    }
+    for (a, b) in [(48, 54), (49, 53), (50, 52), (55, 59), (56, 58)] {
+        pair(a, b);
+    }
+    for (a, b) in [(60, 64), (61, 63), (65, 67)] {
+        pair(a, b);
+    }
+    m
 }
 
 impl Scheme {
@@ -81,6 +113,7 @@ impl Scheme {
                 range(0, 16),
             ],
             outer_eye_corners: (36, 45),
+            mirror: Some(ibug68_mirror()),
         }
     }
 
@@ -98,6 +131,7 @@ impl Scheme {
                 range(0, 12),
             ],
             outer_eye_corners: (21, 13),
+            mirror: None,
         }
     }
 
@@ -139,5 +173,22 @@ mod tests {
             }
             assert!(seen.iter().all(|&n| n == 1), "{}: {seen:?}", scheme.name);
         }
+    }
+
+    /// The mirror permutation is an involution that swaps the two eyes' outer corners and
+    /// the left and right components, and keeps the points on the center line.
+    #[test]
+    fn ibug68_mirror_swaps_sides() {
+        let s = Scheme::ibug68();
+        let m = s.mirror.as_ref().unwrap();
+        assert!((0..68).all(|i| m[m[i]] == i));
+        assert_eq!(m[s.outer_eye_corners.0], s.outer_eye_corners.1);
+        let mut left: Vec<usize> = s.points(Component::LeftEye).iter().map(|&i| m[i]).collect();
+        left.sort();
+        assert_eq!(left, s.points(Component::RightEye));
+        for fixed in [8, 27, 28, 29, 30, 33, 51, 57, 62, 66] {
+            assert_eq!(m[fixed], fixed);
+        }
+        assert_eq!(m.iter().enumerate().filter(|(i, v)| i == *v).count(), 10);
     }
 }

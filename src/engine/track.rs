@@ -2,11 +2,13 @@
 //!
 //! While searching, the caller runs the face detector (on its own thread if it likes:
 //! [`Tracker::needs_detection`] says when) and hands the boxes to [`Tracker::step`]; the
-//! face is fitted on that frame from the box. While tracking, each frame is fitted from
-//! the last frame's pose and shape, moved by the motion since. A fit whose residual is
-//! over the loss threshold, or whose shape jumps implausibly, loses the track. The
-//! output shape is smoothed by a One-Euro filter (little jitter at rest, little lag in
-//! motion).
+//! face is fitted on that frame from the box. While tracking, a person's own AAM fits
+//! each frame from the last frame's pose and shape, moved by the motion since; with the
+//! generic model, the bundle's box → shape regressor runs its whole cascade on each frame
+//! from a box laid on the last shape, so that the last frame's error is not carried
+//! over. A fit whose residual is over the loss threshold, or whose shape jumps
+//! implausibly, loses the track. The output shape is smoothed by a One-Euro filter
+//! (little jitter at rest, little lag in motion).
 
 use std::sync::Arc;
 
@@ -70,14 +72,12 @@ pub struct TrackerOptions {
     /// box → shape regressor gives (where it has one): already near the face, so the fit
     /// refines at the finest level.
     pub acquire_regressed: FitOptions,
-    /// While the generic model tracks, start each frame's fit from the last shape
-    /// refined by this many of the regressor's last stages (0: from the last shape
-    /// itself). Faces in the wild are where the generic AAM alone drifts; 3 of 10
-    /// stages gave the lowest error on the talking-face video (see the closing note of
-    /// the fitting work).
-    pub refine_stages: usize,
-    /// Fitting each tracked frame from the regressor's refined shape.
-    pub track_refined: FitOptions,
+    /// How the generic AAM refines the regressor's shape, on the frame where a face is
+    /// found and on every tracked frame; `None`: it does not, the regressor's shape is
+    /// the track and the AAM only scores it (its residual at that shape). On faces in the
+    /// wild the generic AAM's refinement made the regressor's shapes worse (see the
+    /// closing note of the tracking work), so `None` is the default.
+    pub generic_fit: Option<FitOptions>,
     /// Fitting each tracked frame from the last frame's shape: coarse to fine (the
     /// finest level alone, 1.8× faster and as accurate on the talking-face video, lost
     /// the track on 29 % of the frames of its 720p upscale, against 13 %).
@@ -102,19 +102,7 @@ impl Default for TrackerOptions {
                 first_level: Some(0),
                 ..FitOptions::default()
             },
-            refine_stages: 3,
-            // Measured on the talking-face video (generic): from the coarsest level with
-            // 4 iterations NME 0.0303; from level 1 with 2, 0.0297 at 1.4× the speed;
-            // from level 0 alone it drifts. One iteration at the finest level: 0.0299
-            // against 0.0295 with 2, at 1.1× the speed.
-            track_refined: FitOptions {
-                max_iterations: 2,
-                finest_iterations: Some(1),
-                tolerance: 0.1,
-                pose_iterations: 0,
-                first_level: Some(1),
-                score_iterations: false,
-            },
+            generic_fit: None,
             // At the finest level 2 iterations: on the talking face NME 0.0123 against
             // 0.0122 with 4, the same share of the 720p upscale tracked (86.8 %, 88.0 %).
             track: FitOptions {
@@ -182,9 +170,28 @@ pub const DRIFT_SCALE: f32 = 1.3;
 /// detection's has drifted.
 pub const DRIFT_SHIFT: f32 = 0.3;
 
+/// A track whose shape is on average farther than this many inter-ocular distances from
+/// the regressor's shape from a detection of the same face has drifted. Tracking the
+/// webcam clip and the talking face, the checks measured a median of 0.008 and at most
+/// 0.044; a track that slid off a feature is off by more than 0.1.
+pub const DRIFT_DISTANCE: f32 = 0.08;
+
+/// Seconds between the detections that check a tracked face for drift, by default.
+pub const REDETECTION_INTERVAL: f64 = 0.5;
+
 /// A detection is of the tracked face when its IoU with the tracked shape's box is more
 /// than 0.05 (the smallest f32 above it, as `best_overlap` takes an inclusive bound).
 const DRIFT_MIN_IOU: f32 = f32::from_bits(0.05f32.to_bits() + 1);
+
+/// A "fit" that only scores its start: the residual at the regressor's shape.
+const SCORE_ONLY: FitOptions = FitOptions {
+    max_iterations: 0,
+    finest_iterations: Some(0),
+    tolerance: 0.0,
+    pose_iterations: 0,
+    first_level: Some(0),
+    score_iterations: false,
+};
 
 /// The largest number of pyramid octaves kept.
 const OCTAVES: usize = 6;
@@ -228,7 +235,12 @@ pub struct Tracker {
     regressor: Option<Arc<ShapeRegressor>>,
     regression_ws: RegressionWorkspace,
     regressed: Vec<Vec2>,
-    refine_start: Vec<Vec2>,
+    /// The last shape moved by the motion since (a buffer kept between frames).
+    last_moved: Vec<Vec2>,
+    /// The outer eye corners (the scheme's), for distances in inter-ocular units.
+    eyes: (usize, usize),
+    disagreement: Option<f32>,
+    drift_recoveries: u64,
     options: TrackerOptions,
     state: TrackState,
     fit: Fit,
@@ -311,7 +323,10 @@ impl Tracker {
             regressor: bundle.regressor.clone(),
             regression_ws: RegressionWorkspace::default(),
             regressed: Vec::new(),
-            refine_start: Vec::new(),
+            last_moved: Vec::new(),
+            eyes: bundle.scheme.outer_eye_corners,
+            disagreement: None,
+            drift_recoveries: 0,
             options,
             state: TrackState::Searching,
             fit: Fit::default(),
@@ -360,6 +375,7 @@ impl Tracker {
     /// Forget the track (a discontinuity: a seek, a new stream, new caps).
     pub fn reset(&mut self) {
         self.state = TrackState::Searching;
+        self.disagreement = None;
         self.velocity = Vec2::ZERO;
         self.last_time = None;
         self.smoother.reset();
@@ -367,9 +383,9 @@ impl Tracker {
 
     /// Octave 0 is the frame itself; the others are kept between frames. While a face
     /// is tracked only its [`face_region`] is reduced (the fit and the regressor read
-    /// nowhere else); otherwise the whole frame.
-    fn build_pyramid(&mut self, frame: &ImageView) {
-        let (mut x0, mut y0, mut x1, mut y1) = if self.state == TrackState::Tracking {
+    /// nowhere else), unless `whole`; otherwise the whole frame.
+    fn build_pyramid(&mut self, frame: &ImageView, whole: bool) {
+        let (mut x0, mut y0, mut x1, mut y1) = if self.state == TrackState::Tracking && !whole {
             face_region(&self.fit.shape, frame.width, frame.height)
         } else {
             (0, 0, frame.width, frame.height)
@@ -401,35 +417,51 @@ impl Tracker {
         (views, n)
     }
 
-    /// The regressor's shape into `self.regressed`: with `from_box`, every stage from the
-    /// mean in that box frame (a face just found); without, while the generic model
-    /// tracks, the last [`TrackerOptions::refine_stages`] stages from the last shape moved
-    /// by the motion since. False when nothing was regressed.
-    fn regress(&mut self, frame: &ImageView, from_box: Option<&Similarity>) -> bool {
+    /// The regressor's shape into `self.regressed`: the whole cascade from the mean laid
+    /// on the image by `pose` (a detector box's, on acquisition, or one that lays the
+    /// mean on the last frame's shape, while tracking). False when the bundle has no
+    /// regressor.
+    fn regress(&mut self, frame: &ImageView, pose: &Similarity) -> bool {
         let Some(r) = self.regressor.clone() else {
             return false;
         };
-        let stages = self.options.refine_stages.min(r.stages.len());
-        if from_box.is_none() && (stages == 0 || self.fitters[self.current].0 != GENERIC) {
-            return false;
-        }
         let mut regressed = std::mem::take(&mut self.regressed);
         let mut ws = std::mem::take(&mut self.regression_ws);
-        let mut start = std::mem::take(&mut self.refine_start);
         let (views, n) = self.views(frame);
-        match from_box {
-            Some(pose) => r.predict_into(&views[..n], pose, &mut ws, &mut regressed),
-            None => {
-                start.clear();
-                start.extend(self.fit.shape.iter().map(|&p| p + self.velocity));
-                let first = r.stages.len() - stages;
-                r.refine_into(&views[..n], &start, first, &mut ws, &mut regressed);
-            }
-        }
-        self.refine_start = start;
+        r.predict_into(&views[..n], pose, &mut ws, &mut regressed);
         self.regressed = regressed;
         self.regression_ws = ws;
         true
+    }
+
+    /// The box frame for the regressor on a tracked frame: the one that lays its mean on
+    /// the last frame's shape moved by the motion since. Only where the face is comes from
+    /// the last frame; the cascade runs from the mean, so the last frame's error in the
+    /// shape is not carried over and a track that slid comes back.
+    fn tracked_box(&mut self) -> Option<Similarity> {
+        let r = self.regressor.as_ref()?;
+        let mut start = std::mem::take(&mut self.last_moved);
+        start.clear();
+        start.extend(self.fit.shape.iter().map(|&p| p + self.velocity));
+        let pose = Similarity::align(&r.mean, &start);
+        self.last_moved = start;
+        Some(pose)
+    }
+
+    /// The generic model's candidate from the regressor's shape: refined by
+    /// [`TrackerOptions::generic_fit`], or the regressor's shape itself, scored.
+    fn fit_generic(&mut self, frame: &ImageView) {
+        match self.options.generic_fit {
+            Some(options) => self.fit_with(self.current, frame, Start::Regressed, options),
+            None => self.score_regressed(frame),
+        }
+    }
+
+    /// `self.candidate` = the regressor's shape, with the current fitter's residual there.
+    fn score_regressed(&mut self, frame: &ImageView) {
+        self.fit_with(self.current, frame, Start::Regressed, SCORE_ONLY);
+        self.candidate.shape.clear();
+        self.candidate.shape.extend_from_slice(&self.regressed);
     }
 
     /// Fits fitter `k` into `self.candidate` from `start`.
@@ -484,34 +516,121 @@ impl Tracker {
         }
     }
 
-    /// Whether a detection of the tracked face says the track has drifted: a detection
-    /// overlapping the tracked shape whose box gives a pose more than
-    /// [`DRIFT_SCALE`]× larger or smaller, or a center more than [`DRIFT_SHIFT`] face
-    /// widths away. Detections elsewhere (another face) say nothing.
-    pub fn disagrees_with(&self, detections: &[FaceBox]) -> bool {
+    /// The detection of the tracked face in `detections` if it says the track has
+    /// drifted, else `None`. The detection overlapping the tracked shape most is the
+    /// tracked face's; it disagrees when its box gives a pose more than [`DRIFT_SCALE`]×
+    /// larger or smaller or a center more than [`DRIFT_SHIFT`] face widths away, or (with
+    /// a regressor) when the regressor's shape from that box, an estimate independent of
+    /// the track, is on average more than [`DRIFT_DISTANCE`] inter-ocular distances from
+    /// the tracked shape. Detections elsewhere (another face) say nothing.
+    fn drifted(&mut self, frame: &ImageView, detections: &[FaceBox]) -> Option<FaceBox> {
         if self.state != TrackState::Tracking || self.fit.shape.is_empty() {
-            return false;
+            return None;
         }
         let tracked = FaceBox::of_points(&self.fit.shape);
-        let Some(d) = tracked.best_overlap(detections, DRIFT_MIN_IOU) else {
-            return false;
-        };
+        let d = tracked.best_overlap(detections, DRIFT_MIN_IOU)?;
         let p = self.box_to_pose.pose(&d);
         let ratio = (self.fit.pose.scale() / p.scale()) as f32;
         let shift = Vec2::new(
             (self.fit.pose.tx - p.tx) as f32,
             (self.fit.pose.ty - p.ty) as f32,
         );
-        !(1.0 / DRIFT_SCALE..=DRIFT_SCALE).contains(&ratio)
+        if !(1.0 / DRIFT_SCALE..=DRIFT_SCALE).contains(&ratio)
             || shift.length() > DRIFT_SHIFT * d.width
+        {
+            return Some(d);
+        }
+        if !self.regress(frame, &p) || self.regressed.len() != self.fit.shape.len() {
+            return None;
+        }
+        let (r, l) = self.eyes;
+        let iod = self.regressed[r].distance(self.regressed[l]).max(1e-3);
+        let sum: f32 = (self.regressed.iter().zip(&self.fit.shape))
+            .map(|(a, b)| a.distance(*b))
+            .sum();
+        let distance = sum / self.regressed.len() as f32 / iod;
+        self.disagreement = Some(distance);
+        (distance > DRIFT_DISTANCE).then_some(d)
+    }
+
+    /// The last drift check's disagreement on this track: the mean distance between the
+    /// tracked shape and the regressor's shape from a detection, in inter-ocular
+    /// distances (`None`: no check with a regressor since the face was found).
+    pub fn disagreement(&self) -> Option<f32> {
+        self.disagreement
+    }
+
+    /// Times a drift check found the track off the face and acquired it again.
+    pub fn drift_recoveries(&self) -> u64 {
+        self.drift_recoveries
+    }
+
+    /// How much the track is to be trusted, in [0, 1] (0 while not tracking): the fit's
+    /// residual against the loss threshold, `1 − residual / loss_threshold`, times the
+    /// last drift check's agreement, `1 − disagreement / (2 · DRIFT_DISTANCE)` (1 before
+    /// the first check), each clamped to [0, 1].
+    pub fn confidence(&self) -> f32 {
+        if self.state != TrackState::Tracking {
+            return 0.0;
+        }
+        let fit = 1.0 - self.fit.residual / self.options.loss_threshold.max(1e-6);
+        let agreement = self
+            .disagreement
+            .map_or(1.0, |d| 1.0 - d / (2.0 * DRIFT_DISTANCE));
+        (fit.clamp(0.0, 1.0) * agreement.clamp(0.0, 1.0)).clamp(0.0, 1.0)
+    }
+
+    /// Acquires the face in box `face` (state Tracking if a plausible fit was found).
+    fn acquire(&mut self, frame: &ImageView, face: &FaceBox, dt: f32) {
+        self.state = TrackState::Searching;
+        self.disagreement = None;
+        let pose = self.box_to_pose.pose(face);
+        let (start, options) = if self.regress(frame, &pose) {
+            (Start::Regressed, self.options.acquire_regressed)
+        } else {
+            (Start::Pose(pose), self.options.acquire)
+        };
+        let candidates = match self.fixed {
+            Some(k) => k..k + 1,
+            None => 0..self.fitters.len(),
+        };
+        let mut chosen: Option<(usize, Fit)> = None;
+        for k in candidates {
+            self.fit_with(k, frame, start, options);
+            if self.plausible(frame, None)
+                && chosen
+                    .as_ref()
+                    .is_none_or(|(_, f)| self.candidate.residual < f.residual)
+            {
+                chosen = Some((k, self.candidate.clone()));
+            }
+        }
+        let Some((k, fit)) = chosen else {
+            return;
+        };
+        self.current = k;
+        self.fit = fit;
+        if matches!(start, Start::Regressed)
+            && self.fitters[k].0 == GENERIC
+            && self.options.generic_fit.is_none()
+        {
+            // The identities compete on their AAM fits; the generic model's track is the
+            // regressor's shape.
+            self.score_regressed(frame);
+            std::mem::swap(&mut self.fit, &mut self.candidate);
+        }
+        self.state = TrackState::Tracking;
+        self.velocity = Vec2::ZERO;
+        self.smoother.reset();
+        let smoothing = self.options.smoothing;
+        self.smoother.filter(&self.fit.shape, dt, &smoothing);
     }
 
     /// One frame (grey, or the luma plane) at `time` seconds. `detections` are the
     /// detector's boxes for this frame (or a recent one) when [`needs_detection`] asked
-    /// for them, or from a periodic check while tracking ([`disagrees_with`]: a drifted
-    /// track is acquired again from them); `None` when no detection ran.
-    ///
-    /// [`disagrees_with`]: Tracker::disagrees_with
+    /// for them, or from a periodic check while tracking (after this frame is tracked,
+    /// the track is compared with the detection of its face, and acquired again from it
+    /// when they disagree: [`Tracker::disagreement`]); `None` when no detection ran.
     ///
     /// [`needs_detection`]: Tracker::needs_detection
     pub fn step(
@@ -525,24 +644,20 @@ impl Tracker {
             _ => 1.0 / 25.0,
         };
         self.last_time = Some(time);
-        if self.state == TrackState::Tracking && detections.is_some_and(|d| self.disagrees_with(d))
-        {
-            // The track has drifted off the face the detector sees: acquire again.
-            self.state = TrackState::Searching;
-        }
-        self.build_pyramid(frame);
+        // A detection while tracking is a drift check, which reads around the detection:
+        // the whole frame's pyramid then.
+        self.build_pyramid(frame, detections.is_some());
         match self.state {
             TrackState::Tracking => {
                 let previous = self.fit.pose;
                 let mut pose = previous;
                 pose.tx += self.velocity.x as f64;
                 pose.ty += self.velocity.y as f64;
-                let (start, options) = if self.regress(frame, None) {
-                    (Start::Regressed, self.options.track_refined)
-                } else {
-                    (Start::Last(pose), self.options.track)
-                };
-                self.fit_with(self.current, frame, start, options);
+                let generic = self.fitters[self.current].0 == GENERIC;
+                match self.tracked_box().filter(|_| generic) {
+                    Some(b) if self.regress(frame, &b) => self.fit_generic(frame),
+                    _ => self.fit_with(self.current, frame, Start::Last(pose), self.options.track),
+                }
                 if self.plausible(frame, Some(&previous)) {
                     self.velocity = Vec2::new(
                         (self.candidate.pose.tx - previous.tx) as f32,
@@ -555,6 +670,13 @@ impl Tracker {
                     self.state = TrackState::Lost;
                     self.velocity = Vec2::ZERO;
                     self.smoother.reset();
+                    return self.state;
+                }
+                if let Some(face) = detections.and_then(|d| self.drifted(frame, d)) {
+                    // The track has drifted off the face the detector sees: acquire it
+                    // again from that detection.
+                    self.drift_recoveries += 1;
+                    self.acquire(frame, &face, dt);
                 }
             }
             TrackState::Searching | TrackState::Lost => {
@@ -564,36 +686,8 @@ impl Tracker {
                 else {
                     return self.state;
                 };
-                let pose = self.box_to_pose.pose(best);
-                let (start, options) = if self.regress(frame, Some(&pose)) {
-                    (Start::Regressed, self.options.acquire_regressed)
-                } else {
-                    (Start::Pose(pose), self.options.acquire)
-                };
-                let candidates: Vec<usize> = match self.fixed {
-                    Some(k) => vec![k],
-                    None => (0..self.fitters.len()).collect(),
-                };
-                let mut chosen: Option<(usize, Fit)> = None;
-                for k in candidates {
-                    self.fit_with(k, frame, start, options);
-                    if self.plausible(frame, None)
-                        && chosen
-                            .as_ref()
-                            .is_none_or(|(_, f)| self.candidate.residual < f.residual)
-                    {
-                        chosen = Some((k, self.candidate.clone()));
-                    }
-                }
-                if let Some((k, fit)) = chosen {
-                    self.current = k;
-                    self.fit = fit;
-                    self.state = TrackState::Tracking;
-                    self.velocity = Vec2::ZERO;
-                    self.smoother.reset();
-                    let smoothing = self.options.smoothing;
-                    self.smoother.filter(&self.fit.shape, dt, &smoothing);
-                }
+                let best = *best;
+                self.acquire(frame, &best, dt);
             }
         }
         self.state

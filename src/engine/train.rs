@@ -443,14 +443,50 @@ fn learn_box_to_pose(
     BoxToPose::learn(&pairs)
 }
 
-/// Trains the box → shape regressor on the detected samples, each laid in its box's frame.
+/// A detected sample flipped left to right: its grey pyramid, its landmarks renumbered by
+/// the scheme's `mirror` permutation, and its detector box.
+struct Mirrored {
+    grey: Pyramid,
+    shape: Vec<Vec2>,
+    face: FaceBox,
+}
+
+fn mirror_sample(s: &Prepared, face: &FaceBox, mirror: &[usize]) -> Mirrored {
+    let image = &s.grey.octaves[0];
+    let w = image.width as f32;
+    Mirrored {
+        grey: Pyramid::new(image.mirrored(), s.grey.octaves.len()),
+        shape: mirror
+            .iter()
+            .map(|&j| {
+                let p = s.image_shape[j];
+                Vec2::new(w - 1.0 - p.x, p.y)
+            })
+            .collect(),
+        face: FaceBox {
+            x: w - face.x - face.width,
+            ..*face
+        },
+    }
+}
+
+/// Trains the box → shape regressor on the detected samples, each laid in its box's frame
+/// (and on their mirror images, when the options and the scheme allow).
 fn learn_regressor(
+    scheme: &Scheme,
     samples: &[Prepared],
     found: &[(usize, FaceBox)],
     box_to_pose: &BoxToPose,
     o: &RegressionOptions,
     progress: &dyn Progress,
 ) -> Option<(ShapeRegressor, RegressionReport)> {
+    let mirrored: Vec<Mirrored> = match (&scheme.mirror, o.mirror) {
+        (Some(m), true) => found
+            .par_iter()
+            .map(|(i, b)| mirror_sample(&samples[*i], b, m))
+            .collect(),
+        _ => Vec::new(),
+    };
     let inputs: Vec<RegressionSample> = found
         .iter()
         .map(|&(i, b)| RegressionSample {
@@ -458,6 +494,11 @@ fn learn_regressor(
             pose: box_to_pose.pose(&b),
             truth: samples[i].image_shape,
         })
+        .chain(mirrored.iter().map(|m| RegressionSample {
+            pyramid: m.grey.octaves.iter().map(|o| o.view()).collect(),
+            pose: box_to_pose.pose(&m.face),
+            truth: &m.shape,
+        }))
         .collect();
     progress.stage("box → shape regressor", (o.stages * o.trees) as u64);
     super::regress::train(&inputs, o, &|| progress.advance(1))
@@ -546,7 +587,7 @@ pub fn train(
     let found = detect_samples(generic_set, step, progress);
     let box_to_pose = learn_box_to_pose(generic_set, &found, &gpa.mean);
     let regression = match (&o.regression, &box_to_pose) {
-        (Some(ro), Some(b2p)) => learn_regressor(generic_set, &found, b2p, ro, progress),
+        (Some(ro), Some(b2p)) => learn_regressor(scheme, generic_set, &found, b2p, ro, progress),
         _ => None,
     };
     let (regressor, regression_report) = regression.unzip();

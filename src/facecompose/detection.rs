@@ -5,22 +5,15 @@
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
-use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceBox, FaceDetector};
+use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceBox, FaceDetector, Reduction};
 use crate::engine::image::ImageView;
-
-/// The longer side a crop around a tracked face is reduced to (by the nearest integer
-/// factor) for the drift check: the face, about 2/5 of the crop, stays some 45 to 85
-/// pixels across, well above the detector's smallest, and the check costs a fraction of
-/// a whole frame's search.
-pub const CROP_SIDE: usize = 160;
 
 #[derive(Default)]
 struct Slot {
     /// A luma image waiting for the worker: data, width, height, and its frame's time.
     request: Option<(Vec<u8>, usize, usize, f64)>,
-    /// Frame pixels per pixel of the queued image, and the frame point of its origin.
-    scale: f32,
-    origin: (f32, f32),
+    /// How the queued image maps back to the frame.
+    reduction: Reduction,
     /// Bumped by a discontinuity: a detection started before it is dropped.
     generation: u64,
     /// The last detection's boxes and the time of its frame.
@@ -65,10 +58,8 @@ impl DetectionWorker {
     }
 
     /// Queues a detection on a copy of `luma` (channel 0 of the view), or of its `crop`
-    /// (`x0, y0, x1, y1`), reduced by an integer factor: a whole frame to at most about
-    /// [`DETECTOR_MAX_SIDE`] pixels (the detector works at that size anyway, and the
-    /// copy stays cheap on the streaming thread), a crop to about [`CROP_SIDE`]. Unless
-    /// a detection is queued or running; returns whether it was queued.
+    /// (`x0, y0, x1, y1`), reduced as [`Reduction::reduce`] does, unless a detection is
+    /// queued or running; returns whether it was queued.
     pub fn request(
         &self,
         luma: &ImageView,
@@ -79,44 +70,13 @@ impl DetectionWorker {
         if slot.busy || slot.request.is_some() {
             return false;
         }
-        let (cx0, cy0, cx1, cy1) = match crop {
-            Some((x0, y0, x1, y1)) => (
-                x0.min(luma.width),
-                y0.min(luma.height),
-                x1.min(luma.width),
-                y1.min(luma.height),
-            ),
-            None => (0, 0, luma.width, luma.height),
-        };
-        let (cw, ch) = (cx1.saturating_sub(cx0), cy1.saturating_sub(cy0));
-        let long = cw.max(ch);
-        let step = match crop {
-            Some(_) => (long + CROP_SIDE / 2) / CROP_SIDE,
-            None => long / DETECTOR_MAX_SIDE,
-        }
-        .max(1);
-        let (w, h) = (cw / step, ch / step);
-        if w == 0 || h == 0 {
-            return false;
-        }
         let mut data = std::mem::take(&mut slot.spare);
-        data.clear();
-        data.reserve(w * h);
-        for y in 0..h {
-            data.extend((0..w).map(|x| {
-                // The mean of the step × step block (a 2×2 subsample of it).
-                let (x0, y0) = (cx0 + x * step, cy0 + y * step);
-                let (x1, y1) = (x0 + step / 2, y0 + step / 2);
-                let sum = luma.get(x0, y0, 0) as u32
-                    + luma.get(x1, y0, 0) as u32
-                    + luma.get(x0, y1, 0) as u32
-                    + luma.get(x1, y1, 0) as u32;
-                ((sum + 2) / 4) as u8
-            }));
-        }
-        slot.origin = (cx0 as f32, cy0 as f32);
-        slot.scale = step as f32;
-        slot.request = Some((data, w, h, time));
+        let Some(reduction) = Reduction::reduce(luma, crop, &mut data) else {
+            slot.spare = data;
+            return false;
+        };
+        slot.reduction = reduction;
+        slot.request = Some((data, reduction.width, reduction.height, time));
         self.shared.wake.notify_one();
         true
     }
@@ -141,7 +101,7 @@ impl DetectionWorker {
 fn run(shared: &Shared) {
     let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
     loop {
-        let (data, w, h, time, generation, scale, origin) = {
+        let (data, w, h, time, generation, reduction) = {
             let mut slot = shared.slot.lock().unwrap_or_else(|e| e.into_inner());
             loop {
                 if slot.quit {
@@ -149,7 +109,7 @@ fn run(shared: &Shared) {
                 }
                 if let Some((d, w, h, t)) = slot.request.take() {
                     slot.busy = true;
-                    break (d, w, h, t, slot.generation, slot.scale, slot.origin);
+                    break (d, w, h, t, slot.generation, slot.reduction);
                 }
                 slot = shared.wake.wait(slot).unwrap_or_else(|e| e.into_inner());
             }
@@ -158,12 +118,7 @@ fn run(shared: &Shared) {
             Ok(view) => detector.detect(&view),
             Err(_) => Vec::new(),
         };
-        for f in &mut faces {
-            f.x = f.x * scale + origin.0;
-            f.y = f.y * scale + origin.1;
-            f.width *= scale;
-            f.height *= scale;
-        }
+        reduction.to_frame(&mut faces);
         let mut slot = shared.slot.lock().unwrap_or_else(|e| e.into_inner());
         slot.busy = false;
         slot.spare = data;

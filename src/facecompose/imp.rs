@@ -22,7 +22,9 @@ use crate::engine::image::ImageView;
 use crate::engine::model::Bundle;
 use crate::engine::retarget::{Donors, Retargeter, Strength};
 use crate::engine::scheme::Component;
-use crate::engine::track::{Smoothing, TrackState, Tracker, TrackerOptions, face_region};
+use crate::engine::track::{
+    REDETECTION_INTERVAL, Smoothing, TrackState, Tracker, TrackerOptions, face_region,
+};
 
 static CAT: LazyLock<gst::DebugCategory> = LazyLock::new(|| {
     gst::DebugCategory::new(
@@ -53,7 +55,7 @@ pub const DEFAULT_DONORS: [&str; 5] = ["big-eyes", "big-eyes", "long-nose", "tak
 const DEFAULT_IDENTITY: &str = "auto";
 const DEFAULT_STRENGTH: f64 = 1.0;
 const DEFAULT_DETECTION_INTERVAL_MS: u32 = 100;
-const DEFAULT_REDETECTION_INTERVAL_MS: u32 = 500;
+const DEFAULT_REDETECTION_INTERVAL_MS: u32 = (REDETECTION_INTERVAL * 1000.0) as u32;
 const DEFAULT_LOSS_THRESHOLD: f64 = 0.6;
 const DEFAULT_SMOOTHING: f64 = 3.0;
 
@@ -285,6 +287,7 @@ pub struct FaceCompose {
     reset: AtomicBool,
     tracking: AtomicBool,
     residual: AtomicU64,
+    confidence: AtomicU64,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -385,6 +388,17 @@ impl ObjectImpl for FaceCompose {
                     .nick("Residual")
                     .blurb("Normalized appearance residual of the last fit")
                     .minimum(0.0)
+                    .read_only()
+                    .build(),
+                glib::ParamSpecDouble::builder("confidence")
+                    .nick("Confidence")
+                    .blurb(
+                        "How much the last frame's track is to be trusted, 0 to 1 (0: no \
+                         face): the residual against loss-threshold, times the agreement \
+                         of the last drift check",
+                    )
+                    .minimum(0.0)
+                    .maximum(1.0)
                     .read_only()
                     .build(),
             ];
@@ -509,6 +523,7 @@ impl ObjectImpl for FaceCompose {
             "smoothing" => s.tuning.smoothing.to_value(),
             "tracking" => self.tracking.load(Ordering::SeqCst).to_value(),
             "residual" => f64::from_bits(self.residual.load(Ordering::SeqCst)).to_value(),
+            "confidence" => f64::from_bits(self.confidence.load(Ordering::SeqCst)).to_value(),
             _ => {
                 if let Some(c) = COMPONENT_PROPS.iter().position(|(d, _)| *d == name) {
                     s.names.donors[c].to_value()
@@ -594,6 +609,7 @@ impl FaceCompose {
         let s = gst::Structure::builder("facecompose")
             .field("state", state.last_state.name())
             .field("residual", state.engine.tracker.fit().residual as f64)
+            .field("confidence", state.engine.tracker.confidence() as f64)
             .field("identity", state.engine.tracker.identity())
             .field("landmarks", points_array(tracked))
             .field("synthesized", points_array(synth))
@@ -752,6 +768,10 @@ impl BaseTransformImpl for FaceCompose {
         self.tracking.store(tracking, Ordering::SeqCst);
         self.residual.store(
             (state.engine.tracker.fit().residual.max(0.0) as f64).to_bits(),
+            Ordering::SeqCst,
+        );
+        self.confidence.store(
+            (state.engine.tracker.confidence() as f64).to_bits(),
             Ordering::SeqCst,
         );
         if tracking {
@@ -913,7 +933,7 @@ fn process(
         let boxes: Option<Vec<FaceBox>> = state.detection.take_result().map(|(b, _)| b);
         if due {
             // While tracking, the drift check looks only around the face: it compares
-            // the track with detections that overlap it (`Tracker::disagrees_with`).
+            // the track with detections that overlap it (`Tracker::step` compares them).
             let crop = (!searching).then(|| face_region(engine.tracker.shape(), width, height));
             if state.detection.request(&view, crop, time) {
                 state.last_request = Some(time);

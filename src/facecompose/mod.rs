@@ -37,7 +37,9 @@
 //! - `detection-interval`, `redetection-interval`, `loss-threshold`, `smoothing`:
 //!   tracker tuning (while tracking, a detection every `redetection-interval` checks the
 //!   track for drift and re-acquires a track that left the face).
-//! - Read-only `tracking` and `residual`: the tracker's state after the last frame.
+//! - Read-only `tracking`, `residual` and `confidence`: the tracker after the last frame
+//!   (`confidence`, 0 to 1: the residual against `loss-threshold`, times how well the last
+//!   drift check's independent estimate agreed with the track).
 //!
 //! ## Signals
 //!
@@ -49,7 +51,7 @@
 //! Every buffer with a tracked face carries a `GstVideoRegionOfInterestMeta` of type
 //! `face` whose `facecompose` parameter holds `landmarks` and `synthesized` (flat arrays
 //! of x, y in frame pixels). The element posts a `facecompose` element message with
-//! `state` (`searching`, `tracking`, `lost`), `residual`, `identity`, `landmarks`,
+//! `state` (`searching`, `tracking`, `lost`), `residual`, `confidence`, `identity`, `landmarks`,
 //! `synthesized` and `running-time` when a face is found or lost, and on every frame with
 //! `post-messages=true`.
 

@@ -103,13 +103,15 @@ pub struct ImagesReport {
 }
 
 /// Fits `identity`'s AAM to every annotated image of `dir` from the detector's box
-/// (from the landmarks' box where the detector misses the face).
+/// (from the landmarks' box where the detector misses the face). With `regress`, from the
+/// regressor's shape; `options` `None` takes the regressor's shape as it is (no AAM
+/// step), as the tracker does for the generic model.
 pub fn eval_images(
     bundle: &crate::engine::model::Bundle,
     identity: &str,
     dir: &std::path::Path,
     pattern: &str,
-    options: &crate::engine::fit::FitOptions,
+    options: Option<&crate::engine::fit::FitOptions>,
     regress: bool,
 ) -> Result<ImagesReport, String> {
     let pattern =
@@ -175,17 +177,24 @@ pub fn eval_images(
                     };
                     let start = Instant::now();
                     let mut params = Vec::new();
-                    let pose = match (&regressor, &found) {
-                        (Some(r), Some(_)) => {
-                            let shape = r.predict(&views, &pose);
-                            fitter.project(&shape, &mut params)
-                        }
-                        _ => pose,
+                    let regressed = match (&regressor, &found) {
+                        (Some(r), Some(_)) => Some(r.predict(&views, &pose)),
+                        _ => None,
                     };
-                    let fit = fitter.fit(&views, pose, &params, options, &mut ws);
+                    let shape = match (options, regressed) {
+                        (None, Some(shape)) => shape,
+                        (options, regressed) => {
+                            let pose = match &regressed {
+                                Some(shape) => fitter.project(shape, &mut params),
+                                None => pose,
+                            };
+                            let o = options.copied().unwrap_or_default();
+                            fitter.fit(&views, pose, &params, &o, &mut ws).shape
+                        }
+                    };
                     let seconds = start.elapsed().as_secs_f64();
                     Some(One {
-                        nme: normalized_error(&bundle.scheme, &fit.shape, &s.shape),
+                        nme: normalized_error(&bundle.scheme, &shape, &s.shape),
                         detected: found.is_some(),
                         seconds,
                     })
@@ -201,10 +210,10 @@ pub fn eval_images(
     let seconds: f64 = ok.iter().map(|r| r.seconds).sum();
     Ok(ImagesReport {
         identity: identity.to_string(),
-        start: if regressor.is_some() {
-            "box → shape regressor"
-        } else {
-            "detector box"
+        start: match (regressor.is_some(), options.is_some()) {
+            (true, true) => "box → shape regressor, then the AAM",
+            (true, false) => "box → shape regressor alone",
+            (false, _) => "detector box",
         },
         images: ok.len(),
         detected: det.len(),

@@ -10,10 +10,12 @@ use gst::prelude::*;
 use serde::Serialize;
 
 use crate::engine::annotation::{AnnotationFormat, FGNET_TO_IBUG_EXACT, read_pts};
-use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
+use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector, Reduction};
 use crate::engine::image::ImageView;
 use crate::engine::model::Bundle;
-use crate::engine::track::{TrackState, Tracker, TrackerOptions};
+use crate::engine::track::{
+    REDETECTION_INTERVAL, TrackState, Tracker, TrackerOptions, face_region,
+};
 use crate::trainer::eval::summarize;
 use crate::trainer::manifest::read_landmarks;
 
@@ -122,11 +124,41 @@ pub struct VideoReport {
     pub losses: usize,
     pub nme_mean: f64,
     pub nme_median: f64,
+    /// Mean NME of each window of [`WINDOW`] frames (by frame number, from 0) that has
+    /// a scored tracked frame: `(first frame, mean)`. A track that slides off the face
+    /// for a while shows here, where the whole clip's mean would hide it.
+    pub nme_windows: Vec<(u64, f64)>,
+    /// The largest of `nme_windows`.
+    pub nme_worst_window: f64,
+    /// Drift checks (detections of the tracked face compared with the track) with the
+    /// regressor, and the times one found the track off the face and acquired it again.
+    pub drift_checks: usize,
+    pub drift_recoveries: u64,
+    /// The checks' disagreement: the mean distance between the track and the regressor's
+    /// shape from the detection, in inter-ocular distances.
+    pub disagreement_median: f64,
+    pub disagreement_max: f64,
     /// Frames tracked per second of tracking and detection time (decoding excluded).
     pub frames_per_second: f64,
     /// Normalized fit residual over the tracked frames.
     pub residual_median: f64,
     pub residual_max: f64,
+}
+
+/// Frames per window of [`VideoReport::nme_windows`].
+pub const WINDOW: u64 = 100;
+
+/// The mean error of each [`WINDOW`]-frame window of `(frame, error)`.
+fn windows(errors: &[(u64, f64)]) -> Vec<(u64, f64)> {
+    let mut sums: BTreeMap<u64, (f64, usize)> = BTreeMap::new();
+    for &(i, e) in errors {
+        let w = sums.entry(i / WINDOW * WINDOW).or_default();
+        w.0 += e;
+        w.1 += 1;
+    }
+    sums.into_iter()
+        .map(|(k, (s, n))| (k, s / n as f64))
+        .collect()
 }
 
 /// Options of `eval video`.
@@ -139,6 +171,7 @@ pub struct VideoEval<'a> {
     pub identity: &'a str,
     /// Only frames in this range (inclusive) are scored; every frame is tracked.
     pub frames: Option<(u64, u64)>,
+    pub numbering: FrameNumbering,
 }
 
 /// The pipeline `description` (GStreamer initialized) and its appsink named `sink`.
@@ -165,8 +198,25 @@ pub fn bus_error(pipeline: &gst::Pipeline) -> Option<String> {
         })
 }
 
-/// Decodes `video` to grey frames and hands each to `f(index, view, pts seconds)`.
-pub fn decode_grey(video: &Path, mut f: impl FnMut(u64, &ImageView, f64)) -> Result<u64, String> {
+/// How a decoded frame is numbered, to pair it with its points file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum FrameNumbering {
+    /// The n-th decoded frame is frame n: how ground truth made frame by frame from a
+    /// decoder's output is numbered (a clip whose timestamps skip keeps this pairing).
+    #[default]
+    Decode,
+    /// From the timestamp: frame n is the one at n / fps seconds.
+    Timestamp,
+}
+
+/// Decodes `video` to grey frames and hands each to `f(index, view, pts seconds)`, the
+/// index numbered as `numbering` says.
+pub fn decode_grey(
+    video: &Path,
+    numbering: FrameNumbering,
+    mut f: impl FnMut(u64, &ImageView, f64),
+) -> Result<u64, String> {
     let (pipeline, sink) = appsink_pipeline(&format!(
         "filesrc location=\"{}\" ! decodebin ! videoconvert ! video/x-raw,format=GRAY8 ! appsink name=sink sync=false",
         video.display().to_string().replace('"', "\\\"")
@@ -199,7 +249,10 @@ pub fn decode_grey(video: &Path, mut f: impl FnMut(u64, &ImageView, f64)) -> Res
             break Err("decoded frame is smaller than its caps".to_string());
         };
         let pts = buffer.pts().map_or(0, |t| t.nseconds());
-        let index = frame_index(pts, info.fps());
+        let index = match numbering {
+            FrameNumbering::Decode => count,
+            FrameNumbering::Timestamp => frame_index(pts, info.fps()),
+        };
         f(index, &view, pts as f64 / 1e9);
         count += 1;
     };
@@ -222,15 +275,38 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
     }
     let mut tracker = Tracker::new(bundle, o.identity, TrackerOptions::default())?;
     let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
+    let mut reduced = Vec::new();
+    let mut last_check: Option<f64> = None;
+    let mut disagreements = Vec::new();
     let mut errors = Vec::new();
     let mut residuals = Vec::new();
     let (mut lost, mut losses, mut scored) = (0, 0, 0);
     let mut busy = 0.0f64;
     let mut failure: Option<String> = None;
-    let frames = decode_grey(o.video, |index, view, time| {
+    let frames = decode_grey(o.video, o.numbering, |index, view, time| {
         let start = Instant::now();
-        let boxes = tracker.needs_detection().then(|| detector.detect(view));
+        // As the element does: a search detects on the whole frame; a tracked face is
+        // checked for drift every `REDETECTION_INTERVAL` on a crop around it.
+        let boxes = if tracker.needs_detection() {
+            Some(detector.detect(view))
+        } else if last_check.is_none_or(|t| time - t >= REDETECTION_INTERVAL || time < t) {
+            last_check = Some(time);
+            let crop = face_region(tracker.shape(), view.width, view.height);
+            Reduction::reduce(view, Some(crop), &mut reduced).map(|r| {
+                let mut faces = ImageView::new(&reduced, r.width, r.height, r.width, 1)
+                    .map(|v| detector.detect(&v))
+                    .unwrap_or_default();
+                r.to_frame(&mut faces);
+                faces
+            })
+        } else {
+            None
+        };
+        let checked = boxes.is_some() && !tracker.needs_detection();
         let state = tracker.step(view, time, boxes.as_deref());
+        if checked && let Some(d) = tracker.disagreement() {
+            disagreements.push(d as f64);
+        }
         busy += start.elapsed().as_secs_f64();
         if state == TrackState::Lost {
             losses += 1;
@@ -253,7 +329,10 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
                 }
                 let shape = tracker.shape();
                 let sum: f32 = t.points.iter().map(|(i, p)| shape[*i].distance(*p)).sum();
-                errors.push((sum / t.points.len() as f32 / t.iod.max(1e-6)) as f64);
+                errors.push((
+                    index,
+                    (sum / t.points.len() as f32 / t.iod.max(1e-6)) as f64,
+                ));
             }
             Err(e) => failure = failure.take().or(Some(e)),
         }
@@ -261,8 +340,10 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
     if let Some(e) = failure {
         return Err(e);
     }
-    let s = summarize(&errors);
+    let s = summarize(&errors.iter().map(|e| e.1).collect::<Vec<_>>());
     let r = summarize(&residuals);
+    let d = summarize(&disagreements);
+    let nme_windows = windows(&errors);
     Ok(VideoReport {
         residual_median: r.nme_median,
         residual_max: r.nme_max,
@@ -273,6 +354,12 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
         losses,
         nme_mean: s.nme_mean,
         nme_median: s.nme_median,
+        drift_checks: disagreements.len(),
+        drift_recoveries: tracker.drift_recoveries(),
+        disagreement_median: d.nme_median,
+        disagreement_max: d.nme_max,
+        nme_worst_window: nme_windows.iter().map(|w| w.1).fold(f64::NAN, f64::max),
+        nme_windows,
         frames_per_second: if busy > 0.0 {
             frames as f64 / busy
         } else {
