@@ -603,10 +603,17 @@ fn eval_video(
         r.residual_max,
         r.frames_per_second
     );
-    println!(
-        "  drift checks {}, tracks recovered {}; disagreement median {:.3}, max {:.3}",
-        r.drift_checks, r.drift_recoveries, r.disagreement_median, r.disagreement_max
-    );
+    if r.drift_checks > 0 {
+        println!(
+            "  drift checks {}, tracks recovered {}; disagreement median {:.3}, max {:.3}",
+            r.drift_checks, r.drift_recoveries, r.disagreement_median, r.disagreement_max
+        );
+    } else {
+        println!(
+            "  no drift check compared shapes (the generic model did not track); tracks recovered {}",
+            r.drift_recoveries
+        );
+    }
     let windows: Vec<String> = r
         .nme_windows
         .iter()

@@ -109,6 +109,9 @@ pub struct RegressionWorkspace {
     coeffs: Vec<f32>,
     shape: Vec<Vec2>,
     grey: Vec<f32>,
+    flipped: Vec<Vec2>,
+    /// Where each tree's leaf starts in its stage's leaves.
+    leaves: Vec<u32>,
 }
 
 /// A small deterministic generator (SplitMix64): training is reproducible.
@@ -174,7 +177,7 @@ fn read_features(
     stage: &Stage,
     mean: &[Vec2],
     shape: &[Vec2],
-    pose: &Similarity,
+    pose: &BoxFrame,
     view: &ImageView,
     f: f32,
     out: &mut [f32],
@@ -191,8 +194,8 @@ fn read_features(
 
 /// The octave (of `octaves`) to read for a face at `pose` when the training faces had
 /// scale `scale`, and the factor from image coordinates into it.
-fn octave(pose: &Similarity, scale: f32, octaves: usize) -> (usize, f32) {
-    let o = octave_for_ratio(pose.scale() as f32 / scale.max(1e-6), octaves);
+fn octave(face_scale: f64, scale: f32, octaves: usize) -> (usize, f32) {
+    let o = octave_for_ratio(face_scale as f32 / scale.max(1e-6), octaves);
     (o, 1.0 / (1u32 << o) as f32)
 }
 
@@ -219,39 +222,85 @@ impl ShapeRegressor {
     ) {
         ws.coeffs.clear();
         ws.coeffs.resize(self.n_coeffs(), 0.0);
-        self.run(pyramid, pose, ws, out);
+        self.run(pyramid, &BoxFrame::new(*pose, None), ws, out);
     }
 
-    /// Every stage, from the estimate `ws.coeffs` in the box frame `pose`.
-    fn run(
+    /// As [`ShapeRegressor::predict_into`], averaged with the cascade run on the image
+    /// flipped left to right (the flip read through the box frame, no copy of the image):
+    /// two estimates whose errors are in part independent. `mirror` is the scheme's
+    /// point permutation under a flip.
+    pub fn predict_symmetric_into(
         &self,
         pyramid: &[ImageView],
         pose: &Similarity,
+        mirror: &[usize],
         ws: &mut RegressionWorkspace,
         out: &mut Vec<Vec2>,
     ) {
+        self.predict_into(pyramid, pose, ws, out);
+        if mirror.len() != out.len() {
+            return;
+        }
+        // The mean's center line: the flip maps the mean face onto itself.
+        let center = self.mean.iter().map(|p| p.x).sum::<f32>() / self.mean.len().max(1) as f32;
+        let mut flipped = std::mem::take(&mut ws.flipped);
+        ws.coeffs.clear();
+        ws.coeffs.resize(self.n_coeffs(), 0.0);
+        self.run(
+            pyramid,
+            &BoxFrame::new(*pose, Some(2.0 * center)),
+            ws,
+            &mut flipped,
+        );
+        for (i, p) in out.iter_mut().enumerate() {
+            // Point i of the flipped face is point mirror[i] of the face.
+            *p = 0.5 * (*p + flipped[mirror[i]]);
+        }
+        ws.flipped = flipped;
+    }
+
+    /// Every stage, from the estimate `ws.coeffs` in `frame`.
+    fn run(
+        &self,
+        pyramid: &[ImageView],
+        frame: &BoxFrame,
+        ws: &mut RegressionWorkspace,
+        out: &mut Vec<Vec2>,
+    ) {
+        let pose = frame;
         let k = self.n_coeffs();
-        let (o, f) = octave(pose, self.scale, pyramid.len());
+        let (o, f) = octave(pose.scale(), self.scale, pyramid.len());
         let view = &pyramid[o];
         for stage in &self.stages {
             shape_from(&self.mean, &self.basis, &ws.coeffs, &mut ws.shape);
             ws.grey.resize(stage.anchors.len(), 0.0);
             read_features(stage, &self.mean, &ws.shape, pose, view, f, &mut ws.grey);
             let n_splits = (1usize << self.depth) - 1;
+            let leaf_len = (n_splits + 1) * k;
+            // Every tree's leaf first (the splits read only this stage's grey levels),
+            // then their sum: the leaves' reads, scattered over megabytes, no longer wait
+            // on each other.
             let grey = &ws.grey;
-            for (splits, leaves) in stage
-                .splits
-                .chunks_exact(n_splits)
-                .zip(stage.leaves.chunks_exact((n_splits + 1) * k))
-            {
-                let mut n = 0usize;
-                for _ in 0..self.depth {
-                    let s = splits[n];
-                    let right = grey[s.a as usize] - grey[s.b as usize] <= s.threshold;
-                    n = 2 * n + 1 + right as usize;
-                }
-                let leaf = n - n_splits;
-                for (c, v) in ws.coeffs.iter_mut().zip(&leaves[leaf * k..(leaf + 1) * k]) {
+            ws.leaves.clear();
+            ws.leaves.extend(
+                stage
+                    .splits
+                    .chunks_exact(n_splits)
+                    .enumerate()
+                    .map(|(t, splits)| {
+                        let mut n = 0usize;
+                        for _ in 0..self.depth {
+                            let s = splits[n];
+                            let right = grey[s.a as usize] - grey[s.b as usize] <= s.threshold;
+                            n = 2 * n + 1 + right as usize;
+                        }
+                        (t * leaf_len + (n - n_splits) * k) as u32
+                    }),
+            );
+            for &at in &ws.leaves {
+                let at = at as usize;
+                let leaf = stage.leaves.get(at..at + k).unwrap_or_default();
+                for (c, v) in ws.coeffs.iter_mut().zip(leaf) {
                     *c += v;
                 }
             }
@@ -265,6 +314,31 @@ impl ShapeRegressor {
         let mut out = Vec::new();
         self.predict_into(pyramid, pose, &mut RegressionWorkspace::default(), &mut out);
         out
+    }
+}
+
+/// The box frame laid on the image: a similarity, after an optional flip of the frame
+/// about the vertical line `x = axis / 2` (the cascade then sees the image mirrored).
+#[derive(Clone, Copy, Debug)]
+struct BoxFrame {
+    pose: Similarity,
+    flip: Option<f32>,
+}
+
+impl BoxFrame {
+    fn new(pose: Similarity, flip: Option<f32>) -> BoxFrame {
+        BoxFrame { pose, flip }
+    }
+
+    fn apply(&self, p: Vec2) -> Vec2 {
+        match self.flip {
+            Some(axis) => self.pose.apply(Vec2::new(axis - p.x, p.y)),
+            None => self.pose.apply(p),
+        }
+    }
+
+    fn scale(&self) -> f64 {
+        self.pose.scale()
     }
 }
 
@@ -406,8 +480,9 @@ pub fn train(
                     coeffs.clear();
                     coeffs.extend(truth_coeffs[img].iter().zip(res).map(|(t, r)| t - r));
                     shape_from(&mean, &basis, coeffs, shape);
-                    let (oct, f) = octave(&s.pose, scale, s.pyramid.len());
-                    read_features(&stage, &mean, shape, &s.pose, &s.pyramid[oct], f, g);
+                    let (oct, f) = octave(s.pose.scale(), scale, s.pyramid.len());
+                    let frame = BoxFrame::new(s.pose, None);
+                    read_features(&stage, &mean, shape, &frame, &s.pyramid[oct], f, g);
                 },
             );
         for _ in 0..o.trees {

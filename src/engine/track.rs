@@ -78,6 +78,11 @@ pub struct TrackerOptions {
     /// wild the generic AAM's refinement made the regressor's shapes worse (see the
     /// closing note of the tracking work), so `None` is the default.
     pub generic_fit: Option<FitOptions>,
+    /// Average the regressor's shape with its shape on the image flipped left to right
+    /// (where the scheme says how points swap), at twice the regression's cost. With the
+    /// default bundle: faces68/test median NME 0.0348 → 0.0339, the webcam clip 0.0162 →
+    /// 0.0150, the talking face 0.0245 → 0.0250; off by default for its cost.
+    pub symmetric: bool,
     /// Fitting each tracked frame from the last frame's shape: coarse to fine (the
     /// finest level alone, 1.8× faster and as accurate on the talking-face video, lost
     /// the track on 29 % of the frames of its 720p upscale, against 13 %).
@@ -103,6 +108,7 @@ impl Default for TrackerOptions {
                 ..FitOptions::default()
             },
             generic_fit: None,
+            symmetric: false,
             // At the finest level 2 iterations: on the talking face NME 0.0123 against
             // 0.0122 with 4, the same share of the 720p upscale tracked (86.8 %, 88.0 %).
             track: FitOptions {
@@ -225,6 +231,19 @@ enum Start {
     Regressed,
 }
 
+/// What makes a candidate plausible, besides its residual and a center in the frame.
+#[derive(Clone, Copy, Debug)]
+enum Check {
+    /// Found from a detection: near upright, as the detector finds faces.
+    Acquired,
+    /// Fitted from the last frame at this pose: no jump in scale or roll (an AAM fit
+    /// that jumps has diverged).
+    Fitted(Similarity),
+    /// The regressor's whole cascade: a large change from the last frame is the cascade
+    /// correcting the last frame's error, not a divergence.
+    Regressed,
+}
+
 /// A face tracker over one stream.
 pub struct Tracker {
     fitters: Vec<(String, Arc<Fitter>)>,
@@ -239,6 +258,8 @@ pub struct Tracker {
     last_moved: Vec<Vec2>,
     /// The outer eye corners (the scheme's), for distances in inter-ocular units.
     eyes: (usize, usize),
+    /// The scheme's point permutation under a left-right flip.
+    mirror: Option<Vec<usize>>,
     disagreement: Option<f32>,
     drift_recoveries: u64,
     options: TrackerOptions,
@@ -325,6 +346,7 @@ impl Tracker {
             regressed: Vec::new(),
             last_moved: Vec::new(),
             eyes: bundle.scheme.outer_eye_corners,
+            mirror: bundle.scheme.mirror.clone(),
             disagreement: None,
             drift_recoveries: 0,
             options,
@@ -428,7 +450,10 @@ impl Tracker {
         let mut regressed = std::mem::take(&mut self.regressed);
         let mut ws = std::mem::take(&mut self.regression_ws);
         let (views, n) = self.views(frame);
-        r.predict_into(&views[..n], pose, &mut ws, &mut regressed);
+        match self.mirror.as_deref().filter(|_| self.options.symmetric) {
+            Some(m) => r.predict_symmetric_into(&views[..n], pose, m, &mut ws, &mut regressed),
+            None => r.predict_into(&views[..n], pose, &mut ws, &mut regressed),
+        }
         self.regressed = regressed;
         self.regression_ws = ws;
         true
@@ -493,7 +518,7 @@ impl Tracker {
         self.start = params;
     }
 
-    fn plausible(&self, frame: &ImageView, previous: Option<&Similarity>) -> bool {
+    fn plausible(&self, frame: &ImageView, check: Check) -> bool {
         let f = &self.candidate;
         if !f.residual.is_finite() || f.residual > self.options.loss_threshold {
             return false;
@@ -502,8 +527,8 @@ impl Tracker {
         if c.x < 0.0 || c.y < 0.0 || c.x >= frame.width as f32 || c.y >= frame.height as f32 {
             return false;
         }
-        match previous {
-            Some(p) => {
+        match check {
+            Check::Fitted(p) => {
                 let r = (f.pose.scale() / p.scale()) as f32;
                 let turn = angle_between(f.pose.angle(), p.angle());
                 (1.0 - self.options.max_scale_change..=1.0 / (1.0 - self.options.max_scale_change))
@@ -512,7 +537,8 @@ impl Tracker {
             }
             // The detector finds upright faces: an acquisition fit that rolled far off
             // upright went wrong.
-            None => f.pose.angle().abs() as f32 <= self.options.max_acquired_roll,
+            Check::Acquired => f.pose.angle().abs() as f32 <= self.options.max_acquired_roll,
+            Check::Regressed => true,
         }
     }
 
@@ -520,9 +546,9 @@ impl Tracker {
     /// drifted, else `None`. The detection overlapping the tracked shape most is the
     /// tracked face's; it disagrees when its box gives a pose more than [`DRIFT_SCALE`]×
     /// larger or smaller or a center more than [`DRIFT_SHIFT`] face widths away, or (with
-    /// a regressor) when the regressor's shape from that box, an estimate independent of
-    /// the track, is on average more than [`DRIFT_DISTANCE`] inter-ocular distances from
-    /// the tracked shape. Detections elsewhere (another face) say nothing.
+    /// a regressor, while the generic model tracks) when the regressor's shape from that
+    /// box, an estimate independent of the track, is on average more than
+    /// [`DRIFT_DISTANCE`] inter-ocular distances from the tracked shape. Detections elsewhere (another face) say nothing.
     fn drifted(&mut self, frame: &ImageView, detections: &[FaceBox]) -> Option<FaceBox> {
         if self.state != TrackState::Tracking || self.fit.shape.is_empty() {
             return None;
@@ -540,7 +566,16 @@ impl Tracker {
         {
             return Some(d);
         }
-        if !self.regress(frame, &p) || self.regressed.len() != self.fit.shape.len() {
+        // The shape check compares like with like: the regressor and the generic model
+        // share the generic training set's landmark definitions. A person's own AAM may
+        // come from another markup (`franck`'s from the FGNet points, converted): its
+        // track and the regressor's shape differ by 0.06 inter-ocular distances on
+        // average on the talking face though both are right, so it has the pose check
+        // only.
+        if self.fitters[self.current].0 != GENERIC
+            || !self.regress(frame, &p)
+            || self.regressed.len() != self.fit.shape.len()
+        {
             return None;
         }
         let (r, l) = self.eyes;
@@ -597,7 +632,7 @@ impl Tracker {
         let mut chosen: Option<(usize, Fit)> = None;
         for k in candidates {
             self.fit_with(k, frame, start, options);
-            if self.plausible(frame, None)
+            if self.plausible(frame, Check::Acquired)
                 && chosen
                     .as_ref()
                     .is_none_or(|(_, f)| self.candidate.residual < f.residual)
@@ -654,11 +689,17 @@ impl Tracker {
                 pose.tx += self.velocity.x as f64;
                 pose.ty += self.velocity.y as f64;
                 let generic = self.fitters[self.current].0 == GENERIC;
-                match self.tracked_box().filter(|_| generic) {
-                    Some(b) if self.regress(frame, &b) => self.fit_generic(frame),
-                    _ => self.fit_with(self.current, frame, Start::Last(pose), self.options.track),
-                }
-                if self.plausible(frame, Some(&previous)) {
+                let check = match self.tracked_box().filter(|_| generic) {
+                    Some(b) if self.regress(frame, &b) => {
+                        self.fit_generic(frame);
+                        Check::Regressed
+                    }
+                    _ => {
+                        self.fit_with(self.current, frame, Start::Last(pose), self.options.track);
+                        Check::Fitted(previous)
+                    }
+                };
+                if self.plausible(frame, check) {
                     self.velocity = Vec2::new(
                         (self.candidate.pose.tx - previous.tx) as f32,
                         (self.candidate.pose.ty - previous.ty) as f32,

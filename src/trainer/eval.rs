@@ -133,6 +133,7 @@ pub fn eval_images(
         .ok_or_else(|| format!("identity '{identity}' has no AAM to fit"))?;
     let fitter = Fitter::new(aam, &bundle.mesh, bundle.frame_scale);
     let regressor = bundle.regressor.as_deref().filter(|_| regress);
+    let symmetric = crate::engine::track::TrackerOptions::default().symmetric;
     let mut images: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| format!("{}: {e}", dir.display()))?
         .flatten()
@@ -178,7 +179,17 @@ pub fn eval_images(
                     let start = Instant::now();
                     let mut params = Vec::new();
                     let regressed = match (&regressor, &found) {
-                        (Some(r), Some(_)) => Some(r.predict(&views, &pose)),
+                        (Some(r), Some(_)) => {
+                            let mut shape = Vec::new();
+                            let mut ws = Default::default();
+                            match bundle.scheme.mirror.as_deref().filter(|_| symmetric) {
+                                Some(m) => {
+                                    r.predict_symmetric_into(&views, &pose, m, &mut ws, &mut shape)
+                                }
+                                None => r.predict_into(&views, &pose, &mut ws, &mut shape),
+                            }
+                            Some(shape)
+                        }
                         _ => None,
                     };
                     let shape = match (options, regressed) {
