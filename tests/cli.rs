@@ -12,6 +12,13 @@ fn run(args: &[&str]) -> Output {
         .expect("the binary runs")
 }
 
+/// Runs a command that must succeed and print JSON; its output parsed.
+fn run_json(args: &[&str]) -> serde_json::Value {
+    let o = run(args);
+    assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+    serde_json::from_slice(&o.stdout).expect("the output is JSON")
+}
+
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
@@ -196,15 +203,13 @@ fn imm_bundle_of_forty_identities() {
     let m = dir.join("imm.toml");
     std::fs::write(&m, text).unwrap();
     let b = dir.join("imm.fcb");
-    let o = run(&[
+    let s = run_json(&[
         "build",
         m.to_str().unwrap(),
         "-o",
         b.to_str().unwrap(),
         "--json",
     ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(s["images_used"], 240);
     let o = run(&["inspect", b.to_str().unwrap(), "--json"]);
     let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -225,19 +230,21 @@ fn imm_bundle_of_forty_identities() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-#[test]
-fn eval_video_and_images_on_real_data() {
-    let data = require_data!();
-    let bundle = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb");
-    let video = data.join("talking-face/video/franck-0000-2999.webm");
-    let points = data.join("talking-face/points");
-    let o = run(&[
+/// `eval video --json` of `bundle` on the talking-face video, its frames `frames`
+/// scored against their FGNet points.
+fn eval_talking_face(
+    data: &Path,
+    bundle: &Path,
+    identity: &str,
+    frames: &str,
+) -> serde_json::Value {
+    run_json(&[
         "eval",
         "video",
         bundle.to_str().unwrap(),
-        video.to_str().unwrap(),
+        common::talking_face(data).to_str().unwrap(),
         "--points",
-        points.to_str().unwrap(),
+        data.join("talking-face/points").to_str().unwrap(),
         "--annotation",
         "fgnet68",
         "--scale",
@@ -245,13 +252,18 @@ fn eval_video_and_images_on_real_data() {
         "--offset",
         "4,0",
         "--identity",
-        "franck",
+        identity,
         "--frames",
-        "1000-1199",
+        frames,
         "--json",
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    ])
+}
+
+#[test]
+fn eval_video_and_images_on_real_data() {
+    let data = require_data!();
+    let bundle = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb");
+    let r = eval_talking_face(&data, &bundle, "franck", "1000-1199");
     for key in [
         "frames",
         "scored",
@@ -297,10 +309,92 @@ fn eval_video_and_images_on_real_data() {
             bundle.to_str().unwrap(),
             "/nonexistent.webm",
             "--points",
-            points.to_str().unwrap(),
+            data.join("talking-face/points").to_str().unwrap(),
             "--annotation",
             "fgnet68",
         ]),
         "nonexistent.webm",
+    );
+}
+
+/// `enrol` refuses input it cannot use with a message that says why, and writes nothing:
+/// an image with no face, a file that is not an image, an empty video, a name taken.
+#[test]
+fn enrol_refuses_unusable_input() {
+    let dir = temp("enrol-bad");
+    let bundle = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb");
+    let out = dir.join("out.fcb");
+    let grey = dir.join("grey.png");
+    image::GrayImage::from_pixel(320, 240, image::Luma([128]))
+        .save(&grey)
+        .unwrap();
+    let text = dir.join("notes.png");
+    std::fs::write(&text, "not an image").unwrap();
+    let empty = dir.join("empty.webm");
+    std::fs::write(&empty, "").unwrap();
+    let b = bundle.to_str().unwrap();
+    let o = out.to_str().unwrap();
+    let missing = dir.join("missing-*.png");
+    let cases: [(&[&str], &str); 5] = [
+        (&[grey.to_str().unwrap()], "no face found"),
+        (&[text.to_str().unwrap()], "cannot read the image"),
+        (&[empty.to_str().unwrap()], "cannot decode it as a video"),
+        (&[missing.to_str().unwrap()], "no such file"),
+        (
+            &["--name", "franck", grey.to_str().unwrap()],
+            "already has an identity 'franck'",
+        ),
+    ];
+    for (inputs, needle) in cases {
+        let mut args = vec!["enrol", b, "-o", o];
+        if inputs[0] != "--name" {
+            args.extend(["--name", "newcomer"]);
+        }
+        args.extend(inputs);
+        let r = run(&args);
+        assert_clean_failure(&r, needle);
+        assert!(!out.exists(), "{args:?} wrote a bundle");
+    }
+}
+
+/// `enrol` on a real clip: an identity trained from frames the engine landmarked itself
+/// that loads, tracks the same person on later frames of the clip (without a loss, close
+/// to the generic model's accuracy there).
+#[test]
+fn enrol_from_a_clip_tracks_the_person() {
+    let data = require_data!();
+    let dir = temp("enrol");
+    let out = dir.join("me.fcb");
+    let video = common::talking_face(&data);
+    let bundle = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb");
+    let report = run_json(&[
+        "enrol",
+        bundle.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--name",
+        "newcomer",
+        "--frames",
+        "0-299",
+        video.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(report["looked_at"], 300);
+    assert!(report["used"].as_u64().unwrap() >= 60, "{}", report["used"]);
+    assert_eq!(report["identity"]["has_aam"], true);
+    let b = facecompose::engine::model::Bundle::load(&out).unwrap();
+    assert!(b.identity("newcomer").is_some_and(|i| i.aam.is_some()));
+    let own = eval_talking_face(&data, &out, "newcomer", "300-999");
+    let generic = eval_talking_face(&data, &out, "generic", "300-999");
+    eprintln!(
+        "frames 300-999: newcomer NME {:.4}, generic {:.4}",
+        own["nme_mean"], generic["nme_mean"]
+    );
+    assert_eq!(own["lost"], 0);
+    assert!(
+        own["nme_mean"].as_f64().unwrap() <= generic["nme_mean"].as_f64().unwrap() + 0.005,
+        "newcomer {} against generic {}",
+        own["nme_mean"],
+        generic["nme_mean"]
     );
 }

@@ -45,6 +45,25 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// A new bundle with one more identity, trained from plain photos or videos
+    /// landmarked by the engine (no annotation needed): a tracked identity and a donor.
+    Enrol {
+        bundle: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+        /// The new identity's name.
+        #[arg(long)]
+        name: String,
+        /// Image files, globs or video files.
+        #[arg(required = true)]
+        inputs: Vec<String>,
+        /// Only frames A to B (inclusive) of each video.
+        #[arg(long, value_parser = parse_range)]
+        frames: Option<(u64, u64)>,
+        /// Print the report as JSON, with a verdict for every image and frame.
+        #[arg(long)]
+        json: bool,
+    },
     /// Show what a bundle holds.
     Inspect {
         bundle: PathBuf,
@@ -215,6 +234,65 @@ impl Bars {
             b.finish_and_clear();
         }
     }
+}
+
+fn enrol(
+    bundle: &Path,
+    output: &Path,
+    name: &str,
+    inputs: &[String],
+    frames: Option<(u64, u64)>,
+    as_json: bool,
+) -> Result<()> {
+    use facecompose::trainer::enrol::{Enrol, MAX_FRAMES, enrol};
+    let start = Instant::now();
+    let b = Bundle::load(bundle)?;
+    let bars = Bars {
+        bar: Mutex::new(None),
+    };
+    bars.stage("landmarking", inputs.len() as u64);
+    let o = Enrol {
+        name,
+        inputs,
+        frames,
+    };
+    let result = enrol(&b, &o, &bars);
+    bars.done();
+    let (out, report) = result.map_err(anyhow::Error::msg)?;
+    out.save(output)
+        .with_context(|| format!("cannot write {}", output.display()))?;
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    let mut reasons: std::collections::BTreeMap<String, usize> = Default::default();
+    for v in &report.verdicts {
+        match (&v.reason, v.frame) {
+            (Some(r), None) => println!("  {}: not used: {r}", v.input),
+            (None, None) => println!("  {}: used", v.input),
+            (Some(r), Some(_)) => *reasons.entry(r.clone()).or_default() += 1,
+            (None, Some(_)) => {}
+        }
+    }
+    for (r, n) in reasons {
+        println!("  {n} video frames not used: {r}");
+    }
+    let id = &report.identity;
+    println!(
+        "{}: '{}' from {} of {} images and frames ({} usable, at most {MAX_FRAMES} of the most varied kept): {}; {:.1} s",
+        output.display(),
+        report.name,
+        report.used,
+        report.looked_at,
+        report.usable,
+        if id.has_aam {
+            format!("AAM with {} eigen-shapes", id.shape_components)
+        } else {
+            "no AAM (too few images), own component means".to_string()
+        },
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool) -> Result<()> {
@@ -720,6 +798,14 @@ fn run() -> Result<()> {
             json,
         } => build(&manifest, &output, strict, json),
         Command::Inspect { bundle, json } => inspect(&bundle, json),
+        Command::Enrol {
+            bundle,
+            output,
+            name,
+            inputs,
+            frames,
+            json,
+        } => enrol(&bundle, &output, &name, &inputs, frames, json),
         Command::Figures {
             input,
             output,

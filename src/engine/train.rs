@@ -618,6 +618,51 @@ pub fn train(
     ))
 }
 
+/// Trains one more identity for `bundle` from `samples` (their landmarks in the bundle's
+/// scheme): aligned into the bundle's normalized frame, on its mesh, reference-frame
+/// scale and pyramid levels, with the options it was built with, the generic identity
+/// lending its eigen-shapes where the samples are too few, as `train` trains a named
+/// identity. `facecompose enrol` adds it to the bundle.
+pub fn train_added_identity(
+    bundle: &Bundle,
+    name: &str,
+    samples: &[Sample],
+    progress: &dyn Progress,
+) -> Result<(Identity, IdentityReport), TrainError> {
+    if samples.is_empty() {
+        return Err(TrainError::EmptyIdentity(name.to_string()));
+    }
+    let built: TrainOptions = bundle
+        .training
+        .get("options")
+        .and_then(|v| serde_json::from_value(v.clone()).ok())
+        .unwrap_or_default();
+    let o = TrainOptions {
+        levels: bundle.levels,
+        regression: None,
+        ..built
+    };
+    check_options(&o)?;
+    let octaves = o.levels + 4;
+    let prepared: Vec<Prepared> = samples
+        .par_iter()
+        .map(|s| Prepared {
+            image_shape: &s.shape,
+            aligned: normalize(&s.shape, &bundle.reference).0,
+            rgb: Pyramid::new(s.image.clone(), octaves),
+            grey: Pyramid::new(s.image.to_gray(), octaves),
+        })
+        .collect();
+    let common = Common {
+        scheme: &bundle.scheme,
+        mesh: &bundle.mesh,
+        frame_scale: bundle.frame_scale,
+        options: &o,
+        progress,
+    };
+    train_identity(name, &prepared, Some(&bundle.generic), &common)
+}
+
 /// A shape of `scheme` aligned into the bundle's normalized frame (by the similarity that
 /// best maps it onto the reference), with that similarity.
 pub fn normalize(shape: &[Vec2], reference: &[Vec2]) -> (Vec<Vec2>, Similarity) {

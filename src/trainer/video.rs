@@ -215,19 +215,49 @@ pub enum FrameNumbering {
 pub fn decode_grey(
     video: &Path,
     numbering: FrameNumbering,
+    f: impl FnMut(u64, &ImageView, f64),
+) -> Result<u64, String> {
+    decode(video, numbering, false, f)
+}
+
+/// As [`decode_grey`], the frames in RGB (three channels).
+pub fn decode_rgb(
+    video: &Path,
+    numbering: FrameNumbering,
+    f: impl FnMut(u64, &ImageView, f64),
+) -> Result<u64, String> {
+    decode(video, numbering, true, f)
+}
+
+fn decode(
+    video: &Path,
+    numbering: FrameNumbering,
+    rgb: bool,
     mut f: impl FnMut(u64, &ImageView, f64),
 ) -> Result<u64, String> {
     let (pipeline, sink) = appsink_pipeline(&format!(
-        "filesrc location=\"{}\" ! decodebin ! videoconvert ! video/x-raw,format=GRAY8 ! appsink name=sink sync=false",
-        video.display().to_string().replace('"', "\\\"")
+        "filesrc location=\"{}\" ! decodebin ! videoconvert ! video/x-raw,format={} ! appsink name=sink sync=false",
+        video.display().to_string().replace('"', "\\\""),
+        if rgb { "RGB" } else { "GRAY8" }
     ))?;
     pipeline
         .set_state(gst::State::Playing)
         .map_err(|e| format!("cannot play {}: {e}", video.display()))?;
     let mut count = 0;
     let result = loop {
-        let Ok(sample) = sink.pull_sample() else {
-            break Ok(());
+        // Waiting a little at a time: input that does not decode posts an error and
+        // never reaches the end of the stream.
+        let Some(sample) = sink.try_pull_sample(gst::ClockTime::from_mseconds(100)) else {
+            if sink.is_eos() {
+                break Ok(());
+            }
+            if let Some(e) = bus_error(&pipeline) {
+                break Err(format!(
+                    "{}: cannot decode it as a video ({e})",
+                    video.display()
+                ));
+            }
+            continue;
         };
         let (Some(buffer), Some(caps)) = (sample.buffer(), sample.caps()) else {
             continue;
@@ -244,7 +274,7 @@ pub fn decode_grey(
             info.width() as usize,
             info.height() as usize,
             stride,
-            1,
+            if rgb { 3 } else { 1 },
         ) else {
             break Err("decoded frame is smaller than its caps".to_string());
         };
@@ -259,7 +289,10 @@ pub fn decode_grey(
     let bus_error = bus_error(&pipeline);
     let _ = pipeline.set_state(gst::State::Null);
     if let Some(e) = bus_error {
-        return Err(format!("{}: {e}", video.display()));
+        return Err(format!(
+            "{}: cannot decode it as a video ({e})",
+            video.display()
+        ));
     }
     result.map(|_| count)
 }
@@ -328,6 +361,7 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
                     return;
                 }
                 let shape = tracker.shape();
+
                 let sum: f32 = t.points.iter().map(|(i, p)| shape[*i].distance(*p)).sum();
                 errors.push((
                     index,
