@@ -102,8 +102,8 @@ fn turn(bundle: &Bundle, shape: &[Vec2]) -> f32 {
     (tip - 0.5 * (a + b)).dot(axis / iod) / iod
 }
 
-/// Landmarks one frame (`rgb`, three channels) with a fresh generic track (a detection,
-/// then the regressor); the shape and residual, or why not.
+/// Landmarks one grey frame with a fresh generic track (a detection, then the
+/// regressor, scored by the generic AAM); the shape and residual, or why it is not used.
 fn landmark(
     bundle: &Bundle,
     tracker: &mut Tracker,
@@ -193,8 +193,8 @@ pub fn enrol(
     let mut tracker = Tracker::new(bundle, GENERIC, TrackerOptions::default())?;
     let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
     let mut verdicts = Vec::new();
-    // Usable frames: (file, frame, shape); images keep their picture, videos are decoded
-    // again for the chosen frames only.
+    // Usable images and frames: images keep their picture; videos are decoded again for
+    // the chosen frames only.
     struct Usable {
         file: usize,
         frame: Option<u64>,
