@@ -150,12 +150,13 @@ fn a_track_started_off_the_face_comes_back() {
             let n = k + 1;
             // The drift check every half second, as the element does.
             let boxes = (check && n % 12 == 0).then(|| detector.detect(&img.view()));
+            let checks = tracker.shape_checks();
             assert_eq!(
                 tracker.step(&img.view(), n as f64 / 25.0, boxes.as_deref()),
                 TrackState::Tracking,
                 "frame {n}"
             );
-            if boxes.is_some() {
+            if tracker.shape_checks() > checks {
                 agreements.extend(tracker.disagreement());
             }
             errors.push(frame_error(&data, &b, &tracker, n));

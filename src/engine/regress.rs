@@ -228,19 +228,20 @@ impl ShapeRegressor {
     /// As [`ShapeRegressor::predict_into`], averaged with the cascade run on the image
     /// flipped left to right (the flip read through the box frame, no copy of the image):
     /// two estimates whose errors are in part independent. `mirror` is the scheme's
-    /// point permutation under a flip.
+    /// point permutation under a flip (`None`, or one of another length: the cascade on
+    /// the image alone, as `predict_into`).
     pub fn predict_symmetric_into(
         &self,
         pyramid: &[ImageView],
         pose: &Similarity,
-        mirror: &[usize],
+        mirror: Option<&[usize]>,
         ws: &mut RegressionWorkspace,
         out: &mut Vec<Vec2>,
     ) {
         self.predict_into(pyramid, pose, ws, out);
-        if mirror.len() != out.len() {
+        let Some(mirror) = mirror.filter(|m| m.len() == out.len()) else {
             return;
-        }
+        };
         // The mean's center line: the flip maps the mean face onto itself.
         let center = self.mean.iter().map(|p| p.x).sum::<f32>() / self.mean.len().max(1) as f32;
         let mut flipped = std::mem::take(&mut ws.flipped);
@@ -259,15 +260,14 @@ impl ShapeRegressor {
         ws.flipped = flipped;
     }
 
-    /// Every stage, from the estimate `ws.coeffs` in `frame`.
+    /// Every stage, from the estimate `ws.coeffs` in the box frame `pose`.
     fn run(
         &self,
         pyramid: &[ImageView],
-        frame: &BoxFrame,
+        pose: &BoxFrame,
         ws: &mut RegressionWorkspace,
         out: &mut Vec<Vec2>,
     ) {
-        let pose = frame;
         let k = self.n_coeffs();
         let (o, f) = octave(pose.scale(), self.scale, pyramid.len());
         let view = &pyramid[o];

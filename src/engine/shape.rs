@@ -110,6 +110,18 @@ impl Similarity {
     }
 }
 
+/// The mean distance of `a`'s points from `truth`'s, over the distance between `truth`'s
+/// outer eye corners `eyes` (the normalized mean error, NME).
+pub fn normalized_distance(a: &[Vec2], truth: &[Vec2], eyes: (usize, usize)) -> f64 {
+    let iod = truth[eyes.0].distance(truth[eyes.1]).max(1e-6) as f64;
+    let sum: f64 = a
+        .iter()
+        .zip(truth)
+        .map(|(p, q)| p.distance(*q) as f64)
+        .sum();
+    sum / a.len().max(1) as f64 / iod
+}
+
 pub fn centroid(points: &[Vec2]) -> Vec2 {
     if points.is_empty() {
         return Vec2::ZERO;

@@ -19,7 +19,7 @@ use super::fit::{Fit, FitOptions, FitWorkspace, Fitter};
 use super::image::{ImageView, OwnedImage, half_region_into};
 use super::model::{Bundle, GENERIC};
 use super::regress::{RegressionWorkspace, ShapeRegressor};
-use super::shape::{Similarity, centroid};
+use super::shape::{Similarity, centroid, normalized_distance};
 
 /// Where the tracker is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -72,10 +72,10 @@ pub struct TrackerOptions {
     /// box → shape regressor gives (where it has one): already near the face, so the fit
     /// refines at the finest level.
     pub acquire_regressed: FitOptions,
-    /// How the generic AAM refines the regressor's shape, on the frame where a face is
-    /// found and on every tracked frame; `None`: it does not, the regressor's shape is
-    /// the track and the AAM only scores it (its residual at that shape). On faces in the
-    /// wild the generic AAM's refinement made the regressor's shapes worse (see the
+    /// How the generic AAM refines the regressor's shape on every tracked frame; `None`:
+    /// it does not, the regressor's shape is the track (on the frame where the face is
+    /// found too) and the AAM only scores it (its residual at that shape). On faces in
+    /// the wild the generic AAM's refinement made the regressor's shapes worse (see the
     /// closing note of the tracking work), so `None` is the default.
     pub generic_fit: Option<FitOptions>,
     /// Average the regressor's shape with its shape on the image flipped left to right
@@ -178,8 +178,9 @@ pub const DRIFT_SHIFT: f32 = 0.3;
 
 /// A track whose shape is on average farther than this many inter-ocular distances from
 /// the regressor's shape from a detection of the same face has drifted. Tracking the
-/// webcam clip and the talking face, the checks measured a median of 0.008 and at most
-/// 0.044; a track that slid off a feature is off by more than 0.1.
+/// webcam clip and the talking face with the default bundle, the checks measured a
+/// median of 0.007–0.008 and at most 0.023 (0.044 with its earlier, smaller regressor); a
+/// track that slid off a feature is off by more than 0.1.
 pub const DRIFT_DISTANCE: f32 = 0.08;
 
 /// Seconds between the detections that check a tracked face for drift, by default.
@@ -261,6 +262,7 @@ pub struct Tracker {
     /// The scheme's point permutation under a left-right flip.
     mirror: Option<Vec<usize>>,
     disagreement: Option<f32>,
+    shape_checks: u64,
     drift_recoveries: u64,
     options: TrackerOptions,
     state: TrackState,
@@ -348,6 +350,7 @@ impl Tracker {
             eyes: bundle.scheme.outer_eye_corners,
             mirror: bundle.scheme.mirror.clone(),
             disagreement: None,
+            shape_checks: 0,
             drift_recoveries: 0,
             options,
             state: TrackState::Searching,
@@ -450,10 +453,8 @@ impl Tracker {
         let mut regressed = std::mem::take(&mut self.regressed);
         let mut ws = std::mem::take(&mut self.regression_ws);
         let (views, n) = self.views(frame);
-        match self.mirror.as_deref().filter(|_| self.options.symmetric) {
-            Some(m) => r.predict_symmetric_into(&views[..n], pose, m, &mut ws, &mut regressed),
-            None => r.predict_into(&views[..n], pose, &mut ws, &mut regressed),
-        }
+        let mirror = self.mirror.as_deref().filter(|_| self.options.symmetric);
+        r.predict_symmetric_into(&views[..n], pose, mirror, &mut ws, &mut regressed);
         self.regressed = regressed;
         self.regression_ws = ws;
         true
@@ -548,7 +549,8 @@ impl Tracker {
     /// larger or smaller or a center more than [`DRIFT_SHIFT`] face widths away, or (with
     /// a regressor, while the generic model tracks) when the regressor's shape from that
     /// box, an estimate independent of the track, is on average more than
-    /// [`DRIFT_DISTANCE`] inter-ocular distances from the tracked shape. Detections elsewhere (another face) say nothing.
+    /// [`DRIFT_DISTANCE`] inter-ocular distances from the tracked shape. Detections
+    /// elsewhere (another face) say nothing.
     fn drifted(&mut self, frame: &ImageView, detections: &[FaceBox]) -> Option<FaceBox> {
         if self.state != TrackState::Tracking || self.fit.shape.is_empty() {
             return None;
@@ -578,12 +580,8 @@ impl Tracker {
         {
             return None;
         }
-        let (r, l) = self.eyes;
-        let iod = self.regressed[r].distance(self.regressed[l]).max(1e-3);
-        let sum: f32 = (self.regressed.iter().zip(&self.fit.shape))
-            .map(|(a, b)| a.distance(*b))
-            .sum();
-        let distance = sum / self.regressed.len() as f32 / iod;
+        let distance = normalized_distance(&self.fit.shape, &self.regressed, self.eyes) as f32;
+        self.shape_checks += 1;
         self.disagreement = Some(distance);
         (distance > DRIFT_DISTANCE).then_some(d)
     }
@@ -593,6 +591,12 @@ impl Tracker {
     /// distances (`None`: no check with a regressor since the face was found).
     pub fn disagreement(&self) -> Option<f32> {
         self.disagreement
+    }
+
+    /// Drift checks that compared the track with the regressor's shape (each sets
+    /// [`Tracker::disagreement`]).
+    pub fn shape_checks(&self) -> u64 {
+        self.shape_checks
     }
 
     /// Times a drift check found the track off the face and acquired it again.

@@ -91,15 +91,15 @@ fn is_image(p: &Path) -> bool {
 /// How far the face is turned: the nose tip's distance from the perpendicular bisector
 /// of the outer eye corners, in inter-ocular distances (signed).
 fn turn(bundle: &Bundle, shape: &[Vec2]) -> f32 {
+    // iBUG 68's nose tip is point 30; other schemes have no such check.
+    if bundle.scheme.name != "ibug68" {
+        return 0.0;
+    }
     let (r, l) = bundle.scheme.outer_eye_corners;
     let (a, b) = (shape[r], shape[l]);
     let axis = b - a;
     let iod = axis.length().max(1e-6);
-    // iBUG 68's nose tip; other schemes have no such check.
-    let Some(&tip) = (bundle.scheme.n_points == 68).then(|| &shape[30]) else {
-        return 0.0;
-    };
-    (tip - 0.5 * (a + b)).dot(axis / iod) / iod
+    (shape[30] - 0.5 * (a + b)).dot(axis / iod) / iod
 }
 
 /// Landmarks one grey frame with a fresh generic track (a detection, then the

@@ -9,18 +9,11 @@ use serde::Serialize;
 
 use crate::engine::model::Aam;
 use crate::engine::scheme::Scheme;
-use crate::engine::shape::{Similarity, from_vector, to_vector};
+use crate::engine::shape::{Similarity, from_vector, normalized_distance, to_vector};
 
 /// Mean point error of `a` against `truth`, over the truth's outer-eye-corner distance.
 pub fn normalized_error(scheme: &Scheme, a: &[Vec2], truth: &[Vec2]) -> f64 {
-    let (r, l) = scheme.outer_eye_corners;
-    let iod = truth[r].distance(truth[l]).max(1e-6) as f64;
-    let sum: f64 = a
-        .iter()
-        .zip(truth)
-        .map(|(p, q)| p.distance(*q) as f64)
-        .sum();
-    sum / a.len().max(1) as f64 / iod
+    normalized_distance(a, truth, scheme.outer_eye_corners)
 }
 
 /// `shape` rebuilt from the AAM's shape model.
@@ -182,12 +175,8 @@ pub fn eval_images(
                         (Some(r), Some(_)) => {
                             let mut shape = Vec::new();
                             let mut ws = Default::default();
-                            match bundle.scheme.mirror.as_deref().filter(|_| symmetric) {
-                                Some(m) => {
-                                    r.predict_symmetric_into(&views, &pose, m, &mut ws, &mut shape)
-                                }
-                                None => r.predict_into(&views, &pose, &mut ws, &mut shape),
-                            }
+                            let mirror = bundle.scheme.mirror.as_deref().filter(|_| symmetric);
+                            r.predict_symmetric_into(&views, &pose, mirror, &mut ws, &mut shape);
                             Some(shape)
                         }
                         _ => None,

@@ -335,9 +335,11 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
         } else {
             None
         };
-        let checked = boxes.is_some() && !tracker.needs_detection();
+        let checks = tracker.shape_checks();
         let state = tracker.step(view, time, boxes.as_deref());
-        if checked && let Some(d) = tracker.disagreement() {
+        if tracker.shape_checks() > checks
+            && let Some(d) = tracker.disagreement()
+        {
             disagreements.push(d as f64);
         }
         busy += start.elapsed().as_secs_f64();
