@@ -16,10 +16,7 @@ mod common;
 
 fn bench(c: &mut Criterion) {
     common::init_gst();
-    let Some(data) = common::data_dir() else {
-        eprintln!(
-            "face data not found at ../shared/data or $FACECOMPOSE_DATA: nothing to benchmark"
-        );
+    let Some(data) = common::bench_data() else {
         return;
     };
     let video = common::talking_face(&data);

@@ -851,3 +851,125 @@ fn the_composition_does_not_flicker() {
         );
     }
 }
+
+/// What the element said over one run of the webcam clip with `props`: for each frame,
+/// (identity, enrolment) from its `facecompose` message, and the `facecompose-enrolment`
+/// events with the frame they followed. `after_enrolled(element, frames since)` runs on
+/// the streaming thread at each frame message after the `enrolled` event. Frames pass
+/// at 30 per second at most while a training runs, as from a camera.
+#[allow(clippy::type_complexity)]
+fn run_webcam_clip(
+    clip: &std::path::Path,
+    props: &str,
+    after_enrolled: impl Fn(&gst::Element, usize) + Send + Sync + 'static,
+) -> (Vec<(String, String)>, Vec<(usize, gst::Structure)>) {
+    common::init_gst();
+    let pipeline = gst::parse::launch(&format!(
+        "filesrc location=\"{}\" ! decodebin ! videoconvert ! \
+         facecompose name=f post-messages=true {props} ! fakesink sync=false",
+        clip.display()
+    ))
+    .unwrap()
+    .downcast::<gst::Pipeline>()
+    .unwrap();
+    type Seen = (Vec<(String, String)>, Vec<(usize, gst::Structure)>);
+    let seen: Arc<std::sync::Mutex<Seen>> = Arc::default();
+    let s = seen.clone();
+    pipeline.bus().unwrap().set_sync_handler(move |_, m| {
+        if let gst::MessageView::Element(e) = m.view()
+            && let Some(st) = e.structure()
+        {
+            let mut seen = s.lock().unwrap();
+            let element = m
+                .src()
+                .and_then(|o| o.downcast_ref::<gst::Element>().cloned());
+            match st.name().as_str() {
+                "facecompose" => {
+                    let phase = st.get::<String>("enrolment").unwrap();
+                    if phase == "training" {
+                        // At a live source's pace while training (the clip decodes
+                        // faster than that): a training takes its time in frames.
+                        std::thread::sleep(Duration::from_millis(30));
+                    }
+                    seen.0.push((st.get::<String>("identity").unwrap(), phase));
+                    let frames = seen.0.len();
+                    let since = seen
+                        .1
+                        .iter()
+                        .find(|(_, e)| e.get::<&str>("event") == Ok("enrolled"))
+                        .map(|(at, _)| frames - at);
+                    if let (Some(since), Some(el)) = (since, element) {
+                        drop(seen);
+                        after_enrolled(&el, since);
+                    }
+                }
+                "facecompose-enrolment" => {
+                    let at = seen.0.len();
+                    seen.1.push((at, st.to_owned()));
+                }
+                _ => {}
+            }
+        }
+        gst::BusSyncReply::Pass
+    });
+    pipeline.set_state(gst::State::Playing).unwrap();
+    let bus = pipeline.bus().unwrap();
+    let end = bus
+        .timed_pop_filtered(
+            gst::ClockTime::from_seconds(120),
+            &[gst::MessageType::Eos, gst::MessageType::Error],
+        )
+        .expect("the clip ends");
+    assert!(
+        matches!(end.view(), gst::MessageView::Eos(_)),
+        "the clip plays to its end: {end:?}"
+    );
+    pipeline.set_state(gst::State::Null).unwrap();
+    std::mem::take(&mut *seen.lock().unwrap())
+}
+
+/// `enrol=true`: the person of the webcam clip, whom the bundle does not know, is enrolled
+/// while the generic model tracks them and tracked with their own identity from then on;
+/// turning `enrol` off while playing drops it. Off by default: no enrolment at all.
+#[test]
+fn self_enrolment_in_a_pipeline() {
+    let data = require_data!();
+    let clip = data.join("clips/webcam-talking-head.webm");
+    let (frames, events) = run_webcam_clip(&clip, "", |_, _| {});
+    assert!(events.is_empty(), "enrolment is off by default: {events:?}");
+    assert!(frames.iter().all(|(_, e)| e == "off"));
+
+    const KEEP: usize = 60;
+    let (frames, events) = run_webcam_clip(&clip, "enrol=true", |element, since| {
+        if since == KEEP {
+            element.set_property("enrol", false);
+        }
+    });
+    let kinds: Vec<&str> = events
+        .iter()
+        .map(|(_, e)| e.get::<&str>("event").unwrap())
+        .collect();
+    assert_eq!(kinds, ["training", "enrolled"], "{events:?}");
+    let (at, enrolled) = &events[1];
+    let identity = enrolled.get::<String>("identity").unwrap();
+    assert_eq!(identity, "enrolled");
+    assert!(enrolled.get::<u32>("frames").unwrap() >= 25);
+    assert!(enrolled.get::<f64>("seconds").unwrap() > 0.0);
+    eprintln!(
+        "enrolled at frame {at} of {} from {} frames in {:.2} s",
+        frames.len(),
+        enrolled.get::<u32>("frames").unwrap(),
+        enrolled.get::<f64>("seconds").unwrap()
+    );
+    // Collecting from the first tracked frames; tracked as the new identity once enrolled.
+    assert!(frames[..*at].iter().any(|(_, e)| e == "collecting"));
+    for (id, e) in &frames[*at..*at + KEEP] {
+        assert_eq!((id.as_str(), e.as_str()), ("enrolled", "enrolled"));
+    }
+    // `enrol=false` while playing: forgotten at the next frame.
+    for (id, e) in &frames[*at + KEEP + 1..] {
+        assert_eq!(e, "off");
+        assert_ne!(id, "enrolled");
+    }
+    assert!(frames.len() > *at + KEEP + 100, "the clip went on");
+}

@@ -1,5 +1,6 @@
 //! A tracked frame allocates nothing: the tracker, the fitter and the pyramid, the
-//! retargeter and the compositor reuse their buffers from frame to frame.
+//! retargeter and the compositor reuse their buffers from frame to frame, and so does
+//! self-enrolment's collection of frames (its buffers are made with it).
 
 mod common;
 
@@ -8,7 +9,10 @@ use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use facecompose::engine::compose::{Compositor, Plane};
+use std::sync::Arc;
+
 use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
+use facecompose::engine::enrolment::{Enrolment, EnrolmentOptions};
 use facecompose::engine::image::OwnedImage;
 use facecompose::engine::retarget::{Donors, Retargeter};
 use facecompose::engine::scheme::Component;
@@ -77,9 +81,19 @@ fn tracked_frames_allocate_nothing() {
         let mut compositor = Compositor::new(&b.reference).unwrap();
         let mut synthesized = Vec::new();
         let mut rendered: Vec<OwnedImage> = frames.clone();
-        // The frame as the element does it: track, retarget, prevent folds, warp.
+        // Self-enrolment collects while the generic model tracks.
+        let mut enrolment =
+            Enrolment::new(Arc::new(b.clone()), EnrolmentOptions::default()).unwrap();
+        // The frame as the element does it: track, (collect), retarget, prevent folds,
+        // warp.
         let mut frame = |k: usize, tracker: &mut Tracker, out: &mut OwnedImage| {
-            let s = tracker.step(&frames[k].view(), k as f64 / 25.0, None);
+            let time = k as f64 / 25.0;
+            let s = tracker.step(&frames[k].view(), time, None);
+            assert!(
+                enrolment
+                    .observe(tracker, &frames[k].view(), time)
+                    .is_none()
+            );
             retargeter.retarget(tracker.shape(), true, &mut synthesized);
             compositor.prepare(tracker.shape(), &mut synthesized);
             let (w, h) = (out.width, out.height);
@@ -94,6 +108,13 @@ fn tracked_frames_allocate_nothing() {
             assert_eq!(s, TrackState::Tracking);
         }
         ON.with(|c| c.set(false));
+        if identity == "generic" {
+            assert!(
+                enrolment.frames() >= 2,
+                "enrolment kept {} frames of a second of talking",
+                enrolment.frames()
+            );
+        }
         let n = ALLOCATIONS.load(Ordering::Relaxed);
         assert_eq!(
             n, 0,

@@ -100,6 +100,33 @@ fn reset_forgets_the_track() {
     assert!(e.contains("franck") && e.contains("auto"), "{e}");
 }
 
+/// A frame without contrast (a covered lens, a blank frame) has no face: whatever model
+/// tracks, the track is lost on it rather than held at a residual of nothing to explain.
+#[test]
+fn a_blank_frame_loses_the_track() {
+    let data = require_data!();
+    let b = common::default_bundle();
+    let img = common::grey(&data.join("talking-face/images/franck_00000.jpg"));
+    let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&img.view());
+    for identity in ["franck", "generic"] {
+        for level in [0u8, 16, 128] {
+            let mut tracker = Tracker::new(&b, identity, TrackerOptions::default()).unwrap();
+            assert_eq!(
+                tracker.step(&img.view(), 0.0, Some(&boxes)),
+                TrackState::Tracking
+            );
+            let mut blank = img.clone();
+            blank.data.fill(level);
+            assert_eq!(
+                tracker.step(&blank.view(), 0.04, None),
+                TrackState::Lost,
+                "{identity} on a frame of grey {level}: residual {}",
+                tracker.fit().residual
+            );
+        }
+    }
+}
+
 /// NME of the tracked shape on talking-face frame `n` (its FGNet points converted).
 fn frame_error(
     data: &std::path::Path,

@@ -137,6 +137,14 @@ enum Eval {
         /// as ground truth made from a decoder's frames is) or `timestamp` (n / fps s).
         #[arg(long, value_enum, default_value = "decode")]
         numbering: facecompose::trainer::video::FrameNumbering,
+        /// Self-enrolment of the person tracked, as the element's `enrol` does (with
+        /// `--identity auto` only; default: the element's default).
+        #[arg(long, value_enum)]
+        enrol: Option<OnOff>,
+        /// Leave this identity out of the bundle (repeatable): the person then is one the
+        /// bundle does not know.
+        #[arg(long, value_name = "NAME")]
+        without: Vec<String>,
         #[arg(long)]
         json: bool,
     },
@@ -181,6 +189,12 @@ enum Eval {
         #[arg(long)]
         json: bool,
     },
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum OnOff {
+    On,
+    Off,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -659,10 +673,21 @@ fn parse_offset(s: &str) -> Result<(f32, f32), String> {
 
 fn eval_video(
     bundle: &Path,
+    without: &[String],
     o: &facecompose::trainer::video::VideoEval,
     as_json: bool,
 ) -> Result<()> {
-    let b = Bundle::load(bundle)?;
+    let mut b = Bundle::load(bundle)?;
+    for name in without {
+        let before = b.identities.len();
+        b.identities.retain(|i| &i.name != name);
+        if b.identities.len() == before {
+            anyhow::bail!(
+                "--without {name}: the bundle has no such identity (it has {})",
+                b.names().join(", ")
+            );
+        }
+    }
     let r = facecompose::trainer::video::eval_video(&b, o).map_err(anyhow::Error::msg)?;
     if as_json {
         println!("{}", serde_json::to_string_pretty(&r)?);
@@ -703,6 +728,12 @@ fn eval_video(
         windows.join(" "),
         r.nme_worst_window
     );
+    for e in &r.enrolments {
+        println!(
+            "  enrolled '{}' from {} frames: training started at frame {}, {:.1} s, tracked with it from frame {}",
+            e.identity, e.frames, e.training_started_at, e.training_seconds, e.adopted_at
+        );
+    }
     Ok(())
 }
 
@@ -859,9 +890,18 @@ fn run() -> Result<()> {
                     identity,
                     frames,
                     numbering,
+                    enrol,
+                    without,
                     json,
                 },
         } => {
+            let enrol = match enrol {
+                Some(OnOff::On) if identity != "auto" => {
+                    anyhow::bail!("--enrol on needs --identity auto, as in the element")
+                }
+                Some(e) => e == OnOff::On,
+                None => facecompose::engine::enrolment::ENROL_BY_DEFAULT && identity == "auto",
+            };
             let o = facecompose::trainer::video::VideoEval {
                 video: &video,
                 points: &points,
@@ -871,8 +911,9 @@ fn run() -> Result<()> {
                 identity: &identity,
                 frames,
                 numbering,
+                enrol,
             };
-            eval_video(&bundle, &o, json)
+            eval_video(&bundle, &without, &o, json)
         }
         Command::Eval {
             what:

@@ -107,7 +107,8 @@ pub struct Fit {
     /// The global similarity `N(·; q)` from the normalized frame to the image.
     pub pose: Similarity,
     /// RMS of the error left after projecting out appearance and lighting, over the
-    /// standard deviation of the warped texture: 0 is a perfect fit, 1 explains nothing.
+    /// standard deviation of the warped texture: 0 is a perfect fit, 1 explains nothing
+    /// (and a texture without contrast, which no face has, is 1).
     pub residual: f32,
     pub iterations: u32,
     pub converged: bool,
@@ -237,6 +238,10 @@ fn sum(a: &[f32]) -> f32 {
 /// Pixel-noise variance `σ²` (grey levels in [0, 1]) of the MAP prior on the shape
 /// parameters; tuned on the recovery test of rendered faces (`tests/fitting.rs`).
 const PRIOR_NOISE: f32 = 0.1;
+
+/// A warped texture with a smaller variance (on the 0..1 scale: a standard deviation of
+/// 1.5 grey levels) has no face in it.
+const MIN_TEXTURE_VARIANCE: f32 = (1.5 / 255.0) * (1.5 / 255.0);
 
 /// MAP prior on the shape parameters, Gaussian with the eigenvalues as variances: the
 /// weight `σ² / λ_j` that joins the Gauss–Newton Hessian per parameter.
@@ -600,7 +605,12 @@ impl Fitter {
         }
         let n = frame.len() as f32;
         let (sum, sum2) = (sum(&ws.warped), dot(&ws.warped, &ws.warped));
-        let var = (sum2 / n - (sum / n).powi(2)).max(1e-8);
+        let var = sum2 / n - (sum / n).powi(2);
+        if var < MIN_TEXTURE_VARIANCE {
+            // No contrast (a blank frame, a covered lens): the lighting terms alone would
+            // explain it perfectly, but there is no face to explain.
+            return 1.0;
+        }
         // ‖e − Q Qᵀ e‖² = ‖e‖² − ‖Qᵀ e‖² for orthonormal Q.
         let k = level.projector.ncols();
         ws.coeffs.resize(k, 0.0);

@@ -7,6 +7,7 @@ pub mod bundle;
 pub mod component;
 pub mod compose;
 pub mod detect;
+pub mod enrolment;
 pub mod fit;
 pub mod frame;
 pub mod half;

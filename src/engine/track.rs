@@ -261,6 +261,9 @@ pub struct Tracker {
     eyes: (usize, usize),
     /// The scheme's point permutation under a left-right flip.
     mirror: Option<Vec<usize>>,
+    /// The fitter of a person enrolled on this stream ([`Tracker::adopt`]), whose
+    /// landmarks are the regressor's own (so that the drift check compares shapes).
+    enrolled: Option<usize>,
     disagreement: Option<f32>,
     shape_checks: u64,
     drift_recoveries: u64,
@@ -314,11 +317,13 @@ impl Tracker {
     /// A tracker over fitters made by [`Tracker::fitters`] for `bundle`.
     pub fn with_fitters(
         bundle: &Bundle,
-        fitters: &[(String, Arc<Fitter>)],
+        bundle_fitters: &[(String, Arc<Fitter>)],
         identity: &str,
         options: TrackerOptions,
     ) -> Result<Tracker, String> {
-        let fitters = fitters.to_vec();
+        // Room for a person enrolled on the stream.
+        let mut fitters = Vec::with_capacity(bundle_fitters.len() + 1);
+        fitters.extend_from_slice(bundle_fitters);
         let fixed = if identity == "auto" {
             None
         } else {
@@ -349,6 +354,7 @@ impl Tracker {
             last_moved: Vec::new(),
             eyes: bundle.scheme.outer_eye_corners,
             mirror: bundle.scheme.mirror.clone(),
+            enrolled: None,
             disagreement: None,
             shape_checks: 0,
             drift_recoveries: 0,
@@ -395,6 +401,49 @@ impl Tracker {
     /// The tracked shape, smoothed, in frame pixels (meaningful while tracking).
     pub fn shape(&self) -> &[Vec2] {
         &self.smoother.value
+    }
+
+    /// Tracks from now on with `fitter`, the AAM of a person just enrolled (named `name`;
+    /// one enrolled at a time: it replaces the last one), from the current shape. With
+    /// `auto`, later acquisitions let it compete with the bundle's identities.
+    pub fn adopt(&mut self, name: &str, fitter: Arc<Fitter>) {
+        self.forget();
+        self.fitters.push((name.to_string(), fitter.clone()));
+        let k = self.fitters.len() - 1;
+        self.enrolled = Some(k);
+        if self.fixed.is_some() {
+            self.fixed = Some(k);
+        }
+        self.current = k;
+        if self.state == TrackState::Tracking && !self.fit.shape.is_empty() {
+            // The new model's parameters of the tracked shape, for the next frame's fit.
+            let mut params = std::mem::take(&mut self.fit.params);
+            self.fit.pose = fitter.project(&self.fit.shape, &mut params);
+            self.fit.params = params;
+        }
+    }
+
+    /// Drops the enrolled person's fitter (a new person): the generic model tracks
+    /// again, from the next detection.
+    pub fn forget(&mut self) {
+        let Some(k) = self.enrolled.take() else {
+            return;
+        };
+        self.fitters.remove(k);
+        let generic = self
+            .fitters
+            .iter()
+            .position(|(n, _)| n == GENERIC)
+            .unwrap_or(0);
+        if self.fixed.is_some() {
+            self.fixed = Some(generic);
+        }
+        if self.current == k {
+            self.current = generic;
+            self.reset();
+        } else if self.current > k {
+            self.current -= 1;
+        }
     }
 
     /// Forget the track (a discontinuity: a seek, a new stream, new caps).
@@ -474,8 +523,19 @@ impl Tracker {
         Some(pose)
     }
 
-    /// The generic model's candidate from the regressor's shape: refined by
-    /// [`TrackerOptions::generic_fit`], or the regressor's shape itself, scored.
+    /// Whether the regressor's cascade is the track (the generic model, or a person
+    /// enrolled on the stream, whose AAM then scores it) rather than an AAM fit from the
+    /// last frame (a bundle identity's own model). An enrolled person's AAM, trained on
+    /// the regressor's landmarks, tracked less well than the regressor measured on the
+    /// webcam clip and the talking face: from the last frame 0.0181 / 0.0248 NME, refining
+    /// the regressor's shape 0.0168 / 0.0249, scoring it 0.0162 / 0.0244.
+    fn regressor_tracks(&self) -> bool {
+        self.fitters[self.current].0 == GENERIC || self.enrolled == Some(self.current)
+    }
+
+    /// The candidate from the regressor's shape, when it tracks: refined by
+    /// [`TrackerOptions::generic_fit`], or the regressor's shape itself, scored by the
+    /// current AAM.
     fn fit_generic(&mut self, frame: &ImageView) {
         match self.options.generic_fit {
             Some(options) => self.fit_with(self.current, frame, Start::Regressed, options),
@@ -569,12 +629,12 @@ impl Tracker {
             return Some(d);
         }
         // The shape check compares like with like: the regressor and the generic model
-        // share the generic training set's landmark definitions. A person's own AAM may
-        // come from another markup (`franck`'s from the FGNet points, converted): its
-        // track and the regressor's shape differ by 0.06 inter-ocular distances on
-        // average on the talking face though both are right, so it has the pose check
-        // only.
-        if self.fitters[self.current].0 != GENERIC
+        // share the generic training set's landmark definitions, and a person enrolled on
+        // the stream was landmarked by the regressor. A bundle identity's AAM may come
+        // from another markup (`franck`'s from the FGNet points, converted): its track
+        // and the regressor's shape differ by 0.06 inter-ocular distances on average on
+        // the talking face though both are right, so it has the pose check only.
+        if (self.fitters[self.current].0 != GENERIC && self.enrolled != Some(self.current))
             || !self.regress(frame, &p)
             || self.regressed.len() != self.fit.shape.len()
         {
@@ -629,11 +689,21 @@ impl Tracker {
         } else {
             (Start::Pose(pose), self.options.acquire)
         };
-        let candidates = match self.fixed {
+        let mut candidates = match self.fixed {
             Some(k) => k..k + 1,
             None => 0..self.fitters.len(),
         };
         let mut chosen: Option<(usize, Fit)> = None;
+        // The person enrolled on this stream is the one in front of the camera until a
+        // new person is taken to be there ([`Tracker::forget`]): their own model is
+        // taken when it fits; the others compete only when it does not.
+        if let Some(k) = self.enrolled.filter(|_| self.fixed.is_none()) {
+            self.fit_with(k, frame, start, options);
+            if self.plausible(frame, Check::Acquired) {
+                chosen = Some((k, self.candidate.clone()));
+                candidates = 0..0;
+            }
+        }
         for k in candidates {
             self.fit_with(k, frame, start, options);
             if self.plausible(frame, Check::Acquired)
@@ -650,11 +720,11 @@ impl Tracker {
         self.current = k;
         self.fit = fit;
         if matches!(start, Start::Regressed)
-            && self.fitters[k].0 == GENERIC
+            && self.regressor_tracks()
             && self.options.generic_fit.is_none()
         {
-            // The identities compete on their AAM fits; the generic model's track is the
-            // regressor's shape.
+            // The identities compete on their AAM fits; the generic model's (and an
+            // enrolled person's) track is the regressor's shape.
             self.score_regressed(frame);
             std::mem::swap(&mut self.fit, &mut self.candidate);
         }
@@ -692,8 +762,7 @@ impl Tracker {
                 let mut pose = previous;
                 pose.tx += self.velocity.x as f64;
                 pose.ty += self.velocity.y as f64;
-                let generic = self.fitters[self.current].0 == GENERIC;
-                let check = match self.tracked_box().filter(|_| generic) {
+                let check = match self.tracked_box().filter(|_| self.regressor_tracks()) {
                     Some(b) if self.regress(frame, &b) => {
                         self.fit_generic(frame);
                         Check::Regressed

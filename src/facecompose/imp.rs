@@ -1,7 +1,7 @@
 //! The facecompose element: a BaseTransform (video filter) working in place. Thin glue
 //! over the face engine: caps, properties, buffer mapping, metas, messages, errors.
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
 use std::sync::{Arc, LazyLock, Mutex, MutexGuard, OnceLock};
 
 use glam::Vec2;
@@ -17,6 +17,9 @@ use super::detection::DetectionWorker;
 use super::planes::{self, Luma, PlaneLayout};
 use crate::engine::compose::{self, Compositor};
 use crate::engine::detect::FaceBox;
+use crate::engine::enrolment::{
+    ENROL_BY_DEFAULT, Enrolment, EnrolmentEvent, EnrolmentOptions, Phase,
+};
 use crate::engine::fit::Fitter;
 use crate::engine::image::ImageView;
 use crate::engine::model::Bundle;
@@ -78,6 +81,7 @@ struct Tuning {
     redetection_interval_ms: u32,
     loss_threshold: f64,
     smoothing: f64,
+    enrol: bool,
 }
 
 #[derive(Clone, Debug)]
@@ -105,6 +109,7 @@ impl Default for Settings {
                 redetection_interval_ms: DEFAULT_REDETECTION_INTERVAL_MS,
                 loss_threshold: DEFAULT_LOSS_THRESHOLD,
                 smoothing: DEFAULT_SMOOTHING,
+                enrol: ENROL_BY_DEFAULT,
             },
             generation: 0,
         }
@@ -174,6 +179,8 @@ struct Engine {
     /// One per identity the tracker may use.
     retargeters: Vec<(String, Retargeter)>,
     compositor: Compositor,
+    /// The bundle with the person enrolled on this stream added, while there is one.
+    enrolled: Option<(String, Arc<Bundle>)>,
 }
 
 impl Engine {
@@ -203,6 +210,7 @@ impl Engine {
             tracker,
             retargeters,
             compositor,
+            enrolled: None,
         })
     }
 
@@ -251,11 +259,74 @@ impl Engine {
                 &names.identity,
                 tracker_options(tuning),
             )?;
+            self.enrolled = None;
         }
         self.retargeters = retargeters;
         self.names = names.clone();
+        if let Some((name, enrolled)) = self.enrolled.clone() {
+            self.retarget_enrolled(&name, &enrolled, tuning)?;
+        }
         Ok(reset)
     }
+
+    /// Tracks and retargets the person just enrolled, from the current shape.
+    fn adopt(
+        &mut self,
+        name: &str,
+        bundle: Arc<Bundle>,
+        fitter: Arc<Fitter>,
+        tuning: &Tuning,
+    ) -> Result<(), String> {
+        self.retarget_enrolled(name, &bundle, tuning)?;
+        self.tracker.adopt(name, fitter);
+        self.enrolled = Some((name.to_string(), bundle));
+        Ok(())
+    }
+
+    /// A retargeter for the enrolled person `name` of `bundle` (their component means
+    /// are `S^tr_0` of eq. 7), replacing the last enrolled person's.
+    fn retarget_enrolled(
+        &mut self,
+        name: &str,
+        bundle: &Bundle,
+        tuning: &Tuning,
+    ) -> Result<(), String> {
+        let donors: Donors = self
+            .names
+            .donors
+            .clone()
+            .map(|d| (!d.is_empty()).then_some(d));
+        let mut r = Retargeter::new(bundle, name, &donors)?;
+        r.set_strength(strength(tuning));
+        let old = self.enrolled.as_ref().map(|(n, _)| n.clone());
+        self.retargeters
+            .retain(|(n, _)| n != name && Some(n) != old.as_ref());
+        self.retargeters.push((name.to_string(), r));
+        Ok(())
+    }
+
+    /// Drops the enrolled person (a new person, or enrolment turned off).
+    fn forget_enrolled(&mut self) {
+        if let Some((name, _)) = self.enrolled.take() {
+            self.retargeters.retain(|(n, _)| *n != name);
+        }
+        self.tracker.forget();
+    }
+}
+
+/// What self-enrolment reports on the bus, from the streaming thread.
+#[derive(Debug)]
+enum EnrolmentNews {
+    Training {
+        frames: usize,
+    },
+    Enrolled {
+        identity: String,
+        frames: usize,
+        seconds: f64,
+    },
+    Failed(String),
+    NewPerson,
 }
 
 /// Per-stream state, made in `set_info`.
@@ -272,6 +343,9 @@ struct State {
     /// Synthesized points that fold prevention pulled back on the last frame.
     pulled: u32,
     detection: DetectionWorker,
+    /// Self-enrolment, while `enrol` is on with `identity=auto`.
+    enrolment: Option<Enrolment>,
+    enrolment_news: Option<EnrolmentNews>,
     last_request: Option<f64>,
     last_state: TrackState,
     frames: u64,
@@ -288,6 +362,20 @@ pub struct FaceCompose {
     tracking: AtomicBool,
     residual: AtomicU64,
     confidence: AtomicU64,
+    /// Self-enrolment after the last frame: [`ENROLMENT_PHASES`] index.
+    enrolment: AtomicU8,
+}
+
+/// The values of the read-only `enrolment` property.
+const ENROLMENT_PHASES: [&str; 4] = ["off", "collecting", "training", "enrolled"];
+
+fn phase_index(e: Option<&Enrolment>) -> u8 {
+    match e.map(Enrolment::phase) {
+        None => 0,
+        Some(Phase::Collecting) => 1,
+        Some(Phase::Training) => 2,
+        Some(Phase::Enrolled) => 3,
+    }
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -378,6 +466,22 @@ impl ObjectImpl for FaceCompose {
                     .maximum(100.0)
                     .default_value(DEFAULT_SMOOTHING)
                     .mutable_playing()
+                    .build(),
+                glib::ParamSpecBoolean::builder("enrol")
+                    .nick("Enrol")
+                    .blurb(
+                        "With identity=auto: while the generic model tracks someone the \
+                         bundle does not know, collect varied frames of them, train their own \
+                         AAM and component models in the background and track with them",
+                    )
+                    .default_value(ENROL_BY_DEFAULT)
+                    .mutable_playing()
+                    .build(),
+                glib::ParamSpecString::builder("enrolment")
+                    .nick("Enrolment")
+                    .blurb("Self-enrolment after the last frame: off, collecting, training or enrolled")
+                    .default_value(Some(ENROLMENT_PHASES[0]))
+                    .read_only()
                     .build(),
                 glib::ParamSpecBoolean::builder("tracking")
                     .nick("Tracking")
@@ -495,6 +599,7 @@ impl ObjectImpl for FaceCompose {
                             t.loss_threshold = value.get().unwrap_or(DEFAULT_LOSS_THRESHOLD)
                         }
                         "smoothing" => t.smoothing = value.get().unwrap_or(DEFAULT_SMOOTHING),
+                        "enrol" => t.enrol = value.get().unwrap_or(ENROL_BY_DEFAULT),
                         _ => {
                             if let Some(c) = COMPONENT_PROPS.iter().position(|(_, s)| *s == name) {
                                 t.component_strength[c] = value.get().unwrap_or(1.0);
@@ -521,9 +626,15 @@ impl ObjectImpl for FaceCompose {
             "redetection-interval" => s.tuning.redetection_interval_ms.to_value(),
             "loss-threshold" => s.tuning.loss_threshold.to_value(),
             "smoothing" => s.tuning.smoothing.to_value(),
+            "enrol" => s.tuning.enrol.to_value(),
             "tracking" => self.tracking.load(Ordering::SeqCst).to_value(),
             "residual" => f64::from_bits(self.residual.load(Ordering::SeqCst)).to_value(),
             "confidence" => f64::from_bits(self.confidence.load(Ordering::SeqCst)).to_value(),
+            "enrolment" => ENROLMENT_PHASES
+                .get(self.enrolment.load(Ordering::SeqCst) as usize)
+                .copied()
+                .unwrap_or(ENROLMENT_PHASES[0])
+                .to_value(),
             _ => {
                 if let Some(c) = COMPONENT_PROPS.iter().position(|(d, _)| *d == name) {
                     s.names.donors[c].to_value()
@@ -611,10 +722,55 @@ impl FaceCompose {
             .field("residual", state.engine.tracker.fit().residual as f64)
             .field("confidence", state.engine.tracker.confidence() as f64)
             .field("identity", state.engine.tracker.identity())
+            .field(
+                "enrolment",
+                ENROLMENT_PHASES[phase_index(state.enrolment.as_ref()) as usize],
+            )
             .field("landmarks", points_array(tracked))
             .field("synthesized", points_array(synth))
             .field("running-time", running_time)
             .build();
+        let _ = self
+            .obj()
+            .post_message(gst::message::Element::builder(s).src(&*self.obj()).build());
+    }
+}
+
+impl FaceCompose {
+    /// Posts what self-enrolment did: a `facecompose-enrolment` element message, and a
+    /// warning when training failed.
+    fn post_enrolment(&self, news: EnrolmentNews) {
+        let b = gst::Structure::builder("facecompose-enrolment");
+        let s = match news {
+            EnrolmentNews::Training { frames } => {
+                b.field("event", "training").field("frames", frames as u32)
+            }
+            EnrolmentNews::Enrolled {
+                identity,
+                frames,
+                seconds,
+            } => {
+                gst::info!(
+                    CAT,
+                    imp = self,
+                    "enrolled '{identity}' from {frames} frames in {seconds:.2} s"
+                );
+                b.field("event", "enrolled")
+                    .field("identity", identity)
+                    .field("frames", frames as u32)
+                    .field("seconds", seconds)
+            }
+            EnrolmentNews::Failed(reason) => {
+                gst::element_imp_warning!(
+                    self,
+                    gst::LibraryError::Failed,
+                    ("Self-enrolment failed: {}; collecting again", reason)
+                );
+                b.field("event", "failed").field("reason", reason)
+            }
+            EnrolmentNews::NewPerson => b.field("event", "new-person"),
+        }
+        .build();
         let _ = self
             .obj()
             .post_message(gst::message::Element::builder(s).src(&*self.obj()).build());
@@ -692,6 +848,7 @@ impl BaseTransformImpl for FaceCompose {
         *lock(&self.state) = None;
         *lock(&self.bundle) = None;
         self.tracking.store(false, Ordering::SeqCst);
+        self.enrolment.store(0, Ordering::SeqCst);
         Ok(())
     }
 
@@ -718,12 +875,16 @@ impl BaseTransformImpl for FaceCompose {
             return Err(gst::FlowError::NotNegotiated);
         };
         self.update(state)?;
-        if self.reset.swap(false, Ordering::SeqCst)
-            || buf.flags().contains(gst::BufferFlags::DISCONT)
-        {
+        let new_stream = self.reset.swap(false, Ordering::SeqCst);
+        if new_stream || buf.flags().contains(gst::BufferFlags::DISCONT) {
             state.engine.tracker.reset();
             state.detection.clear();
             state.last_request = None;
+        }
+        if new_stream && let Some(e) = state.enrolment.as_mut() {
+            // A new stream or a seek: maybe someone else.
+            e.restart();
+            state.engine.forget_enrolled();
         }
         if self.calibrate.swap(false, Ordering::SeqCst) {
             for (_, r) in &mut state.engine.retargeters {
@@ -774,6 +935,8 @@ impl BaseTransformImpl for FaceCompose {
             (state.engine.tracker.confidence() as f64).to_bits(),
             Ordering::SeqCst,
         );
+        self.enrolment
+            .store(phase_index(state.enrolment.as_ref()), Ordering::SeqCst);
         if tracking {
             let (w, h) = (state.info.width() as usize, state.info.height() as usize);
             let (x0, y0, x1, y1) = state.engine.compositor.region(w, h);
@@ -805,6 +968,9 @@ impl BaseTransformImpl for FaceCompose {
         if changed || state.tuning.post_messages {
             self.post(state, running_time);
         }
+        if let Some(news) = state.enrolment_news.take() {
+            self.post_enrolment(news);
+        }
         Ok(gst::FlowSuccess::Ok)
     }
 }
@@ -828,6 +994,9 @@ impl FaceCompose {
                             state.last_state = TrackState::Searching;
                             state.detection.clear();
                             state.last_request = None;
+                            if let Some(e) = state.enrolment.as_mut() {
+                                e.restart();
+                            }
                         }
                         Err(e) => gst::element_imp_warning!(
                             self,
@@ -846,7 +1015,32 @@ impl FaceCompose {
             }
             state.tuning = tuning;
         }
+        self.keep_enrolment(state);
         Ok(())
+    }
+
+    /// Self-enrolment on or off as the settings say; one made for the bundle in use.
+    fn keep_enrolment(&self, state: &mut State) {
+        let wants = state.tuning.enrol && state.engine.names.identity == "auto";
+        let current = state
+            .enrolment
+            .as_ref()
+            .is_some_and(|e| Arc::ptr_eq(e.bundle(), &state.engine.bundle));
+        if wants == current {
+            return;
+        }
+        state.enrolment = None;
+        state.engine.forget_enrolled();
+        if wants {
+            match Enrolment::new(state.engine.bundle.clone(), EnrolmentOptions::default()) {
+                Ok(e) => state.enrolment = Some(e),
+                Err(e) => gst::element_imp_warning!(
+                    self,
+                    gst::CoreError::Thread,
+                    ("Cannot start the enrolment thread: {}; not enrolling", e)
+                ),
+            }
+        }
     }
 }
 
@@ -939,7 +1133,30 @@ fn process(
                 state.last_request = Some(time);
             }
         }
-        engine.tracker.step(&view, time, boxes.as_deref())
+        let st = engine.tracker.step(&view, time, boxes.as_deref());
+        if let Some(e) = state.enrolment.as_mut()
+            && let Some(event) = e.observe(&engine.tracker, &view, time)
+        {
+            state.enrolment_news = Some(match event {
+                EnrolmentEvent::Training { frames } => EnrolmentNews::Training { frames },
+                EnrolmentEvent::Enrolled(done) => {
+                    match engine.adopt(&done.name, done.bundle, done.fitter, &state.tuning) {
+                        Ok(()) => EnrolmentNews::Enrolled {
+                            identity: done.name,
+                            frames: done.frames,
+                            seconds: done.seconds,
+                        },
+                        Err(e) => EnrolmentNews::Failed(e),
+                    }
+                }
+                EnrolmentEvent::Failed(e) => EnrolmentNews::Failed(e),
+                EnrolmentEvent::NewPerson => {
+                    engine.forget_enrolled();
+                    EnrolmentNews::NewPerson
+                }
+            });
+        }
+        st
     };
     if st != TrackState::Tracking {
         return st;
@@ -1133,6 +1350,8 @@ impl VideoFilterImpl for FaceCompose {
             synthesized: Vec::with_capacity(n),
             pulled: 0,
             detection,
+            enrolment: None,
+            enrolment_news: None,
             last_request: None,
             last_state: TrackState::Searching,
             frames: 0,

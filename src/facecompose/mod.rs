@@ -37,9 +37,15 @@
 //! - `detection-interval`, `redetection-interval`, `loss-threshold`, `smoothing`:
 //!   tracker tuning (while tracking, a detection every `redetection-interval` checks the
 //!   track for drift and re-acquires a track that left the face).
-//! - Read-only `tracking`, `residual` and `confidence`: the tracker after the last frame
-//!   (`confidence`, 0 to 1: the residual against `loss-threshold`, times how well the last
-//!   drift check's independent estimate agreed with the track).
+//! - `enrol` (off by default; with `identity=auto`): self-enrolment. While the generic
+//!   model tracks a person confidently, up to 60 varied frames of them are kept; their
+//!   AAM and component models are then trained on a low-priority thread and the new
+//!   identity (`enrolled`) scores the track and gives the tracked `S^tr_0` of eq. 7. A
+//!   track lost for 2 s, a new stream or a seek is a new person: it starts again.
+//! - Read-only `tracking`, `residual`, `confidence` and `enrolment`: the tracker after the
+//!   last frame (`confidence`, 0 to 1: the residual against `loss-threshold`, times how
+//!   well the last drift check's independent estimate agreed with the track; `enrolment`:
+//!   `off`, `collecting`, `training`, `enrolled`).
 //!
 //! ## Signals
 //!
@@ -51,9 +57,12 @@
 //! Every buffer with a tracked face carries a `GstVideoRegionOfInterestMeta` of type
 //! `face` whose `facecompose` parameter holds `landmarks` and `synthesized` (flat arrays
 //! of x, y in frame pixels). The element posts a `facecompose` element message with
-//! `state` (`searching`, `tracking`, `lost`), `residual`, `confidence`, `identity`, `landmarks`,
-//! `synthesized` and `running-time` when a face is found or lost, and on every frame with
-//! `post-messages=true`.
+//! `state` (`searching`, `tracking`, `lost`), `residual`, `confidence`, `identity`,
+//! `enrolment`, `landmarks`, `synthesized` and `running-time` when a face is found or
+//! lost, and on every frame with `post-messages=true`. Self-enrolment posts a
+//! `facecompose-enrolment` message at each step: `event` `training` (`frames`),
+//! `enrolled` (`identity`, `frames`, `seconds`), `new-person`, or `failed` (`reason`;
+//! also a warning).
 
 use gst::glib;
 use gst::prelude::*;

@@ -9,20 +9,13 @@ use glam::Vec2;
 use serde::Serialize;
 
 use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
+use crate::engine::enrolment::turn;
+pub use crate::engine::enrolment::{MAX_RESIDUAL, MAX_TURN};
 use crate::engine::image::{ImageView, OwnedImage};
 use crate::engine::model::{Bundle, GENERIC};
 use crate::engine::track::{TrackState, Tracker, TrackerOptions};
 use crate::engine::train::{IdentityReport, Progress, Sample, normalize, train_added_identity};
 use crate::trainer::video::{FrameNumbering, decode_rgb};
-
-/// A frame whose generic fit leaves a larger residual is not used: on the webcam clip and
-/// the talking face, tracked frames measured at most 0.33.
-pub const MAX_RESIDUAL: f32 = 0.4;
-
-/// A face whose nose tip is farther than this many inter-ocular distances from the
-/// perpendicular bisector of the outer eye corners is turned too far for its geometry to
-/// serve as a donor's (about 25° of yaw).
-pub const MAX_TURN: f32 = 0.2;
 
 /// At most this many frames are kept, the most varied (in shape) of those usable.
 pub const MAX_FRAMES: usize = 120;
@@ -88,20 +81,6 @@ fn is_image(p: &Path) -> bool {
         .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
 }
 
-/// How far the face is turned: the nose tip's distance from the perpendicular bisector
-/// of the outer eye corners, in inter-ocular distances (signed).
-fn turn(bundle: &Bundle, shape: &[Vec2]) -> f32 {
-    // iBUG 68's nose tip is point 30; other schemes have no such check.
-    if bundle.scheme.name != "ibug68" {
-        return 0.0;
-    }
-    let (r, l) = bundle.scheme.outer_eye_corners;
-    let (a, b) = (shape[r], shape[l]);
-    let axis = b - a;
-    let iod = axis.length().max(1e-6);
-    (shape[30] - 0.5 * (a + b)).dot(axis / iod) / iod
-}
-
 /// Landmarks one grey frame with a fresh generic track (a detection, then the
 /// regressor, scored by the generic AAM); the shape and residual, or why it is not used.
 fn landmark(
@@ -125,7 +104,7 @@ fn landmark(
             fit.residual
         ));
     }
-    let t = turn(bundle, &fit.shape);
+    let t = turn(&bundle.scheme, &fit.shape);
     if t.abs() > MAX_TURN {
         return Err(format!(
             "too far from frontal (nose {t:+.2} inter-ocular distances off the eyes' axis, at most ±{MAX_TURN})"

@@ -10,7 +10,10 @@ use gst::prelude::*;
 use serde::Serialize;
 
 use crate::engine::annotation::{AnnotationFormat, FGNET_TO_IBUG_EXACT, read_pts};
+use std::sync::Arc;
+
 use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector, Reduction};
+use crate::engine::enrolment::{Enrolled, Enrolment, EnrolmentEvent, EnrolmentOptions};
 use crate::engine::image::ImageView;
 use crate::engine::model::Bundle;
 use crate::engine::track::{
@@ -130,6 +133,8 @@ pub struct VideoReport {
     pub nme_windows: Vec<(u64, f64)>,
     /// The largest of `nme_windows`.
     pub nme_worst_window: f64,
+    /// Self-enrolment (`--enrol on`): the persons enrolled.
+    pub enrolments: Vec<EnrolmentRecord>,
     /// Drift checks (detections of the tracked face compared with the track) with the
     /// regressor, and the times one found the track off the face and acquired it again.
     pub drift_checks: usize,
@@ -143,6 +148,20 @@ pub struct VideoReport {
     /// Normalized fit residual over the tracked frames.
     pub residual_median: f64,
     pub residual_max: f64,
+}
+
+/// A person enrolled during `eval video`.
+#[derive(Clone, Debug, Serialize)]
+pub struct EnrolmentRecord {
+    pub identity: String,
+    /// Frames collected and trained on.
+    pub frames: usize,
+    /// The frame at which training started, and the frame at which the tracker took the
+    /// new identity: as in the element, the training's wall-clock seconds later in the
+    /// video's time (the evaluation waits for it; the element tracks on meanwhile).
+    pub training_started_at: u64,
+    pub adopted_at: u64,
+    pub training_seconds: f64,
 }
 
 /// Frames per window of [`VideoReport::nme_windows`].
@@ -172,6 +191,8 @@ pub struct VideoEval<'a> {
     /// Only frames in this range (inclusive) are scored; every frame is tracked.
     pub frames: Option<(u64, u64)>,
     pub numbering: FrameNumbering,
+    /// Self-enrolment as the element does it (`enrol=true`, with `auto`).
+    pub enrol: bool,
 }
 
 /// The pipeline `description` (GStreamer initialized) and its appsink named `sink`.
@@ -307,6 +328,20 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
         ));
     }
     let mut tracker = Tracker::new(bundle, o.identity, TrackerOptions::default())?;
+    let mut enrolment = if o.enrol {
+        if o.identity != "auto" {
+            return Err("self-enrolment needs the identity auto, as in the element".into());
+        }
+        Some(
+            Enrolment::new(Arc::new(bundle.clone()), EnrolmentOptions::default())
+                .map_err(|e| format!("cannot start the enrolment thread: {e}"))?,
+        )
+    } else {
+        None
+    };
+    // A training's result, adopted once the video's clock has run its training time.
+    let mut pending: Option<(f64, u64, Enrolled)> = None;
+    let mut enrolments = Vec::new();
     let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
     let mut reduced = Vec::new();
     let mut last_check: Option<f64> = None;
@@ -337,6 +372,33 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
         };
         let checks = tracker.shape_checks();
         let state = tracker.step(view, time, boxes.as_deref());
+        if let Some(e) = enrolment.as_mut() {
+            match e.observe(&tracker, view, time) {
+                Some(EnrolmentEvent::Training { .. }) => {
+                    let waited = Instant::now();
+                    if let Some(EnrolmentEvent::Enrolled(done)) = e.wait() {
+                        pending = Some((time + done.seconds, index, done));
+                    }
+                    // The element does not wait: the wait is not tracking time.
+                    busy -= waited.elapsed().as_secs_f64();
+                }
+                Some(EnrolmentEvent::NewPerson) => {
+                    tracker.forget();
+                    pending = None;
+                }
+                _ => {}
+            }
+            if let Some((_, started, done)) = pending.take_if(|p| time >= p.0) {
+                tracker.adopt(&done.name, done.fitter.clone());
+                enrolments.push(EnrolmentRecord {
+                    identity: done.name,
+                    frames: done.frames,
+                    training_started_at: started,
+                    adopted_at: index,
+                    training_seconds: done.seconds,
+                });
+            }
+        }
         if tracker.shape_checks() > checks
             && let Some(d) = tracker.disagreement()
         {
@@ -376,6 +438,7 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
     if let Some(e) = failure {
         return Err(e);
     }
+
     let s = summarize(&errors.iter().map(|e| e.1).collect::<Vec<_>>());
     let r = summarize(&residuals);
     let d = summarize(&disagreements);
@@ -395,6 +458,7 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
         disagreement_median: d.nme_median,
         disagreement_max: d.nme_max,
         nme_worst_window: nme_windows.iter().map(|w| w.1).fold(f64::NAN, f64::max),
+        enrolments,
         nme_windows,
         frames_per_second: if busy > 0.0 {
             frames as f64 / busy

@@ -17,6 +17,18 @@ pub fn data_dir() -> Option<PathBuf> {
     dir.join("README.md").exists().then_some(dir)
 }
 
+/// The data folder for a benchmark, or `None` after saying that there is nothing to
+/// measure without it.
+pub fn bench_data() -> Option<PathBuf> {
+    let d = data_dir();
+    if d.is_none() {
+        eprintln!(
+            "face data not found at ../shared/data or $FACECOMPOSE_DATA: nothing to benchmark"
+        );
+    }
+    d
+}
+
 /// The data folder, or return from the test saying it was skipped.
 #[macro_export]
 macro_rules! require_data {

@@ -1,0 +1,141 @@
+//! Self-enrolment on real clips: a person the bundle does not know is enrolled while the
+//! generic model tracks them, tracked with their own model from then on, and forgotten
+//! when the track is lost for long (a new person).
+
+mod common;
+
+use std::sync::Arc;
+
+use facecompose::engine::annotation::AnnotationFormat;
+use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
+use facecompose::engine::enrolment::{Enrolment, EnrolmentEvent, EnrolmentOptions, Phase};
+use facecompose::engine::image::OwnedImage;
+use facecompose::engine::model::GENERIC;
+use facecompose::engine::track::{TrackState, Tracker, TrackerOptions};
+use facecompose::trainer::video::{FrameNumbering, VideoEval, decode_grey, eval_video};
+use glam::Vec2;
+
+#[test]
+fn self_enrolment_tracks_a_person_the_bundle_does_not_know() {
+    let data = require_data!();
+    let mut bundle = common::default_bundle();
+    bundle.identities.retain(|i| i.name != "franck");
+    let points = data.join("talking-face/points");
+    let video = common::talking_face(&data);
+    let eval = |enrol: bool| {
+        eval_video(
+            &bundle,
+            &VideoEval {
+                video: &video,
+                points: &points,
+                format: AnnotationFormat::Fgnet68,
+                scale: 0.5,
+                offset: Vec2::new(4.0, 0.0),
+                identity: "auto",
+                frames: Some((1000, 2999)),
+                numbering: FrameNumbering::Decode,
+                enrol,
+            },
+        )
+        .unwrap()
+    };
+    let generic = eval(false);
+    let enrolled = eval(true);
+    eprintln!(
+        "talking face 1000-2999, a bundle without franck: generic NME {:.4}, self-enrolled {:.4} ({:?})",
+        generic.nme_mean, enrolled.nme_mean, enrolled.enrolments
+    );
+    assert_eq!(generic.identity, GENERIC);
+    assert!(generic.enrolments.is_empty());
+    assert_eq!(enrolled.enrolments.len(), 1, "{:?}", enrolled.enrolments);
+    let e = &enrolled.enrolments[0];
+    assert!(e.frames >= 25, "trained on {} frames", e.frames);
+    assert!(
+        e.adopted_at < 1000,
+        "tracked with it from frame {}",
+        e.adopted_at
+    );
+    assert_eq!(
+        enrolled.identity, e.identity,
+        "the enrolled identity tracks to the end"
+    );
+    assert_eq!(enrolled.lost, 0);
+    // Measured: 0.0245 generic, 0.0248 enrolled (both bounded by the markups' different
+    // landmark definitions, see the closing note of the enrolment work).
+    assert!(
+        enrolled.nme_mean <= generic.nme_mean + 0.003,
+        "enrolled {:.4} against generic {:.4}",
+        enrolled.nme_mean,
+        generic.nme_mean
+    );
+}
+
+#[test]
+fn a_new_person_starts_enrolment_again() {
+    let data = require_data!();
+    let bundle = common::default_bundle();
+    let mut tracker = Tracker::new(&bundle, "auto", TrackerOptions::default()).unwrap();
+    let mut enrolment = Enrolment::new(Arc::new(bundle.clone()), EnrolmentOptions::default())
+        .expect("the enrolment thread starts");
+    let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
+    let mut blank: Option<OwnedImage> = None;
+    // Frames of the face gone (3 s, longer than `new_person_after`), from 20 frames
+    // after the enrolled identity took over.
+    let mut gone: Option<(u64, u64)> = None;
+    let mut enrolled_name = None;
+    let mut new_person_at = None;
+    let mut tracked_after = 0;
+    decode_grey(
+        &data.join("clips/webcam-talking-head.webm"),
+        FrameNumbering::Decode,
+        |n, view, time| {
+            let b = blank.get_or_insert_with(|| OwnedImage::new(view.width, view.height, 1));
+            let frame = if gone.is_some_and(|(a, z)| (a..z).contains(&n)) {
+                b.view()
+            } else {
+                *view
+            };
+            let boxes = tracker.needs_detection().then(|| detector.detect(&frame));
+            let state = tracker.step(&frame, time, boxes.as_deref());
+            let event = match enrolment.observe(&tracker, &frame, time) {
+                Some(EnrolmentEvent::Training { .. }) => enrolment.wait(),
+                e => e,
+            };
+            match event {
+                Some(EnrolmentEvent::Enrolled(done)) => {
+                    tracker.adopt(&done.name, done.fitter.clone());
+                    enrolled_name = Some(done.name);
+                    gone = Some((n + 20, n + 20 + 90));
+                }
+                Some(EnrolmentEvent::NewPerson) => {
+                    tracker.forget();
+                    new_person_at = Some(n);
+                }
+                Some(EnrolmentEvent::Failed(e)) => panic!("training failed: {e}"),
+                _ => {}
+            }
+            if new_person_at.is_some() && state == TrackState::Tracking {
+                tracked_after += 1;
+                assert_eq!(tracker.identity(), GENERIC, "frame {n}");
+            }
+            if let (Some(name), None) = (&enrolled_name, gone.filter(|g| n >= g.0)) {
+                assert_eq!(tracker.identity(), name, "frame {n}, before the face went");
+            }
+        },
+    )
+    .unwrap();
+    let (a, z) = gone.expect("the person was enrolled");
+    let at = new_person_at.expect("a track lost for 3 s starts again");
+    // The face went at frame a: two seconds of the clip's time later (about 48 frames)
+    // it is a new person.
+    assert!(
+        (a + 40..z).contains(&at),
+        "new person at {at}, face gone {a}..{z}"
+    );
+    assert!(
+        tracked_after > 100,
+        "{tracked_after} frames tracked after it came back"
+    );
+    assert_eq!(enrolment.phase(), Phase::Collecting);
+    assert!(enrolment.frames() > 0, "collecting the new person again");
+}
