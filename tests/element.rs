@@ -202,10 +202,36 @@ fn all_self_composition_leaves_the_face_unchanged() {
     assert!(p >= 40.0, "PSNR {p:.1} dB");
 }
 
+/// The least-squares similarity `[a, b, tx, ty]` (`x' = a x − b y + tx`, `y' = b x + a y +
+/// ty`) taking `src` onto `dst`.
+fn similarity(src: &[[f64; 2]], dst: &[[f64; 2]]) -> [f64; 4] {
+    let n = src.len();
+    let mut m = DMatrix::<f64>::zeros(2 * n, 4);
+    let mut rhs = DVector::<f64>::zeros(2 * n);
+    for i in 0..n {
+        let [x, y] = src[i];
+        m.row_mut(2 * i).copy_from_slice(&[x, -y, 1.0, 0.0]);
+        m.row_mut(2 * i + 1).copy_from_slice(&[y, x, 0.0, 1.0]);
+        rhs[2 * i] = dst[i][0];
+        rhs[2 * i + 1] = dst[i][1];
+    }
+    let q = m.svd(true, true).solve(&rhs, 1e-12).unwrap();
+    [q[0], q[1], q[2], q[3]]
+}
+
+fn apply(q: &[f64; 4], p: [f64; 2]) -> [f64; 2] {
+    [
+        q[0] * p[0] - q[1] * p[1] + q[2],
+        q[1] * p[0] + q[0] * p[1] + q[3],
+    ]
+}
+
 /// Eqs. 7–8 written out again with nalgebra, independently of the engine: the
 /// least-squares similarity `q` of the reference onto the tracked shape, the components
-/// cut from `q⁻¹(tracked)`, `ΔP = Φᵀ(F − S^tr_0)`, `F^new = S^new_0 + ΦΔP`, the features
-/// placed at the bare face's new centers, and `q` applied.
+/// cut from `q⁻¹(tracked)`, `ΔP = Φᵀ(F − S^tr_0)`, `F^new = S^new_0 + ΦΔP` with `S^new_0`
+/// cut from the donor's mean shape free of pose (averaged with its mirror image laid back
+/// on it, then laid on the reference), the features placed at the bare face's new
+/// centers, and `q` applied.
 fn expected_synthesis(
     bundle: &Bundle,
     tracked_id: &str,
@@ -213,27 +239,42 @@ fn expected_synthesis(
     tracked: &[f64],
 ) -> Vec<f64> {
     let n = tracked.len() / 2;
-    let r = &bundle.reference;
-    // Solve [x' y'] = [a −b; b a][x y] + t in least squares.
-    let mut m = DMatrix::<f64>::zeros(2 * n, 4);
-    let mut rhs = DVector::<f64>::zeros(2 * n);
-    for i in 0..n {
-        let (x, y) = (r[i].x as f64, r[i].y as f64);
-        m.row_mut(2 * i).copy_from_slice(&[x, -y, 1.0, 0.0]);
-        m.row_mut(2 * i + 1).copy_from_slice(&[y, x, 0.0, 1.0]);
-        rhs[2 * i] = tracked[2 * i];
-        rhs[2 * i + 1] = tracked[2 * i + 1];
-    }
-    let q = m.clone().svd(true, true).solve(&rhs, 1e-12).unwrap();
-    let (a, b, tx, ty) = (q[0], q[1], q[2], q[3]);
+    let pts = |v: &[glam::Vec2]| -> Vec<[f64; 2]> {
+        v.iter().map(|p| [p.x as f64, p.y as f64]).collect()
+    };
+    let reference = pts(&bundle.reference);
+    let tracked_pts: Vec<[f64; 2]> = (0..n)
+        .map(|i| [tracked[2 * i], tracked[2 * i + 1]])
+        .collect();
+    let q = similarity(&reference, &tracked_pts);
+    let [a, b, tx, ty] = q;
     let det = a * a + b * b;
-    let normalized: Vec<[f64; 2]> = (0..n)
-        .map(|i| {
-            let (x, y) = (tracked[2 * i] - tx, tracked[2 * i + 1] - ty);
+    let normalized: Vec<[f64; 2]> = tracked_pts
+        .iter()
+        .map(|&[x, y]| {
+            let (x, y) = (x - tx, y - ty);
             [(a * x + b * y) / det, (-b * x + a * y) / det]
         })
         .collect();
     let scheme = &bundle.scheme;
+    let mirror = scheme.mirror.as_ref().unwrap();
+    let pose_free = |shape: &[[f64; 2]]| -> Vec<[f64; 2]> {
+        let mirrored: Vec<[f64; 2]> = mirror
+            .iter()
+            .map(|&j| [-shape[j][0], shape[j][1]])
+            .collect();
+        let back = similarity(&mirrored, shape);
+        let average: Vec<[f64; 2]> = shape
+            .iter()
+            .zip(&mirrored)
+            .map(|(p, m)| {
+                let m = apply(&back, *m);
+                [0.5 * (p[0] + m[0]), 0.5 * (p[1] + m[1])]
+            })
+            .collect();
+        let onto = similarity(&average, &reference);
+        average.iter().map(|p| apply(&onto, *p)).collect()
+    };
     let tr = bundle.identity(tracked_id).unwrap();
     let center = |pts: &[[f64; 2]]| {
         let k = pts.len() as f64;
@@ -242,36 +283,39 @@ fn expected_synthesis(
             pts.iter().map(|p| p[1]).sum::<f64>() / k,
         ]
     };
-    let cut = |c: Component| -> (Vec<[f64; 2]>, [f64; 2]) {
-        let mut pts: Vec<[f64; 2]> = scheme.points(c).iter().map(|&i| normalized[i]).collect();
+    let cut = |shape: &[[f64; 2]], c: Component| -> (Vec<[f64; 2]>, [f64; 2]) {
+        let mut pts: Vec<[f64; 2]> = scheme.points(c).iter().map(|&i| shape[i]).collect();
         if c == Component::BareFace {
             for f in Component::FEATURES {
-                let fp: Vec<[f64; 2]> = scheme.points(f).iter().map(|&i| normalized[i]).collect();
+                let fp: Vec<[f64; 2]> = scheme.points(f).iter().map(|&i| shape[i]).collect();
                 pts.push(center(&fp));
             }
         }
         let cc = center(&pts);
         (pts, cc)
     };
+    let centered = |shape: &[[f64; 2]], c: Component| -> DVector<f64> {
+        let (pts, cc) = cut(shape, c);
+        DVector::from_iterator(
+            pts.len() * 2,
+            pts.iter().flat_map(|p| [p[0] - cc[0], p[1] - cc[1]]),
+        )
+    };
     let retarget = |c: Component| -> Vec<[f64; 2]> {
-        let (pts, cc) = cut(c);
         let donor = bundle.identity(donors[c.index()]).unwrap();
         let (basis, _) = bundle.component_basis(donor, c);
         let phi = basis.map(|v| v as f64);
         let s_tr = tr.component(c).mean.map(|v| v as f64);
-        let s_new = donor.component(c).mean.map(|v| v as f64);
-        let f = DVector::from_iterator(
-            pts.len() * 2,
-            pts.iter().flat_map(|p| [p[0] - cc[0], p[1] - cc[1]]),
-        );
+        let s_new = centered(&pose_free(&pts(&donor.mean_shape)), c);
+        let f = centered(&normalized, c);
         let dp = phi.transpose() * (f - s_tr);
         let new = s_new + &phi * dp;
-        (0..pts.len())
+        (0..new.len() / 2)
             .map(|k| [new[2 * k], new[2 * k + 1]])
             .collect()
     };
     let mut out = vec![[0.0f64; 2]; n];
-    let (_, bare_center) = cut(Component::BareFace);
+    let (_, bare_center) = cut(&normalized, Component::BareFace);
     let bare = retarget(Component::BareFace);
     let jaw = scheme.points(Component::BareFace);
     for (k, &i) in jaw.iter().enumerate() {
@@ -286,16 +330,14 @@ fn expected_synthesis(
             out[scheme.points(*f)[k]] = [c[0] + p[0], c[1] + p[1]];
         }
     }
-    out.iter()
-        .flat_map(|p| [a * p[0] - b * p[1] + tx, b * p[0] + a * p[1] + ty])
-        .collect()
+    out.iter().flat_map(|p| apply(&q, *p)).collect()
 }
 
 #[test]
 fn synthesized_landmarks_are_eqs_7_and_8() {
     let data = require_data!();
     let bundle = Bundle::from_bytes(include_bytes!("../models/default.fcb")).unwrap();
-    let donors = ["takeo", "big-eyes", "long-nose", "wide-mouth", "round-face"];
+    let donors = ["takeo", "big-eyes", "long-nose", "wide-mouth", "lenna"];
     let (caps, buffers) = common::decode(&common::talking_face(&data), "format=I420", 1200, 60);
     let mut props = vec![("identity", "franck")];
     for (c, d) in Component::ALL.iter().zip(donors) {
@@ -309,7 +351,9 @@ fn synthesized_landmarks_are_eqs_7_and_8() {
         let Some((_, params)) = face_meta(&output) else {
             continue;
         };
-        if params.get::<u32>("pulled").unwrap() != 0 {
+        // Frames where fold prevention or the plausibility bound moved points are not
+        // eqs. 7–8 alone.
+        if params.get::<u32>("pulled").unwrap() != 0 || params.get::<f64>("kept").unwrap() < 1.0 {
             continue;
         }
         let tracked = points(&params, "landmarks");
@@ -491,7 +535,10 @@ fn unknown_donor_while_playing_is_a_warning_and_keeps_the_setting() {
     fc.set_property("nose", "nobody");
     fc.set_property("model", "/nonexistent/other.fcb");
     std::thread::sleep(Duration::from_millis(100));
-    assert_eq!(fc.property::<String>("nose"), "long-nose");
+    assert_eq!(
+        fc.property::<String>("nose"),
+        facecompose::facecompose::DEFAULT_DONORS[Component::Nose.index()]
+    );
     assert_eq!(fc.property::<Option<String>>("model"), None);
     let warnings: Vec<String> = bus_messages(&p)
         .into_iter()

@@ -5,7 +5,7 @@ mod common;
 use facecompose::engine::model::Bundle;
 use facecompose::engine::retarget::{Donors, Retargeter};
 use facecompose::engine::scheme::Component;
-use facecompose::engine::shape::Similarity;
+use facecompose::engine::shape::{Similarity, pose_free};
 
 fn bundle() -> Bundle {
     Bundle::from_bytes(include_bytes!("../models/default.fcb")).unwrap()
@@ -42,7 +42,7 @@ fn no_donor_leaves_the_shape_alone() {
 
 /// The tracked identity's own neutral (its mean) takes a single-photo donor's mean in
 /// every component: ΔF = 0 in eq. 7, so eq. 8 gives `S^new_0`, placed by the donor's bare
-/// face: the whole shape is the donor's mean up to the tracked similarity.
+/// face: the whole shape is the donor's mean free of pose up to the tracked similarity.
 #[test]
 fn a_neutral_face_takes_the_donors_mean_shape() {
     let b = bundle();
@@ -54,7 +54,12 @@ fn a_neutral_face_takes_the_donors_mean_shape() {
     let mut r = Retargeter::new(&b, "franck", &donors).unwrap();
     let mut out = Vec::new();
     r.retarget(&tracked, true, &mut out);
-    let e = Similarity::align(&ein.mean_shape, &out).apply_all(&ein.mean_shape);
+    let mean = pose_free(
+        &ein.mean_shape,
+        b.scheme.mirror.as_ref().unwrap(),
+        &b.reference,
+    );
+    let e = Similarity::align(&mean, &out).apply_all(&mean);
     let err = e
         .iter()
         .zip(&out)
@@ -191,4 +196,130 @@ fn strength_blends_overall_and_per_component() {
             assert!(moved < 1e-3, "{} stays ({moved} px)", c.name());
         }
     }
+}
+
+/// The plausibility bound holds real faces: of the held-out faces of faces68/test (the
+/// annotations), few lie beyond it, and a composition of far-apart donors is pulled in.
+#[test]
+fn real_faces_lie_within_the_plausibility_bound() {
+    use facecompose::engine::annotation::read_pts;
+    use facecompose::engine::plausibility::Plausibility;
+    let data = require_data!();
+    let b = bundle();
+    let mut p = Plausibility::new(&b).unwrap();
+    let mut d2: Vec<f32> = common::files(&data.join("faces68/test"), "pts")
+        .iter()
+        .map(|f| p.distance2(&read_pts(f, true).unwrap()))
+        .collect();
+    d2.sort_by(f32::total_cmp);
+    let beyond = d2.iter().filter(|&&d| d > p.limit()).count();
+    let q = |f: f64| d2[((d2.len() - 1) as f64 * f) as usize];
+    eprintln!(
+        "faces68/test: {} faces, D² median {:.1}, 90 % {:.1}, 99 % {:.1}, max {:.1}; bound {:.1}, {beyond} beyond",
+        d2.len(),
+        q(0.5),
+        q(0.9),
+        q(0.99),
+        d2[d2.len() - 1],
+        p.limit()
+    );
+    assert!(d2.len() > 500);
+    // 2.7 % measured: the χ² bound sits near the real faces' 97th percentile.
+    assert!(
+        beyond * 20 <= d2.len(),
+        "{beyond} of {} real faces beyond the bound",
+        d2.len()
+    );
+}
+
+/// The angle (degrees) of the line through the outer eye corners.
+fn roll(b: &Bundle, shape: &[glam::Vec2]) -> f32 {
+    let (r, l) = b.scheme.outer_eye_corners;
+    let d = shape[l] - shape[r];
+    d.y.atan2(d.x).to_degrees()
+}
+
+/// A donor photographed with the head turned (`einstein`) gives its geometry without
+/// the turn: tracked by the generic model (the user's case), at several head rolls, the
+/// composition keeps the tracked face's roll (eye line) and yaw (the nose tip's offset
+/// from the eyes' bisector), where the photo's own shape is turned.
+#[test]
+fn a_turned_donor_composes_without_skew() {
+    use facecompose::engine::enrolment::turn;
+    use facecompose::engine::retarget::NEUTRAL_FRAMES;
+    let b = bundle();
+    let person = &b.identity("generic").unwrap().mean_shape;
+    let einstein = b.identity("einstein").unwrap();
+    let photo_turn = turn(&b.scheme, &einstein.mean_shape);
+    let donors: Donors = Component::ALL.map(|_| Some("einstein".to_string()));
+    let mut r = Retargeter::new(&b, "generic", &donors).unwrap();
+    let mut out = Vec::new();
+    let upright = Similarity::new(150.0, 0.0, 320.0, 240.0).apply_all(person);
+    for _ in 0..NEUTRAL_FRAMES {
+        r.retarget(&upright, true, &mut out);
+    }
+    for angle in [-0.2f64, 0.0, 0.15] {
+        let tracked = Similarity::new(150.0, angle, 320.0, 240.0).apply_all(person);
+        r.retarget(&tracked, false, &mut out);
+        let (t_roll, s_roll) = (roll(&b, &tracked), roll(&b, &out));
+        let (t_turn, s_turn) = (turn(&b.scheme, &tracked), turn(&b.scheme, &out));
+        eprintln!(
+            "einstein's photo: turn {photo_turn:+.3}; tracked roll {t_roll:+.2}°, turn {t_turn:+.3}; \
+             synthesized roll {s_roll:+.2}°, turn {s_turn:+.3}"
+        );
+        assert!(
+            (s_roll - t_roll).abs() <= 2.0,
+            "roll {s_roll}, tracked {t_roll}"
+        );
+        // 0.035 inter-ocular distances of nose offset is about 2° of yaw.
+        assert!(
+            (s_turn - t_turn).abs() <= 0.035,
+            "synthesized turn {s_turn}, tracked {t_turn}"
+        );
+    }
+    assert!(photo_turn.abs() > 0.07, "the photo is turned: {photo_turn}");
+}
+
+/// A composition inside the plausibility bound is eqs. 7–8 as they are; one beyond it
+/// (every component from a different extreme donor) is moved back along the line to the
+/// tracked shape until it is at the bound.
+#[test]
+fn the_plausibility_bound_keeps_compositions_faces() {
+    use facecompose::engine::plausibility::Plausibility;
+    let b = bundle();
+    let mut p = Plausibility::new(&b).unwrap();
+    let franck = b.identity("franck").unwrap();
+    let q = Similarity::new(150.0, 0.05, 320.0, 240.0);
+    let tracked = q.apply_all(&franck.mean_shape);
+    let mut out = Vec::new();
+    let mild: Donors = ["takeo", "takeo", "breakingbad", "lenna", ""].map(|d| Some(d.to_string()));
+    let mut r = Retargeter::new(&b, "franck", &mild).unwrap();
+    r.retarget(&tracked, false, &mut out);
+    assert_eq!(r.kept(), 1.0);
+    assert!(p.distance2(&out) <= p.limit());
+    let wild: Donors = [
+        "big-eyes",
+        "einstein",
+        "long-nose",
+        "wide-mouth",
+        "round-face",
+    ]
+    .map(|d| Some(d.to_string()));
+    let mut r = Retargeter::new(&b, "franck", &wild).unwrap();
+    r.retarget(&tracked, false, &mut out);
+    let kept = r.kept();
+    let d2 = p.distance2(&out);
+    // franck's own mean (FGNet markup, converted) is beyond the generic model's bound:
+    // his compositions may go as far as his own shape, no farther.
+    let bound = p.limit().max(p.distance2(&tracked));
+    eprintln!(
+        "wild mix: kept {kept:.3} of the move, D² {d2:.1} (bound {:.1}, tracked {:.1})",
+        p.limit(),
+        p.distance2(&tracked)
+    );
+    assert!(kept < 1.0 && kept > 0.0);
+    assert!(
+        d2 <= bound * 1.01 && d2 >= bound * 0.95,
+        "D² {d2}, bound {bound}"
+    );
 }

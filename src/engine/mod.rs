@@ -15,6 +15,7 @@ pub mod image;
 pub mod mesh;
 pub mod model;
 pub mod pca;
+pub mod plausibility;
 pub mod regress;
 pub mod retarget;
 pub mod sampling;

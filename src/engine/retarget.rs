@@ -27,8 +27,9 @@ use nalgebra::DMatrix;
 
 use super::component::centered_component_into;
 use super::model::{Bundle, GENERIC};
+use super::plausibility::Plausibility;
 use super::scheme::{Component, Scheme};
-use super::shape::Similarity;
+use super::shape::{Similarity, pose_free};
 
 /// A donor's model of one component: its mean (centered) and eigen-shapes.
 #[derive(Clone, Debug)]
@@ -133,6 +134,10 @@ pub struct Retargeter {
     neutral: NeutralEstimate,
     donors: [Option<DonorComponent>; 5],
     strength: Strength,
+    /// The bound that keeps the synthesized shape a face (`None`: the bundle's generic
+    /// identity has no shape model), and the share of the move it kept last frame.
+    plausibility: Option<Plausibility>,
+    kept: f32,
     // Buffers.
     normalized: Vec<Vec2>,
     row: Vec<f32>,
@@ -182,7 +187,17 @@ impl Retargeter {
                 )
             })?;
             let (basis, _) = bundle.component_basis(donor, c);
-            let mean: Vec<f32> = donor.component(c).mean.iter().copied().collect();
+            // `S^new_φ,0` from the donor's mean shape free of head pose (where the scheme
+            // says how points mirror): a photo's turned head does not come with it.
+            let mean: Vec<f32> = match scheme.mirror.as_deref() {
+                Some(mirror) if donor.mean_shape.len() == scheme.n_points => {
+                    let free = pose_free(&donor.mean_shape, mirror, &bundle.reference);
+                    let mut v = vec![0.0; component_values(&scheme, c)];
+                    centered_component_into(&scheme, &free, c, &mut v);
+                    v
+                }
+                _ => donor.component(c).mean.iter().copied().collect(),
+            };
             if mean.len() != component_values(&scheme, c) || basis.nrows() != mean.len() {
                 return Err(format!(
                     "donor '{name}' has a {} model of {} values, the scheme needs {}",
@@ -209,6 +224,8 @@ impl Retargeter {
             neutral: NeutralEstimate::new(row, NEUTRAL_FRAMES),
             donors: built,
             strength: Strength::default(),
+            plausibility: Plausibility::new(bundle),
+            kept: 1.0,
             normalized: vec![Vec2::ZERO; scheme.n_points],
             row: vec![0.0; row],
             centers: [Vec2::ZERO; 5],
@@ -333,7 +350,19 @@ impl Retargeter {
                 self.synthesized[i] = center + own.lerp(new, wf);
             }
         }
+        // A mix of far-apart donors may leave the space of faces: back toward the
+        // tracked shape until it is within the bound.
+        self.kept = match &mut self.plausibility {
+            Some(p) => p.bound(&self.normalized, &mut self.synthesized),
+            None => 1.0,
+        };
         out.extend(self.synthesized.iter().map(|&p| q.apply(p)));
+    }
+
+    /// The share of the move from the tracked to the synthesized shape that the
+    /// plausibility bound kept on the last frame (1: the composition was inside it).
+    pub fn kept(&self) -> f32 {
+        self.kept
     }
 }
 

@@ -110,6 +110,28 @@ impl Similarity {
     }
 }
 
+/// `shape` free of head pose: averaged with its mirror image (points swapped by the
+/// scheme's left-right permutation `mirror`, reflected, and laid back on `shape` by the
+/// least-squares similarity), then aligned onto `reference`. A turned head (yaw) makes a
+/// face's two halves unequal and a tilt (roll) turns its axis; the average has neither.
+/// Pitch, which keeps the halves equal, stays. The person's own asymmetry goes too.
+pub fn pose_free(shape: &[Vec2], mirror: &[usize], reference: &[Vec2]) -> Vec<Vec2> {
+    if mirror.len() != shape.len() || reference.len() != shape.len() {
+        return shape.to_vec();
+    }
+    let mirrored: Vec<Vec2> = mirror
+        .iter()
+        .map(|&j| Vec2::new(-shape[j].x, shape[j].y))
+        .collect();
+    let back = Similarity::align(&mirrored, shape);
+    let average: Vec<Vec2> = shape
+        .iter()
+        .zip(&mirrored)
+        .map(|(&p, &m)| 0.5 * (p + back.apply(m)))
+        .collect();
+    Similarity::align(&average, reference).apply_all(&average)
+}
+
 /// The mean distance of `a`'s points from `truth`'s, over the distance between `truth`'s
 /// outer eye corners `eyes` (the normalized mean error, NME).
 pub fn normalized_distance(a: &[Vec2], truth: &[Vec2], eyes: (usize, usize)) -> f64 {

@@ -52,9 +52,12 @@ pub fn default_bundle() -> Result<Arc<Bundle>, String> {
         .clone()
 }
 
-/// The default donors, in [`Component::ALL`] order: a visible composition from four of
-/// the embedded bundle's single-photo donors.
-pub const DEFAULT_DONORS: [&str; 5] = ["big-eyes", "big-eyes", "long-nose", "takeo", "round-face"];
+/// The default donors, in [`Component::ALL`] order: as in the paper's Figs. 4–9, the
+/// tracked person's own bare face (so that the face keeps its outline and meets the hair
+/// and background where it did) with the eyes, nose and mouth of three of the embedded
+/// bundle's donors, chosen by looking at the result on the webcam clip and the talking
+/// face for a change that shows and still looks like a person (`models/README.md`).
+pub const DEFAULT_DONORS: [&str; 5] = ["takeo", "takeo", "breakingbad", "lenna", ""];
 const DEFAULT_IDENTITY: &str = "auto";
 const DEFAULT_STRENGTH: f64 = 1.0;
 const DEFAULT_DETECTION_INTERVAL_MS: u32 = 100;
@@ -342,6 +345,8 @@ struct State {
     synthesized: Vec<Vec2>,
     /// Synthesized points that fold prevention pulled back on the last frame.
     pulled: u32,
+    /// The share of the composition the plausibility bound kept on the last frame.
+    kept: f32,
     detection: DetectionWorker,
     /// Self-enrolment, while `enrol` is on with `identity=auto`.
     enrolment: Option<Enrolment>,
@@ -961,6 +966,7 @@ impl BaseTransformImpl for FaceCompose {
                     .field("landmarks", points_array(state.engine.tracker.shape()))
                     .field("synthesized", points_array(&state.synthesized))
                     .field("pulled", state.pulled)
+                    .field("kept", state.kept as f64)
                     .build(),
             );
         }
@@ -1179,7 +1185,9 @@ fn process(
                 r.calibrate();
             }
             r.retarget(tracker.shape(), true, &mut synthesized);
+            state.kept = r.kept();
         } else {
+            state.kept = 1.0;
             synthesized.clear();
             synthesized.extend_from_slice(tracker.shape());
         }
@@ -1349,6 +1357,7 @@ impl VideoFilterImpl for FaceCompose {
             tuning,
             synthesized: Vec::with_capacity(n),
             pulled: 0,
+            kept: 1.0,
             detection,
             enrolment: None,
             enrolment_news: None,
