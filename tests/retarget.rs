@@ -323,3 +323,55 @@ fn the_plausibility_bound_keeps_compositions_faces() {
         "D² {d2}, bound {bound}"
     );
 }
+
+/// Strength beyond 1 exaggerates the composition and below 0 moves away from the donor,
+/// linearly while the result stays inside the plausibility bound; far beyond, the bound
+/// holds.
+#[test]
+fn strength_exaggerates_within_the_bound() {
+    use facecompose::engine::plausibility::Plausibility;
+    use facecompose::engine::retarget::Strength;
+    let b = bundle();
+    let mut p = Plausibility::new(&b).unwrap();
+    let person = &b.identity("takeo").unwrap().mean_shape;
+    let tracked = Similarity::new(150.0, 0.0, 320.0, 240.0).apply_all(person);
+    // takeo tracked as franck: eq. 7's ΔF is takeo's face against franck's mean.
+    let donors: Donors = [None, None, Some("breakingbad"), None, None].map(|d| d.map(String::from));
+    let mut r = Retargeter::new(&b, "franck", &donors).unwrap();
+    let mut full = Vec::new();
+    r.retarget(&tracked, false, &mut full);
+    assert_eq!(r.kept(), 1.0);
+    let mut out = Vec::new();
+    for overall in [1.5f32, -0.5] {
+        r.set_strength(Strength {
+            overall,
+            component: [1.0; 5],
+        });
+        r.retarget(&tracked, false, &mut out);
+        assert_eq!(r.kept(), 1.0, "strength {overall} inside the bound");
+        let expected: Vec<glam::Vec2> = tracked
+            .iter()
+            .zip(&full)
+            .map(|(t, f)| *t + (*f - *t) * overall)
+            .collect();
+        let err = max_distance(&out, &expected);
+        assert!(err < 1e-2, "strength {overall}: {err} px from the line");
+    }
+    let wild: Donors = [
+        "big-eyes",
+        "einstein",
+        "long-nose",
+        "wide-mouth",
+        "round-face",
+    ]
+    .map(|d| Some(d.to_string()));
+    let mut r = Retargeter::new(&b, "franck", &wild).unwrap();
+    r.set_strength(Strength {
+        overall: 2.0,
+        component: [1.0; 5],
+    });
+    r.retarget(&tracked, false, &mut out);
+    let bound = p.limit().max(p.distance2(&tracked));
+    assert!(r.kept() < 1.0);
+    assert!(p.distance2(&out) <= bound * 1.01);
+}

@@ -43,9 +43,14 @@ struct DonorComponent {
 /// tracked person's own.
 pub type Donors = [Option<String>; 5];
 
-/// Blend weights in [0, 1]: overall, and per component in [`Component::ALL`] order. The
-/// bare face's weight moves the jaw and where the features sit; a feature's weight
-/// changes its own shape.
+/// The range of a component's weight (overall times its own): 0 keeps the tracked
+/// geometry, 1 gives the donor's, beyond 1 exaggerates the difference and below 0 moves
+/// away from the donor; the plausibility bound keeps either a face.
+pub const STRENGTH_RANGE: (f32, f32) = (-1.0, 2.0);
+
+/// Blend weights: overall, and per component in [`Component::ALL`] order, their product
+/// clamped to [`STRENGTH_RANGE`]. The bare face's weight moves the jaw and where the
+/// features sit; a feature's weight changes its own shape.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Strength {
     pub overall: f32,
@@ -327,7 +332,8 @@ impl Retargeter {
             self.retarget_component(c);
         }
         let s = self.strength;
-        let w = |c: Component| (s.overall * s.component[c.index()]).clamp(0.0, 1.0);
+        let (lo, hi) = STRENGTH_RANGE;
+        let w = |c: Component| (s.overall * s.component[c.index()]).clamp(lo, hi);
         // The bare face: jaw points, and the new feature centers.
         let bare = Component::BareFace;
         let bare_center = tracked_centers[bare.index()];

@@ -23,7 +23,7 @@ use crate::engine::enrolment::{
 use crate::engine::fit::Fitter;
 use crate::engine::image::ImageView;
 use crate::engine::model::Bundle;
-use crate::engine::retarget::{Donors, Retargeter, Strength};
+use crate::engine::retarget::{Donors, Retargeter, STRENGTH_RANGE, Strength};
 use crate::engine::scheme::Component;
 use crate::engine::track::{
     REDETECTION_INTERVAL, Smoothing, TrackState, Tracker, TrackerOptions, face_region,
@@ -425,9 +425,13 @@ impl ObjectImpl for FaceCompose {
                     .build(),
                 glib::ParamSpecDouble::builder("strength")
                     .nick("Strength")
-                    .blurb("Blend of tracked (0) and synthesized (1) geometry")
-                    .minimum(0.0)
-                    .maximum(1.0)
+                    .blurb(
+                        "Blend of tracked (0) and synthesized (1) geometry; above 1 \
+                         exaggerates, below 0 moves away from the donors (kept a \
+                         plausible face)",
+                    )
+                    .minimum(STRENGTH_RANGE.0 as f64)
+                    .maximum(STRENGTH_RANGE.1 as f64)
                     .default_value(DEFAULT_STRENGTH)
                     .mutable_playing()
                     .build(),
@@ -527,8 +531,8 @@ impl ObjectImpl for FaceCompose {
                     glib::ParamSpecDouble::builder(strength)
                         .nick(strength)
                         .blurb(&format!("Strength of the {} (times 'strength')", c.name()))
-                        .minimum(0.0)
-                        .maximum(1.0)
+                        .minimum(STRENGTH_RANGE.0 as f64)
+                        .maximum(STRENGTH_RANGE.1 as f64)
                         .default_value(1.0)
                         .mutable_playing()
                         .build(),

@@ -30,7 +30,10 @@
 //! - `left-eye`, `right-eye`, `nose`, `mouth`, `bare-face`: the donor of each component
 //!   (an identity of the bundle; empty: the tracked person's own). `donor` sets all five.
 //! - `strength`, and `left-eye-strength` … `bare-face-strength`: blend of tracked (0) and
-//!   synthesized (1) geometry, overall and per component.
+//!   synthesized (1) geometry, overall and per component, from −1 (away from the donor)
+//!   to 2 (the difference exaggerated). Whatever the strength, a composition beyond the
+//!   plausibility bound (the generic shape model's Mahalanobis distance at its 99 % χ²
+//!   point) is moved back toward the tracked shape until it is inside.
 //! - `overlay`: `none`, `tracked`, `synthesized` (landmarks), `mesh`.
 //! - `post-messages`: post a `facecompose` element message on every frame, not only when
 //!   a face is found or lost.

@@ -1,5 +1,6 @@
 //! The pictures of `facecompose render`: each identity's mean shape with its mesh beside
-//! its mean texture (the paper's Fig. 3), and the generic shape model's first modes.
+//! its mean texture (the paper's Fig. 3), with its points as a donor gives them (free of
+//! head pose) over it, and the generic shape model's first modes.
 
 use std::path::{Path, PathBuf};
 
@@ -9,10 +10,12 @@ use imageproc::drawing::{draw_filled_circle_mut, draw_line_segment_mut};
 
 use crate::engine::mesh::Mesh;
 use crate::engine::model::{Bundle, Identity};
+use crate::engine::shape::{Similarity, pose_free};
 
 const ZOOM: u32 = 3;
 const MESH: Rgb<u8> = Rgb([150, 150, 150]);
 const POINT: Rgb<u8> = Rgb([210, 30, 30]);
+const POSE_FREE: Rgb<u8> = Rgb([30, 90, 220]);
 const WHITE: Rgb<u8> = Rgb([255, 255, 255]);
 
 /// Draws `shape` (already in canvas pixels) with its mesh.
@@ -29,7 +32,8 @@ pub fn draw_shape(canvas: &mut RgbImage, shape: &[Vec2], mesh: &Mesh, point: Rgb
     }
 }
 
-/// The mean shape with its mesh (left) and the mean texture (right) of `identity`.
+/// The mean shape with its mesh (red; in blue, the points it gives as a donor, free of
+/// head pose) on the left, and the mean texture on the right, of `identity`.
 pub fn identity_panel(bundle: &Bundle, identity: &Identity) -> RgbImage {
     let frame = &identity.texture_frame;
     let (w, h) = (frame.width as u32 * ZOOM, frame.height as u32 * ZOOM);
@@ -37,6 +41,20 @@ pub fn identity_panel(bundle: &Bundle, identity: &Identity) -> RgbImage {
     let shape: Vec<Vec2> = frame.shape.iter().map(|p| *p * ZOOM as f32).collect();
     let mut left = RgbImage::from_pixel(w, h, WHITE);
     draw_shape(&mut left, &shape, &bundle.mesh, POINT);
+    if let Some(mirror) = bundle.scheme.mirror.as_deref()
+        && identity.mean_shape.len() == shape.len()
+    {
+        let free = pose_free(&identity.mean_shape, mirror, &bundle.reference);
+        let onto = Similarity::align(&identity.mean_shape, &shape);
+        for p in onto.apply_all(&free) {
+            draw_filled_circle_mut(
+                &mut left,
+                (p.x.round() as i32, p.y.round() as i32),
+                2,
+                POSE_FREE,
+            );
+        }
+    }
     imageops::replace(&mut out, &left, 0, 0);
     let texture = frame.texture_image(&identity.mean_texture, 3);
     let mut masked = RgbImage::from_pixel(frame.width as u32, frame.height as u32, WHITE);
