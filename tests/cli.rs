@@ -398,3 +398,78 @@ fn enrol_from_a_clip_tracks_the_person() {
         generic["nme_mean"]
     );
 }
+
+/// `eval composition` measures what the element drew: with every component the person's
+/// own nothing moves and the output re-tracks as the input does; with the default donors
+/// the features move (the bare face does not), the synthesized shapes are as plausible as
+/// the tracked ones, the warp leaves no seam at its border and no added flicker.
+#[test]
+fn eval_composition_measures_the_drawing() {
+    let data = require_data!();
+    let bundle = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb");
+    let clip = common::talking_face(&data);
+    let faces = data.join("faces68/test");
+    let eval = |extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "composition",
+            bundle.to_str().unwrap(),
+            clip.to_str().unwrap(),
+            "--faces",
+            faces.to_str().unwrap(),
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        run_json(&args)
+    };
+    let f = |r: &serde_json::Value, k: &str| r[k].as_f64().unwrap();
+    let own = eval(&["--set", "donor="]);
+    let moves = |r: &serde_json::Value| -> Vec<f64> {
+        r["component_move"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c[1].as_f64().unwrap())
+            .collect()
+    };
+    eprintln!("own: {own}");
+    // A file transcode leaves the first seconds untracked while detection starts.
+    assert!(own["tracked"].as_u64().unwrap() > 2500);
+    assert_eq!(f(&own, "bounded_frames"), 0.0);
+    assert!(moves(&own).iter().all(|&m| m < 1e-3), "{:?}", moves(&own));
+    assert!(f(&own, "retrack_excess").abs() < 0.005);
+    assert!((f(&own, "flicker_output") - f(&own, "flicker_input")).abs() < 0.05);
+    let default = eval(&[]);
+    eprintln!("default: {default}");
+    let m = moves(&default);
+    assert!(m[..4].iter().all(|&v| v > 0.01), "features move: {m:?}");
+    assert!(m[4] < 1e-3, "the bare face is the person's own: {m:?}");
+    assert!(f(&default, "synthesized_beyond") <= f(&default, "tracked_beyond") + 0.01);
+    assert!(f(&default, "seam_ring").abs() <= 0.5);
+    assert!(f(&default, "flicker_output") <= f(&default, "flicker_input") * 1.1);
+    // `--set` goes through the property API: a bad one is an error naming the choices.
+    assert_clean_failure(
+        &run(&[
+            "eval",
+            "composition",
+            bundle.to_str().unwrap(),
+            clip.to_str().unwrap(),
+            "--set",
+            "strength=5",
+        ]),
+        "out of range",
+    );
+    assert_clean_failure(
+        &run(&[
+            "figures",
+            clip.to_str().unwrap(),
+            "-o",
+            temp("figures").to_str().unwrap(),
+            "--frames",
+            "1",
+            "--set",
+            "mouth=takeo ! fakesink",
+        ]),
+        "unknown donor 'takeo ! fakesink'",
+    );
+}

@@ -10,6 +10,7 @@ use std::time::Duration;
 
 use facecompose::engine::model::Bundle;
 use facecompose::engine::scheme::Component;
+use gst::glib;
 use gst::prelude::*;
 use gst_check::Harness;
 use nalgebra::{DMatrix, DVector};
@@ -1019,4 +1020,50 @@ fn self_enrolment_in_a_pipeline() {
         assert_ne!(id, "enrolled");
     }
     assert!(frames.len() > *at + KEEP + 100, "the clip went on");
+}
+
+/// Every writable property reads back what was set (a setter without its case would
+/// silently keep the default).
+#[test]
+fn every_writable_property_reads_back() {
+    common::init_gst();
+    let fc = gst::ElementFactory::make("facecompose").build().unwrap();
+    let mut checked = 0;
+    for pspec in fc.list_properties().iter() {
+        let flags = pspec.flags();
+        if pspec.owner_type() != fc.type_()
+            || !flags.contains(glib::ParamFlags::WRITABLE)
+            || !flags.contains(glib::ParamFlags::READABLE)
+        {
+            continue;
+        }
+        let name = pspec.name();
+        let value: glib::Value = if let Some(d) = pspec.downcast_ref::<glib::ParamSpecDouble>() {
+            (d.minimum() + 0.37 * (d.maximum() - d.minimum()).min(10.0)).to_value()
+        } else if let Some(u) = pspec.downcast_ref::<glib::ParamSpecUInt>() {
+            (u.minimum() + 123).min(u.maximum()).to_value()
+        } else if let Some(b) = pspec.downcast_ref::<glib::ParamSpecBoolean>() {
+            (!b.default_value()).to_value()
+        } else if pspec.value_type() == String::static_type() {
+            match name {
+                "model" => "/some/bundle.fcb",
+                "identity" => "generic",
+                _ => "takeo",
+            }
+            .to_value()
+        } else if name == "overlay" {
+            facecompose::facecompose::Overlay::Mesh.to_value()
+        } else {
+            panic!("no test value for property {name}");
+        };
+        fc.set_property_from_value(name, &value);
+        let back = fc.property_value(name);
+        assert_eq!(
+            format!("{back:?}"),
+            format!("{value:?}"),
+            "property {name} reads back what was set"
+        );
+        checked += 1;
+    }
+    assert!(checked >= 20, "{checked} properties checked");
 }

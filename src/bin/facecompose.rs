@@ -112,6 +112,22 @@ enum Command {
 
 #[derive(Subcommand)]
 enum Eval {
+    /// Run a video through the element and measure what it drew: re-tracking of the
+    /// output, plausibility of the synthesized shapes, each component's move, flicker,
+    /// seams.
+    Composition {
+        bundle: PathBuf,
+        video: PathBuf,
+        /// An element property, `name=value` (repeatable).
+        #[arg(long = "set", value_name = "NAME=VALUE")]
+        properties: Vec<String>,
+        /// A folder of annotated faces (`.pts`): the plausibility bound is their 99th
+        /// percentile (default: the generic shape model's 99 % chi-square point).
+        #[arg(long)]
+        faces: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Track every frame of a video as the element does; score frames with ground truth.
     Video {
         bundle: PathBuf,
@@ -960,6 +976,59 @@ fn run() -> Result<()> {
                 regress,
                 json,
             )
+        }
+        Command::Eval {
+            what:
+                Eval::Composition {
+                    bundle,
+                    video,
+                    properties,
+                    faces,
+                    json,
+                },
+        } => {
+            let b = Bundle::load(&bundle)?;
+            let r = facecompose::trainer::composition::eval_composition(
+                &b,
+                &bundle,
+                &video,
+                &properties,
+                faces.as_deref(),
+            )
+            .map_err(anyhow::Error::msg)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+                return Ok(());
+            }
+            println!(
+                "{} frames, {} with a face; plausibility bound D² {:.1} ({}): tracked beyond {:.1} %, synthesized beyond {:.1} %; the element's bound moved {:.1} % of the frames (kept {:.3} on average)",
+                r.frames,
+                r.tracked,
+                r.plausibility_bound,
+                r.bound_source,
+                100.0 * r.tracked_beyond,
+                100.0 * r.synthesized_beyond,
+                100.0 * r.bounded_frames,
+                r.kept_mean
+            );
+            println!(
+                "  re-tracked {} frames: input against the tracked landmarks NME {:.4}, output against the synthesized {:.4} (excess {:+.4})",
+                r.retracked_frames, r.retrack_input_nme, r.retrack_output_nme, r.retrack_excess
+            );
+            let moves: Vec<String> = r
+                .component_move
+                .iter()
+                .map(|(c, m)| format!("{c} {m:.3}"))
+                .collect();
+            println!(
+                "  moved toward the donors (inter-ocular distances): {}",
+                moves.join(", ")
+            );
+            println!(
+                "  flicker over the face: input {:.2}, output {:.2} grey levels; seams (gradient excess): ring {:+.2}, face outline {:+.2}",
+                r.flicker_input, r.flicker_output, r.seam_ring, r.seam_outline
+            );
+            Ok(())
         }
         Command::Eval {
             what:

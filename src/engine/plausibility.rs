@@ -108,12 +108,15 @@ impl Plausibility {
         if tracked.len() != synthesized.len() {
             return 1.0;
         }
+        // A relative margin, so that a composition equal to the tracked shape but for
+        // rounding is not taken to be beyond it.
+        const MARGIN: f32 = 1.0 + 1e-4;
         let ds = self.distance2(synthesized);
-        if ds <= self.limit {
+        if ds <= self.limit * MARGIN {
             return 1.0;
         }
         let limit = self.limit.max(self.distance2(tracked));
-        if ds <= limit {
+        if ds <= limit * MARGIN {
             return 1.0;
         }
         // D² along the line from the tracked shape is close to a quadratic with its

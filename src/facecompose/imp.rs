@@ -604,6 +604,10 @@ impl ObjectImpl for FaceCompose {
                             t.detection_interval_ms =
                                 value.get().unwrap_or(DEFAULT_DETECTION_INTERVAL_MS)
                         }
+                        "redetection-interval" => {
+                            t.redetection_interval_ms =
+                                value.get().unwrap_or(DEFAULT_REDETECTION_INTERVAL_MS)
+                        }
                         "loss-threshold" => {
                             t.loss_threshold = value.get().unwrap_or(DEFAULT_LOSS_THRESHOLD)
                         }

@@ -1,6 +1,7 @@
 //! The trainer's parts beyond the engine: the manifest and its images, the pictures of
 //! `render`, and the shape-model evaluation.
 
+pub mod composition;
 pub mod enrol;
 pub mod eval;
 pub mod manifest;

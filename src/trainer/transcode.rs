@@ -8,10 +8,11 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
+use gst::glib;
 use gst::prelude::*;
 use serde::Serialize;
 
-use super::video::{appsink_pipeline, bus_error};
+use super::video::{appsink_pipeline, bus_error, next_sample};
 
 /// What a transcode measured.
 #[derive(Clone, Debug, Serialize)]
@@ -51,8 +52,79 @@ fn probe_size(input: &Path) -> Result<(u32, u32), String> {
     Ok((info.width(), info.height()))
 }
 
-/// Runs `input` through `facecompose` with `properties` (`name=value` as gst-launch
-/// takes them) into the H.264 MP4 `output`, and into `side_by_side` when given.
+/// Sets `pipeline` playing; when it cannot start, the error it posted (the element's,
+/// naming what to fix), with the pipeline stopped again so that no element is left to be
+/// disposed of while not stopped.
+fn play(pipeline: &gst::Pipeline) -> Result<(), String> {
+    if pipeline.set_state(gst::State::Playing).is_ok() {
+        return Ok(());
+    }
+    let error = bus_error(pipeline).unwrap_or_else(|| "cannot start the pipeline".into());
+    let _ = pipeline.set_state(gst::State::Null);
+    Err(error)
+}
+
+/// Sets `properties` (`name=value`, as `--set` gives them) on `element` through the
+/// property API, so that a value is never read as pipeline syntax: a string property
+/// takes the text after `=` as it is (empty included), others parse it as their type. An
+/// unknown, read-only or unparsable property, or a value out of its range, is an error
+/// that names the valid choice.
+pub fn set_properties(element: &gst::Element, properties: &[String]) -> Result<(), String> {
+    for p in properties {
+        let (name, value) = p
+            .split_once('=')
+            .ok_or_else(|| format!("'{p}': give a property as NAME=VALUE"))?;
+        let name = name.trim();
+        let pspec = element.find_property(name).ok_or_else(|| {
+            let writable: Vec<String> = element
+                .list_properties()
+                .iter()
+                .filter(|s| s.flags().contains(glib::ParamFlags::WRITABLE))
+                .filter(|s| s.owner_type() == element.type_())
+                .map(|s| s.name().to_string())
+                .collect();
+            format!(
+                "facecompose has no property '{name}' (it has {})",
+                writable.join(", ")
+            )
+        })?;
+        if !pspec.flags().contains(glib::ParamFlags::WRITABLE) {
+            return Err(format!("property '{name}' is read-only"));
+        }
+        let v = if pspec.value_type() == String::static_type() {
+            value.to_value()
+        } else {
+            <glib::Value as gst::prelude::GstValueExt>::deserialize_with_pspec(value, &pspec)
+                .map_err(|_| {
+                    format!(
+                        "'{value}' is not a value of property '{name}' ({})",
+                        pspec.value_type().name()
+                    )
+                })?
+        };
+        let range = |lo: f64, hi: f64, x: f64| {
+            if (lo..=hi).contains(&x) {
+                Ok(())
+            } else {
+                Err(format!("{name}={value} is out of range: {lo} to {hi}"))
+            }
+        };
+        if let Some(d) = pspec.downcast_ref::<glib::ParamSpecDouble>() {
+            range(d.minimum(), d.maximum(), v.get::<f64>().unwrap_or(f64::NAN))?;
+        } else if let Some(u) = pspec.downcast_ref::<glib::ParamSpecUInt>() {
+            range(
+                u.minimum() as f64,
+                u.maximum() as f64,
+                v.get::<u32>().map_or(f64::NAN, f64::from),
+            )?;
+        }
+        element.set_property_from_value(name, &v);
+    }
+    Ok(())
+}
+
+/// Runs `input` through `facecompose` with `properties` (`name=value`, set through the
+/// property API) into the H.264 MP4 `output`, and into `side_by_side` when given.
 pub fn transcode(
     input: &Path,
     output: &Path,
@@ -62,11 +134,10 @@ pub fn transcode(
     gst::init().map_err(|e| e.to_string())?;
     crate::plugin_register_static().map_err(|e| format!("cannot register the element: {e}"))?;
     let (width, height) = probe_size(input)?;
-    let props = properties.join(" ");
     let encode = "videoconvert ! x264enc speed-preset=veryfast tune=zerolatency ! mp4mux";
     let mut desc = format!(
         "filesrc location={} ! decodebin ! videoconvert ! tee name=input \
-         input. ! queue ! facecompose name=fc {props} ! tee name=output \
+         input. ! queue ! facecompose name=fc ! tee name=output \
          output. ! queue ! {encode} ! filesink location={}",
         quote(input),
         quote(output)
@@ -85,6 +156,7 @@ pub fn transcode(
     let fc = pipeline
         .by_name("fc")
         .ok_or("no facecompose in the pipeline")?;
+    set_properties(&fc, properties)?;
     let frames = Arc::new(AtomicU64::new(0));
     let tracked = Arc::new(AtomicU64::new(0));
     let times = Arc::new(Mutex::new(Vec::<f64>::new()));
@@ -124,9 +196,7 @@ pub fn transcode(
         );
     }
     let start = Instant::now();
-    pipeline
-        .set_state(gst::State::Playing)
-        .map_err(|_| bus_error(&pipeline).unwrap_or_else(|| "cannot start the pipeline".into()))?;
+    play(&pipeline)?;
     let bus = pipeline.bus().ok_or("no bus")?;
     let mut failure = None;
     for msg in bus.iter_timed(gst::ClockTime::NONE) {
@@ -178,26 +248,32 @@ type FramePair = (
     Option<gst::Structure>,
 );
 
-/// Frame pairs (input, output) of `input` run through `facecompose` with `properties`,
-/// for the frames whose index is in `frames`, with the output's face meta parameters.
-fn collect_pairs(
+/// Runs `input` through `facecompose` with `properties` as raw video of `format` (`RGB`,
+/// `GRAY8`, …), handing each frame's index and its input and output samples to `f` until
+/// it returns false or the stream ends; returns the frames handed over. Input that does
+/// not decode is an error, not a wait.
+pub fn for_each_pair(
     input: &Path,
-    frames: &[u64],
+    format: &str,
     properties: &[String],
-) -> Result<Vec<FramePair>, String> {
+    mut f: impl FnMut(u64, &gst::Sample, &gst::Sample) -> bool,
+) -> Result<u64, String> {
     gst::init().map_err(|e| e.to_string())?;
     crate::plugin_register_static().map_err(|e| format!("cannot register the element: {e}"))?;
     let desc = format!(
-        "filesrc location={} ! decodebin ! videoconvert ! video/x-raw,format=RGB ! tee name=t \
-         t. ! queue ! appsink name=in sync=false \
-         t. ! queue ! facecompose {} ! appsink name=out sync=false",
+        "filesrc location={} ! decodebin ! videoconvert ! video/x-raw,format={format} ! \
+         tee name=t t. ! queue ! appsink name=in sync=false \
+         t. ! queue ! facecompose name=fc ! appsink name=out sync=false",
         quote(input),
-        properties.join(" ")
     );
     let pipeline = gst::parse::launch(&desc)
         .map_err(|e| format!("cannot build the pipeline: {e}"))?
         .downcast::<gst::Pipeline>()
         .map_err(|_| "not a pipeline".to_string())?;
+    let fc = pipeline
+        .by_name("fc")
+        .ok_or("no facecompose in the pipeline")?;
+    set_properties(&fc, properties)?;
     let sink = |name: &str| {
         pipeline
             .by_name(name)
@@ -205,9 +281,43 @@ fn collect_pairs(
             .ok_or_else(|| format!("no appsink {name}"))
     };
     let (sin, sout) = (sink("in")?, sink("out")?);
-    pipeline
-        .set_state(gst::State::Playing)
-        .map_err(|_| bus_error(&pipeline).unwrap_or_else(|| "cannot start the pipeline".into()))?;
+    play(&pipeline)?;
+    let mut index = 0;
+    let result = loop {
+        let pair =
+            next_sample(&pipeline, &sin).and_then(|a| Ok(a.zip(next_sample(&pipeline, &sout)?)));
+        match pair {
+            Ok(Some((a, b))) => {
+                let more = f(index, &a, &b);
+                index += 1;
+                if !more {
+                    break Ok(index);
+                }
+            }
+            Ok(None) => break Ok(index),
+            Err(e) => break Err(format!("{}: {e}", input.display())),
+        }
+    };
+    let _ = pipeline.set_state(gst::State::Null);
+    result
+}
+
+/// The face meta parameter of an output buffer, when a face was tracked.
+pub fn face_meta(sample: &gst::Sample) -> Option<gst::Structure> {
+    sample.buffer().and_then(|buf| {
+        buf.iter_meta::<gst_video::VideoRegionOfInterestMeta>()
+            .find(|m| m.roi_type() == "face")
+            .and_then(|m| m.param("facecompose").map(|p| p.to_owned()))
+    })
+}
+
+/// Frame pairs (input, output) of `input` run through `facecompose` with `properties`,
+/// for the frames whose index is in `frames`, with the output's face meta parameters.
+fn collect_pairs(
+    input: &Path,
+    frames: &[u64],
+    properties: &[String],
+) -> Result<Vec<FramePair>, String> {
     let last = frames.iter().copied().max().unwrap_or(0);
     let to_image = |s: &gst::Sample| -> Option<image::RgbImage> {
         let info = gst_video::VideoInfo::from_caps(s.caps()?).ok()?;
@@ -221,30 +331,19 @@ fn collect_pairs(
         Some(img)
     };
     let mut out = Vec::new();
-    for index in 0..=last {
-        let (Ok(a), Ok(b)) = (sin.pull_sample(), sout.pull_sample()) else {
-            break;
-        };
-        if frames.contains(&index) {
-            let meta = b.buffer().and_then(|buf| {
-                buf.iter_meta::<gst_video::VideoRegionOfInterestMeta>()
-                    .find(|m| m.roi_type() == "face")
-                    .and_then(|m| m.param("facecompose").map(|p| p.to_owned()))
-            });
-            if let (Some(ia), Some(ib)) = (to_image(&a), to_image(&b)) {
-                out.push((index, ia, ib, meta));
-            }
+    for_each_pair(input, "RGB", properties, |index, a, b| {
+        if frames.contains(&index)
+            && let (Some(ia), Some(ib)) = (to_image(a), to_image(b))
+        {
+            out.push((index, ia, ib, face_meta(b)));
         }
-    }
-    let failure = bus_error(&pipeline);
-    let _ = pipeline.set_state(gst::State::Null);
-    if let Some(f) = failure {
-        return Err(f);
-    }
+        index < last
+    })?;
     Ok(out)
 }
 
-fn meta_points(meta: &gst::StructureRef, field: &str) -> Vec<glam::Vec2> {
+/// Points `field` (a flat x, y array) of a face meta parameter.
+pub fn meta_points(meta: &gst::StructureRef, field: &str) -> Vec<glam::Vec2> {
     let v: Vec<f32> = meta
         .get::<gst::Array>(field)
         .map(|a| {

@@ -209,6 +209,26 @@ pub fn appsink_pipeline(description: &str) -> Result<(gst::Pipeline, gst_app::Ap
     Ok((pipeline, sink))
 }
 
+/// The next sample of `sink`, waiting a little at a time: `None` at the end of the
+/// stream, the bus's error when the pipeline failed (input that does not decode posts an
+/// error and never reaches the end of the stream).
+pub fn next_sample(
+    pipeline: &gst::Pipeline,
+    sink: &gst_app::AppSink,
+) -> Result<Option<gst::Sample>, String> {
+    loop {
+        if let Some(s) = sink.try_pull_sample(gst::ClockTime::from_mseconds(100)) {
+            return Ok(Some(s));
+        }
+        if sink.is_eos() {
+            return Ok(None);
+        }
+        if let Some(e) = bus_error(pipeline) {
+            return Err(e);
+        }
+    }
+}
+
 /// The first error message on the pipeline's bus, if any.
 pub fn bus_error(pipeline: &gst::Pipeline) -> Option<String> {
     let bus = pipeline.bus()?;
@@ -266,19 +286,15 @@ fn decode(
         .map_err(|e| format!("cannot play {}: {e}", video.display()))?;
     let mut count = 0;
     let result = loop {
-        // Waiting a little at a time: input that does not decode posts an error and
-        // never reaches the end of the stream.
-        let Some(sample) = sink.try_pull_sample(gst::ClockTime::from_mseconds(100)) else {
-            if sink.is_eos() {
-                break Ok(());
-            }
-            if let Some(e) = bus_error(&pipeline) {
+        let sample = match next_sample(&pipeline, &sink) {
+            Ok(Some(s)) => s,
+            Ok(None) => break Ok(()),
+            Err(e) => {
                 break Err(format!(
                     "{}: cannot decode it as a video ({e})",
                     video.display()
                 ));
             }
-            continue;
         };
         let (Some(buffer), Some(caps)) = (sample.buffer(), sample.caps()) else {
             continue;
