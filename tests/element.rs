@@ -691,8 +691,8 @@ fn found_and_lost_messages() {
     }
 }
 
-/// A flushing seek is a discontinuity: the track is dropped (a `searching` message on
-/// the first frame after it) and the face found again.
+/// A flushing seek is a discontinuity: the track is dropped and the face found again,
+/// with a message on the first frame after it.
 #[test]
 fn a_flushing_seek_resets_the_track() {
     let data = require_data!();
@@ -733,12 +733,16 @@ fn a_flushing_seek_resets_the_track() {
         gst::ClockTime::from_seconds(60),
     )
     .unwrap();
+    // Not live (a file): the first frame after the seek waits for its own detection and
+    // is found anew at once, which the element says; a live pipeline says `searching`
+    // first.
     let after = states(&bus, "tracking", 10);
     assert_eq!(
         after.first().map(String::as_str),
-        Some("searching"),
+        Some("tracking"),
         "{after:?}"
     );
+    assert_eq!(after.len(), 1, "{after:?}");
     assert_eq!(
         after.last().map(String::as_str),
         Some("tracking"),
@@ -1066,4 +1070,71 @@ fn every_writable_property_reads_back() {
         checked += 1;
     }
     assert!(checked >= 20, "{checked} properties checked");
+}
+
+/// The `state` of the element's per-frame messages over a pipeline `launch` (its
+/// facecompose posting every frame), up to the end of the stream.
+fn states_of(pipeline: &gst::Pipeline) -> Vec<String> {
+    pipeline.set_state(gst::State::Playing).unwrap();
+    let bus = pipeline.bus().unwrap();
+    let mut states = Vec::new();
+    for m in bus.iter_timed(gst::ClockTime::from_seconds(60)) {
+        match m.view() {
+            gst::MessageView::Element(e) => {
+                if let Some(s) = e.structure().filter(|s| s.name() == "facecompose") {
+                    states.push(s.get::<String>("state").unwrap());
+                }
+            }
+            gst::MessageView::Eos(_) => break,
+            gst::MessageView::Error(e) => panic!("{}", e.error()),
+            _ => {}
+        }
+    }
+    pipeline.set_state(gst::State::Null).unwrap();
+    states
+}
+
+/// A file transcode (upstream not live) changes every frame a live run would: the face is
+/// tracked from the first frame, which waits for its detection; from a live source no
+/// frame waits, so the first frame passes before the face is found.
+#[test]
+fn offline_frames_wait_for_detection_and_live_ones_do_not() {
+    let data = require_data!();
+    common::init_gst();
+    let clip = common::talking_face(&data);
+    let offline = gst::parse::launch(&format!(
+        "filesrc location=\"{}\" ! decodebin ! videoconvert ! \
+         facecompose post-messages=true ! fakesink sync=false",
+        clip.display()
+    ))
+    .unwrap()
+    .downcast::<gst::Pipeline>()
+    .unwrap();
+    let states = states_of(&offline);
+    assert_eq!(states[0], "tracking", "not live: {:?}", &states[..5]);
+    assert!(states.iter().all(|s| s == "tracking"));
+
+    let (caps, buffers) = common::decode(&clip, "format=I420", 0, 10);
+    let live = gst::parse::launch(
+        "appsrc name=src is-live=true format=time ! facecompose post-messages=true ! \
+         fakesink sync=false",
+    )
+    .unwrap()
+    .downcast::<gst::Pipeline>()
+    .unwrap();
+    let src = live
+        .by_name("src")
+        .unwrap()
+        .downcast::<gst_app::AppSrc>()
+        .unwrap();
+    src.set_caps(Some(&caps));
+    for (k, mut b) in buffers.into_iter().enumerate() {
+        b.make_mut()
+            .set_pts(gst::ClockTime::from_mseconds(40 * k as u64));
+        src.push_buffer(b).unwrap();
+    }
+    src.end_of_stream().unwrap();
+    let states = states_of(&live);
+    assert_eq!(states.len(), 10);
+    assert_eq!(states[0], "searching", "live: {states:?}");
 }

@@ -830,6 +830,9 @@ fn compose(
         r.frames_per_second,
         r.element_ms_median
     );
+    if let Some(t) = r.first_tracked_seconds {
+        println!("first tracked frame at {t:.2} s");
+    }
     if let Some(s) = side_by_side {
         println!("side by side (input | output): {}", s.display());
     }

@@ -81,6 +81,20 @@ impl DetectionWorker {
         true
     }
 
+    /// Waits until a queued or running detection has finished (for pipelines that are
+    /// not live, where a frame may wait so that a transcode changes every frame a live
+    /// run would).
+    pub fn wait(&self) {
+        let mut slot = self.shared.slot.lock().unwrap_or_else(|e| e.into_inner());
+        while (slot.busy || slot.request.is_some()) && !slot.quit {
+            slot = self
+                .shared
+                .wake
+                .wait(slot)
+                .unwrap_or_else(|e| e.into_inner());
+        }
+    }
+
     /// The boxes of the last finished detection and its frame's time, once.
     pub fn take_result(&self) -> Option<(Vec<FaceBox>, f64)> {
         let mut slot = self.shared.slot.lock().unwrap_or_else(|e| e.into_inner());
@@ -125,6 +139,8 @@ fn run(shared: &Shared) {
         if !slot.quit && slot.generation == generation {
             slot.result = Some((faces, time));
         }
+        drop(slot);
+        shared.wake.notify_all();
     }
 }
 

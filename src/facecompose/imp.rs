@@ -348,6 +348,10 @@ struct State {
     /// The share of the composition the plausibility bound kept on the last frame.
     kept: f32,
     detection: DetectionWorker,
+    /// Whether upstream is live (asked on the first frame of a stream): where it is not
+    /// (a file transcode), a frame waits for its detection, so that the face is changed
+    /// from the first frame it is seen, as in a live run; where it is, no frame waits.
+    live: Option<bool>,
     /// Self-enrolment, while `enrol` is on with `identity=auto`.
     enrolment: Option<Enrolment>,
     enrolment_news: Option<EnrolmentNews>,
@@ -889,10 +893,17 @@ impl BaseTransformImpl for FaceCompose {
         };
         self.update(state)?;
         let new_stream = self.reset.swap(false, Ordering::SeqCst);
-        if new_stream || buf.flags().contains(gst::BufferFlags::DISCONT) {
+        let discontinuity = new_stream || buf.flags().contains(gst::BufferFlags::DISCONT);
+        if discontinuity {
             state.engine.tracker.reset();
             state.detection.clear();
             state.last_request = None;
+        }
+        if new_stream || state.live.is_none() {
+            let mut q = gst::query::Latency::new();
+            // A pipeline that does not answer is taken to be live: frames never wait.
+            let live = !self.obj().sink_pad().peer_query(&mut q) || q.result().0;
+            state.live = Some(live);
         }
         if new_stream && let Some(e) = state.enrolment.as_mut() {
             // A new stream or a seek: maybe someone else.
@@ -978,7 +989,9 @@ impl BaseTransformImpl for FaceCompose {
                     .build(),
             );
         }
-        let changed = (was == TrackState::Tracking) != tracking;
+        // After a discontinuity a face tracked at once (not live: found on this very
+        // frame) is found anew, and says so.
+        let changed = (was == TrackState::Tracking) != tracking || (discontinuity && tracking);
         if changed || state.tuning.post_messages {
             self.post(state, running_time);
         }
@@ -1138,13 +1151,18 @@ fn process(
             return TrackState::Searching;
         };
         let engine = &mut state.engine;
-        let boxes: Option<Vec<FaceBox>> = state.detection.take_result().map(|(b, _)| b);
+        let mut boxes: Option<Vec<FaceBox>> = state.detection.take_result().map(|(b, _)| b);
         if due {
             // While tracking, the drift check looks only around the face: it compares
             // the track with detections that overlap it (`Tracker::step` compares them).
             let crop = (!searching).then(|| face_region(engine.tracker.shape(), width, height));
             if state.detection.request(&view, crop, time) {
                 state.last_request = Some(time);
+                if state.live == Some(false) {
+                    // Not live: this frame waits for its own detection.
+                    state.detection.wait();
+                    boxes = state.detection.take_result().map(|(b, _)| b).or(boxes);
+                }
             }
         }
         let st = engine.tracker.step(&view, time, boxes.as_deref());
@@ -1367,6 +1385,7 @@ impl VideoFilterImpl for FaceCompose {
             pulled: 0,
             kept: 1.0,
             detection,
+            live: None,
             enrolment: None,
             enrolment_news: None,
             last_request: None,

@@ -39,7 +39,10 @@
 //!   a face is found or lost.
 //! - `detection-interval`, `redetection-interval`, `loss-threshold`, `smoothing`:
 //!   tracker tuning (while tracking, a detection every `redetection-interval` checks the
-//!   track for drift and re-acquires a track that left the face).
+//!   track for drift and re-acquires a track that left the face). Detection runs on a
+//!   thread of its own; where upstream is not live (a file transcode) the frame that
+//!   asked waits for it, so that a transcode changes every frame a live run would, and in
+//!   a live pipeline no frame waits.
 //! - `enrol` (off by default; with `identity=auto`): self-enrolment. While the generic
 //!   model tracks a person confidently, up to 60 varied frames of them are kept; their
 //!   AAM and component models are then trained on a low-priority thread and the new

@@ -20,6 +20,8 @@ pub struct TranscodeReport {
     pub frames: u64,
     pub tracked: u64,
     pub tracked_fraction: f64,
+    /// The timestamp (seconds) of the first frame with a tracked face.
+    pub first_tracked_seconds: Option<f64>,
     pub seconds: f64,
     pub frames_per_second: f64,
     /// Median time of the element per frame, milliseconds.
@@ -159,6 +161,7 @@ pub fn transcode(
     set_properties(&fc, properties)?;
     let frames = Arc::new(AtomicU64::new(0));
     let tracked = Arc::new(AtomicU64::new(0));
+    let first_tracked = Arc::new(Mutex::new(None::<f64>));
     let times = Arc::new(Mutex::new(Vec::<f64>::new()));
     let entered = Arc::new(Mutex::new(None::<Instant>));
     {
@@ -173,6 +176,7 @@ pub fn transcode(
     }
     {
         let (frames, tracked, times) = (frames.clone(), tracked.clone(), times.clone());
+        let first_tracked = first_tracked.clone();
         fc.static_pad("src").ok_or("no src pad")?.add_probe(
             gst::PadProbeType::BUFFER,
             move |_, info| {
@@ -189,6 +193,10 @@ pub fn transcode(
                         .any(|m| m.roi_type() == "face");
                     if face {
                         tracked.fetch_add(1, Ordering::Relaxed);
+                        let mut first = first_tracked.lock().unwrap_or_else(|e| e.into_inner());
+                        if first.is_none() {
+                            *first = buffer.pts().map(|t| t.nseconds() as f64 * 1e-9);
+                        }
                     }
                 }
                 gst::PadProbeReturn::Ok
@@ -231,6 +239,7 @@ pub fn transcode(
         } else {
             0.0
         },
+        first_tracked_seconds: *first_tracked.lock().unwrap_or_else(|e| e.into_inner()),
         seconds,
         frames_per_second: frames as f64 / seconds.max(1e-9),
         element_ms_median: t.get(t.len() / 2).copied().unwrap_or(0.0),
