@@ -224,9 +224,9 @@ fn real_faces_lie_within_the_plausibility_bound() {
         p.limit()
     );
     assert!(d2.len() > 500);
-    // 2.7 % measured: the χ² bound sits near the real faces' 97th percentile.
+    // The bound is the real faces' 99th percentile, near enough: at most 2 % beyond.
     assert!(
-        beyond * 20 <= d2.len(),
+        beyond * 50 <= d2.len(),
         "{beyond} of {} real faces beyond the bound",
         d2.len()
     );

@@ -122,7 +122,7 @@ enum Eval {
         #[arg(long = "set", value_name = "NAME=VALUE")]
         properties: Vec<String>,
         /// A folder of annotated faces (`.pts`): the plausibility bound is their 99th
-        /// percentile (default: the generic shape model's 99 % chi-square point).
+        /// percentile (default: the generic shape model's 99.9 % chi-square point).
         #[arg(long)]
         faces: Option<PathBuf>,
         #[arg(long)]

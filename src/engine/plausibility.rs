@@ -16,13 +16,17 @@ use super::model::Bundle;
 use super::shape::Similarity;
 
 /// The share of a Gaussian shape model's faces inside the bound, and the standard normal
-/// quantile of that share.
-pub const PLAUSIBLE_SHARE: f64 = 0.99;
-const PLAUSIBLE_Z: f64 = 2.326_347_9;
+/// quantile of that share. Real faces are heavier-tailed than the model's Gaussian: with
+/// the default bundle (31 eigen-shapes) this point, 61.1, is where the 99th percentile of
+/// the held-out faces of faces68/test lies (62.2; its 99 % point, 52.2, left 2.7 % of them
+/// beyond and moved half of the webcam clip's default compositions).
+pub const PLAUSIBLE_SHARE: f64 = 0.999;
+const PLAUSIBLE_Z: f64 = 3.090_232_3;
 
 /// The [`PLAUSIBLE_SHARE`] quantile of the χ² distribution with `k` degrees of freedom
 /// (Wilson–Hilferty: `(χ²/k)^(1/3)` is close to normal with mean `1 − 2/(9k)` and
-/// variance `2/(9k)`; within 0.2 % of the exact quantile for k ≥ 5).
+/// variance `2/(9k)`; above the exact quantile by 0.6 % for k = 10, 0.3 % for k = 20,
+/// 0.2 % for k = 31).
 pub fn chi_square_quantile(k: usize) -> f64 {
     let k = k.max(1) as f64;
     let v = 2.0 / (9.0 * k);
@@ -146,13 +150,13 @@ impl Plausibility {
 mod tests {
     use super::*;
 
-    /// Against tabulated 99 % points of χ².
+    /// Against tabulated 99.9 % points of χ².
     #[test]
     fn chi_square_quantiles() {
-        for (k, table) in [(5, 15.086), (10, 23.209), (31, 52.191), (40, 63.691)] {
+        for (k, table) in [(10, 29.588), (20, 45.315), (31, 61.098), (40, 73.402)] {
             let q = chi_square_quantile(k);
             assert!(
-                (q - table).abs() / table < 0.003,
+                (q - table).abs() / table < 0.007,
                 "k {k}: {q} against {table}"
             );
         }

@@ -32,7 +32,7 @@
 //! - `strength`, and `left-eye-strength` … `bare-face-strength`: blend of tracked (0) and
 //!   synthesized (1) geometry, overall and per component, from −1 (away from the donor)
 //!   to 2 (the difference exaggerated). Whatever the strength, a composition beyond the
-//!   plausibility bound (the generic shape model's Mahalanobis distance at its 99 % χ²
+//!   plausibility bound (the generic shape model's Mahalanobis distance at its 99.9 % χ²
 //!   point) is moved back toward the tracked shape until it is inside.
 //! - `overlay`: `none`, `tracked`, `synthesized` (landmarks), `mesh`.
 //! - `post-messages`: post a `facecompose` element message on every frame, not only when

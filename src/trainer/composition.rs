@@ -7,7 +7,7 @@
 //! - how plausible the synthesized shapes are against the tracked ones: the share of
 //!   each beyond a bound on the squared Mahalanobis distance in the generic shape model
 //!   (the 99th percentile of real faces' when a folder of annotated faces is given, the
-//!   model's 99 % χ² point otherwise);
+//!   model's 99.9 % χ² point otherwise);
 //! - how far each component moved toward its donor (inter-ocular distances);
 //! - frame-to-frame flicker over the face, output against input (grey levels);
 //! - seams: the excess of the output's gradient over the input's in a band along the
@@ -212,7 +212,7 @@ pub fn eval_composition(
         ),
         None => (
             plausibility.limit() as f64,
-            "the generic shape model's 99 % chi-square point".to_string(),
+            "the generic shape model's 99.9 % chi-square point".to_string(),
         ),
     };
     let mut props = vec![format!("model={}", bundle_path.display())];
