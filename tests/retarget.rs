@@ -280,6 +280,20 @@ fn a_turned_donor_composes_without_skew() {
     assert!(photo_turn.abs() > 0.07, "the photo is turned: {photo_turn}");
 }
 
+/// Every component from a different, far-apart donor: a mix beyond the plausibility
+/// bound.
+const WILD_MIX: [&str; 5] = [
+    "big-eyes",
+    "einstein",
+    "long-nose",
+    "wide-mouth",
+    "round-face",
+];
+
+fn donors(names: [&str; 5]) -> Donors {
+    names.map(|d| Some(d.to_string()))
+}
+
 /// A composition inside the plausibility bound is eqs. 7–8 as they are; one beyond it
 /// (every component from a different extreme donor) is moved back along the line to the
 /// tracked shape until it is at the bound.
@@ -292,19 +306,12 @@ fn the_plausibility_bound_keeps_compositions_faces() {
     let q = Similarity::new(150.0, 0.05, 320.0, 240.0);
     let tracked = q.apply_all(&franck.mean_shape);
     let mut out = Vec::new();
-    let mild: Donors = ["takeo", "takeo", "breakingbad", "lenna", ""].map(|d| Some(d.to_string()));
+    let mild = donors(["takeo", "takeo", "breakingbad", "lenna", ""]);
     let mut r = Retargeter::new(&b, "franck", &mild).unwrap();
     r.retarget(&tracked, false, &mut out);
     assert_eq!(r.kept(), 1.0);
     assert!(p.distance2(&out) <= p.limit());
-    let wild: Donors = [
-        "big-eyes",
-        "einstein",
-        "long-nose",
-        "wide-mouth",
-        "round-face",
-    ]
-    .map(|d| Some(d.to_string()));
+    let wild = donors(WILD_MIX);
     let mut r = Retargeter::new(&b, "franck", &wild).unwrap();
     r.retarget(&tracked, false, &mut out);
     let kept = r.kept();
@@ -336,8 +343,8 @@ fn strength_exaggerates_within_the_bound() {
     let person = &b.identity("takeo").unwrap().mean_shape;
     let tracked = Similarity::new(150.0, 0.0, 320.0, 240.0).apply_all(person);
     // takeo tracked as franck: eq. 7's ΔF is takeo's face against franck's mean.
-    let donors: Donors = [None, None, Some("breakingbad"), None, None].map(|d| d.map(String::from));
-    let mut r = Retargeter::new(&b, "franck", &donors).unwrap();
+    let nose: Donors = [None, None, Some("breakingbad"), None, None].map(|d| d.map(String::from));
+    let mut r = Retargeter::new(&b, "franck", &nose).unwrap();
     let mut full = Vec::new();
     r.retarget(&tracked, false, &mut full);
     assert_eq!(r.kept(), 1.0);
@@ -357,14 +364,7 @@ fn strength_exaggerates_within_the_bound() {
         let err = max_distance(&out, &expected);
         assert!(err < 1e-2, "strength {overall}: {err} px from the line");
     }
-    let wild: Donors = [
-        "big-eyes",
-        "einstein",
-        "long-nose",
-        "wide-mouth",
-        "round-face",
-    ]
-    .map(|d| Some(d.to_string()));
+    let wild = donors(WILD_MIX);
     let mut r = Retargeter::new(&b, "franck", &wild).unwrap();
     r.set_strength(Strength {
         overall: 2.0,

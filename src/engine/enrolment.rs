@@ -194,9 +194,9 @@ fn lock(m: &Mutex<Slot>) -> std::sync::MutexGuard<'_, Slot> {
 }
 
 impl Enrolment {
-    /// Self-enrolment of new persons into `bundle`; their identities are named `prefix`,
-    /// then `prefix-2`, … (a name the bundle does not have). Starts the training thread
-    /// and sizes every buffer collection needs.
+    /// Self-enrolment of new persons into `bundle`; their identities are named
+    /// `enrolled`, then `enrolled-2`, … (names the bundle does not have). Starts the
+    /// training thread and sizes every buffer collection needs.
     pub fn new(bundle: Arc<Bundle>, options: EnrolmentOptions) -> std::io::Result<Enrolment> {
         let shared = Arc::new(Shared {
             slot: Mutex::new(Slot::default()),
@@ -397,7 +397,6 @@ impl Enrolment {
         }
         let fit = tracker.fit();
         let scheme = &self.bundle.scheme;
-
         if tracker.confidence() < self.options.min_confidence
             || fit.residual > MAX_RESIDUAL
             || fit.shape.len() != scheme.n_points
@@ -414,7 +413,6 @@ impl Enrolment {
         let distinct = self.normalized[..self.count].iter().all(|k| {
             normalized_distance(&self.candidate, k, eyes) as f32 >= self.options.min_variety
         });
-
         if !distinct {
             return false;
         }

@@ -403,9 +403,10 @@ impl Tracker {
         &self.smoother.value
     }
 
-    /// Tracks from now on with `fitter`, the AAM of a person just enrolled (named `name`;
-    /// one enrolled at a time: it replaces the last one), from the current shape. With
-    /// `auto`, later acquisitions let it compete with the bundle's identities.
+    /// Takes `fitter`, the AAM of a person just enrolled (named `name`; one enrolled at a
+    /// time: it replaces the last one), as the current identity from the current shape:
+    /// it scores the regressor's track (and fits it, where the bundle has no regressor).
+    /// With `auto`, later acquisitions try it first.
     pub fn adopt(&mut self, name: &str, fitter: Arc<Fitter>) {
         self.forget();
         self.fitters.push((name.to_string(), fitter.clone()));
@@ -634,7 +635,7 @@ impl Tracker {
         // from another markup (`franck`'s from the FGNet points, converted): its track
         // and the regressor's shape differ by 0.06 inter-ocular distances on average on
         // the talking face though both are right, so it has the pose check only.
-        if (self.fitters[self.current].0 != GENERIC && self.enrolled != Some(self.current))
+        if !self.regressor_tracks()
             || !self.regress(frame, &p)
             || self.regressed.len() != self.fit.shape.len()
         {

@@ -223,16 +223,30 @@ impl Engine {
         names: &Names,
         tuning: &Tuning,
     ) -> Result<Vec<(String, Retargeter)>, String> {
-        let donors: Donors = names.donors.clone().map(|d| (!d.is_empty()).then_some(d));
         let mut retargeters = Vec::new();
         for id in std::iter::once(&bundle.generic).chain(&bundle.identities) {
             if id.aam.is_some() {
-                let mut r = Retargeter::new(bundle, &id.name, &donors)?;
-                r.set_strength(strength(tuning));
-                retargeters.push((id.name.clone(), r));
+                retargeters.push((
+                    id.name.clone(),
+                    Engine::retargeter(bundle, &id.name, names, tuning)?,
+                ));
             }
         }
         Ok(retargeters)
+    }
+
+    /// The retargeter of `tracked` (an identity of `bundle`) to the donors of `names`, at
+    /// the strength of `tuning`.
+    fn retargeter(
+        bundle: &Bundle,
+        tracked: &str,
+        names: &Names,
+        tuning: &Tuning,
+    ) -> Result<Retargeter, String> {
+        let donors: Donors = names.donors.clone().map(|d| (!d.is_empty()).then_some(d));
+        let mut r = Retargeter::new(bundle, tracked, &donors)?;
+        r.set_strength(strength(tuning));
+        Ok(r)
     }
 
     /// Takes on new names: new donors keep the track; a new identity starts a new
@@ -294,13 +308,7 @@ impl Engine {
         bundle: &Bundle,
         tuning: &Tuning,
     ) -> Result<(), String> {
-        let donors: Donors = self
-            .names
-            .donors
-            .clone()
-            .map(|d| (!d.is_empty()).then_some(d));
-        let mut r = Retargeter::new(bundle, name, &donors)?;
-        r.set_strength(strength(tuning));
+        let r = Engine::retargeter(bundle, name, &self.names, tuning)?;
         let old = self.enrolled.as_ref().map(|(n, _)| n.clone());
         self.retargeters
             .retain(|(n, _)| n != name && Some(n) != old.as_ref());
@@ -315,21 +323,6 @@ impl Engine {
         }
         self.tracker.forget();
     }
-}
-
-/// What self-enrolment reports on the bus, from the streaming thread.
-#[derive(Debug)]
-enum EnrolmentNews {
-    Training {
-        frames: usize,
-    },
-    Enrolled {
-        identity: String,
-        frames: usize,
-        seconds: f64,
-    },
-    Failed(String),
-    NewPerson,
 }
 
 /// Per-stream state, made in `set_info`.
@@ -354,7 +347,8 @@ struct State {
     live: Option<bool>,
     /// Self-enrolment, while `enrol` is on with `identity=auto`.
     enrolment: Option<Enrolment>,
-    enrolment_news: Option<EnrolmentNews>,
+    /// What self-enrolment did on this frame (already acted on), to post.
+    enrolment_news: Option<EnrolmentEvent>,
     last_request: Option<f64>,
     last_state: TrackState,
     frames: u64,
@@ -756,28 +750,27 @@ impl FaceCompose {
 impl FaceCompose {
     /// Posts what self-enrolment did: a `facecompose-enrolment` element message, and a
     /// warning when training failed.
-    fn post_enrolment(&self, news: EnrolmentNews) {
+    fn post_enrolment(&self, news: EnrolmentEvent) {
         let b = gst::Structure::builder("facecompose-enrolment");
         let s = match news {
-            EnrolmentNews::Training { frames } => {
+            EnrolmentEvent::Training { frames } => {
                 b.field("event", "training").field("frames", frames as u32)
             }
-            EnrolmentNews::Enrolled {
-                identity,
-                frames,
-                seconds,
-            } => {
+            EnrolmentEvent::Enrolled(done) => {
                 gst::info!(
                     CAT,
                     imp = self,
-                    "enrolled '{identity}' from {frames} frames in {seconds:.2} s"
+                    "enrolled '{}' from {} frames in {:.2} s",
+                    done.name,
+                    done.frames,
+                    done.seconds
                 );
                 b.field("event", "enrolled")
-                    .field("identity", identity)
-                    .field("frames", frames as u32)
-                    .field("seconds", seconds)
+                    .field("identity", done.name)
+                    .field("frames", done.frames as u32)
+                    .field("seconds", done.seconds)
             }
-            EnrolmentNews::Failed(reason) => {
+            EnrolmentEvent::Failed(reason) => {
                 gst::element_imp_warning!(
                     self,
                     gst::LibraryError::Failed,
@@ -785,7 +778,7 @@ impl FaceCompose {
                 );
                 b.field("event", "failed").field("reason", reason)
             }
-            EnrolmentNews::NewPerson => b.field("event", "new-person"),
+            EnrolmentEvent::NewPerson => b.field("event", "new-person"),
         }
         .build();
         let _ = self
@@ -1169,23 +1162,20 @@ fn process(
         if let Some(e) = state.enrolment.as_mut()
             && let Some(event) = e.observe(&engine.tracker, &view, time)
         {
+            // Acted on here, posted by the caller.
             state.enrolment_news = Some(match event {
-                EnrolmentEvent::Training { frames } => EnrolmentNews::Training { frames },
                 EnrolmentEvent::Enrolled(done) => {
-                    match engine.adopt(&done.name, done.bundle, done.fitter, &state.tuning) {
-                        Ok(()) => EnrolmentNews::Enrolled {
-                            identity: done.name,
-                            frames: done.frames,
-                            seconds: done.seconds,
-                        },
-                        Err(e) => EnrolmentNews::Failed(e),
+                    let (bundle, fitter) = (done.bundle.clone(), done.fitter.clone());
+                    match engine.adopt(&done.name, bundle, fitter, &state.tuning) {
+                        Ok(()) => EnrolmentEvent::Enrolled(done),
+                        Err(e) => EnrolmentEvent::Failed(e),
                     }
                 }
-                EnrolmentEvent::Failed(e) => EnrolmentNews::Failed(e),
                 EnrolmentEvent::NewPerson => {
                     engine.forget_enrolled();
-                    EnrolmentNews::NewPerson
+                    EnrolmentEvent::NewPerson
                 }
+                other => other,
             });
         }
         st
