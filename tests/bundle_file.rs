@@ -72,6 +72,54 @@ fn save_and_load_through_a_file() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `model=` names any path a user types: a device, a FIFO, a directory, a huge or padded
+/// file are refused at once, without reading them whole (a character device reads
+/// forever, opening a FIFO blocks).
+#[test]
+fn only_a_bundle_file_is_read() {
+    let dir = std::env::temp_dir().join(format!("facecompose-nonfile-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let refused = |path: &std::path::Path, what: &str| {
+        let start = std::time::Instant::now();
+        let e = Bundle::load(path).unwrap_err().to_string();
+        assert!(e.contains(what), "{}: {e}", path.display());
+        // Refused without reading: far below the seconds /dev/zero takes to fill memory.
+        assert!(start.elapsed().as_secs() < 5, "{}", path.display());
+    };
+    refused(std::path::Path::new("/dev/zero"), "not a regular file");
+    refused(&dir, "not a regular file");
+    let fifo = dir.join("fifo");
+    let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+    if made.is_ok_and(|s| s.success()) {
+        refused(&fifo, "not a regular file");
+    } else {
+        eprintln!("no mkfifo here: the FIFO case is not run");
+    }
+    // A sparse file past the size limit: refused by its size, nothing read.
+    let huge = dir.join("huge.fcb");
+    let f = std::fs::File::create(&huge).unwrap();
+    f.set_len(facecompose::engine::bundle::MAX_FILE_BYTES + 1)
+        .unwrap();
+    refused(&huge, "larger than any bundle");
+    // Under the limit but no bundle: refused by its first 8 bytes.
+    let big = dir.join("big.fcb");
+    let f = std::fs::File::create(&big).unwrap();
+    f.set_len(facecompose::engine::bundle::MAX_FILE_BYTES / 2)
+        .unwrap();
+    refused(&big, "not a facecompose bundle");
+    std::fs::write(dir.join("text.fcb"), "scheme = \"ibug68\"\n").unwrap();
+    refused(&dir.join("text.fcb"), "not a facecompose bundle");
+    // A real bundle with bytes after it: its header does not account for them.
+    let mut bytes = small_bundle().to_bytes();
+    bytes.extend_from_slice(&[0; 1000]);
+    std::fs::write(dir.join("padded.fcb"), &bytes).unwrap();
+    refused(&dir.join("padded.fcb"), "truncated or padded");
+    bytes.truncate(bytes.len() - 2000);
+    std::fs::write(dir.join("cut.fcb"), &bytes).unwrap();
+    refused(&dir.join("cut.fcb"), "truncated or padded");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn truncations_and_bit_flips_are_errors_not_panics() {
     let bytes = small_bundle().to_bytes();

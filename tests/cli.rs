@@ -191,6 +191,105 @@ fn errors_say_what_to_fix() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Runs a command that must end within `seconds` (killed and failed otherwise).
+fn run_within(args: &[&str], seconds: u64) -> Output {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_facecompose"))
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("the binary runs");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(seconds);
+    while child.try_wait().expect("wait").is_none() {
+        if std::time::Instant::now() > deadline {
+            child.kill().ok();
+            panic!("{args:?} still running after {seconds} s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    child.wait_with_output().expect("output")
+}
+
+/// Every command that reads a video ends with an error on input that does not decode (a
+/// text file, random bytes, an empty file) instead of waiting forever, and `compose`
+/// never writes over its input.
+#[test]
+fn video_commands_refuse_input_that_does_not_decode() {
+    let dir = temp("undecodable");
+    let text = dir.join("notes.webm");
+    std::fs::write(&text, "not a video\n").unwrap();
+    let random = dir.join("noise.mkv");
+    let mut x = 0x2545_f491_4f6c_dd1du64;
+    let noise: Vec<u8> = (0..200_000)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x as u8
+        })
+        .collect();
+    std::fs::write(&random, noise).unwrap();
+    let empty = dir.join("empty.mp4");
+    std::fs::write(&empty, "").unwrap();
+    let bundle = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb");
+    let (bundle, out) = (bundle.to_str().unwrap(), dir.join("out.mp4"));
+    let points = dir.join("points");
+    std::fs::create_dir_all(&points).unwrap();
+    let mut pts = String::from("version: 1\nn_points: 68\n{\n");
+    for k in 0..68 {
+        pts += &format!("{} {}\n", 100 + k, 100 + k % 7);
+    }
+    std::fs::write(points.join("frame_00000.pts"), pts + "}\n").unwrap();
+    let points = points.to_str().unwrap();
+    for input in [&text, &random, &empty] {
+        let i = input.to_str().unwrap();
+        let figures = dir.join("figures");
+        for args in [
+            vec!["compose", i, "-o", out.to_str().unwrap()],
+            vec![
+                "figures",
+                i,
+                "-o",
+                figures.to_str().unwrap(),
+                "--frames",
+                "1",
+            ],
+            vec!["eval", "video", bundle, i, "--points", points],
+            vec!["eval", "composition", bundle, i],
+        ] {
+            let o = run_within(&args, 60);
+            assert_clean_failure(&o, "cannot decode it as a video");
+        }
+    }
+    // The output named as the input: refused before anything is written.
+    let before = std::fs::read(&random).unwrap();
+    let r = random.to_str().unwrap();
+    assert_clean_failure(
+        &run_within(&["compose", r, "-o", r], 60),
+        "the output is the input",
+    );
+    assert_clean_failure(
+        &run_within(
+            &[
+                "compose",
+                r,
+                "-o",
+                out.to_str().unwrap(),
+                "--side-by-side",
+                r,
+            ],
+            60,
+        ),
+        "the output is the input",
+    );
+    assert_eq!(
+        std::fs::read(&random).unwrap(),
+        before,
+        "the input is intact"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn imm_bundle_of_forty_identities() {
     let data = require_data!();

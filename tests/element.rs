@@ -591,6 +591,52 @@ fn frames_without_a_face_pass_unchanged() {
     }
 }
 
+/// A buffer's video meta may give any stride and offset: a row stride shorter than a row,
+/// a negative one or planes past the buffer's end are refused with an error that says so
+/// (before, the RGB luma copy panicked and the element stayed failed), and the next good
+/// buffer passes.
+#[test]
+fn buffers_whose_planes_do_not_fit_are_refused() {
+    common::init_gst();
+    let (w, h) = (160u32, 120u32);
+    use gst_video::VideoFormat::{Gray8, Rgbx};
+    // What, format, plane 0's offset and stride, the buffer's size.
+    let cases = [
+        ("a stride shorter than a row", Rgbx, 0, 320, 320 * 120),
+        ("a negative stride", Rgbx, 640 * 119, -640, 640 * 120),
+        ("a plane past the buffer's end", Rgbx, 0, 640, 640 * 60),
+        ("a luma stride shorter than a row", Gray8, 0, 100, 160 * 120),
+        ("an offset past the end", Gray8, 160 * 100, 160, 160 * 120),
+    ];
+    for (what, format, offset, stride, size) in cases {
+        let mut hh = harness(&[]);
+        hh.set_src_caps_str(&format!(
+            "video/x-raw,format={},width={w},height={h},framerate=25/1",
+            format.to_str()
+        ));
+        let mut b = gst::Buffer::with_size(size).unwrap();
+        {
+            let b = b.get_mut().unwrap();
+            gst_video::VideoMeta::add_full(
+                b,
+                gst_video::VideoFrameFlags::empty(),
+                format,
+                w,
+                h,
+                &[offset],
+                &[stride],
+            )
+            .unwrap();
+        }
+        assert_eq!(hh.push(b), Err(gst::FlowError::Error), "{what}");
+        // A buffer laid out as the caps say passes.
+        let info = gst_video::VideoInfo::builder(format, w, h).build().unwrap();
+        let good = gst::Buffer::with_size(info.size()).unwrap();
+        assert!(hh.push(good).is_ok(), "{what}: the next good buffer");
+        assert!(hh.pull().is_ok(), "{what}");
+    }
+}
+
 #[test]
 fn a_face_partly_outside_the_frame_is_clamped() {
     let data = require_data!();
@@ -607,11 +653,19 @@ fn a_face_partly_outside_the_frame_is_clamped() {
     let mut h = harness(&[]);
     h.set_src_caps(caps);
     let pairs = pump(&mut h, &buffers);
+    let mut tracked = 0;
     for (_, o) in &pairs {
         if let Some(((x, _, w, _), _)) = face_meta(o) {
             assert!(x + w <= 360, "the region is clamped to the frame");
+            tracked += 1;
         }
     }
+    // The half face is tracked: the clamping was exercised.
+    assert!(
+        tracked >= pairs.len() / 2,
+        "{tracked} of {} frames tracked",
+        pairs.len()
+    );
 }
 
 #[test]

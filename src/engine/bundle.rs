@@ -42,8 +42,11 @@ use super::scheme::{Component, Scheme};
 /// The file format this build writes and reads.
 pub const FORMAT: &str = "facecompose-bundle";
 pub const VERSION: u32 = 1;
-/// The largest bundle file read.
-pub const MAX_FILE_BYTES: u64 = 1 << 30;
+/// The largest bundle file read (the default bundle is 18 MiB; 40 identities of their
+/// own add about 1 MiB each).
+pub const MAX_FILE_BYTES: u64 = 256 << 20;
+/// The largest tensor header read before the tensors.
+const MAX_HEADER_BYTES: u64 = 4 << 20;
 const MAX_IDENTITIES: usize = 4096;
 const MAX_NAME_LEN: usize = 128;
 /// Tolerance on `BᵀB = I` for stored bases (f32 storage).
@@ -337,13 +340,23 @@ impl Bundle {
         std::fs::rename(&tmp, path)
     }
 
-    /// Reads and validates a bundle file.
+    /// Reads and validates a bundle file: only a regular file, no larger than
+    /// [`MAX_FILE_BYTES`], whose tensor header accounts for every byte of it (checked
+    /// before the tensors are read, so that any other file is refused after a few bytes).
     pub fn load(path: &Path) -> Result<Bundle, BundleError> {
         let at = path.display().to_string();
-        let meta = std::fs::metadata(path).map_err(|e| BundleError {
+        let cannot = |e: std::io::Error| BundleError {
             at: at.clone(),
             what: format!("cannot read: {e}"),
-        })?;
+        };
+        // Not opened before it is known to be a regular file: opening a FIFO blocks.
+        let meta = std::fs::metadata(path).map_err(cannot)?;
+        if !meta.is_file() {
+            return fail(
+                at,
+                "not a regular file (a bundle is a .fcb file written by `facecompose build`)",
+            );
+        }
         if meta.len() > MAX_FILE_BYTES {
             return fail(
                 at,
@@ -353,10 +366,18 @@ impl Bundle {
                 ),
             );
         }
-        let bytes = std::fs::read(path).map_err(|e| BundleError {
+        let mut file = std::fs::File::open(path).map_err(cannot)?;
+        let mut bytes = tensor_header(&mut file, meta.len()).map_err(|what| BundleError {
             at: at.clone(),
-            what: format!("cannot read: {e}"),
+            what,
         })?;
+        // The rest, and no more than the header promised even if the file grew.
+        let rest = meta.len() - bytes.len() as u64;
+        std::io::Read::read_to_end(&mut std::io::Read::take(&mut file, rest), &mut bytes)
+            .map_err(cannot)?;
+        if bytes.len() as u64 != meta.len() {
+            return fail(at, "the file shrank while it was read");
+        }
         Bundle::from_bytes(&bytes).map_err(|e| BundleError {
             at: format!("{at}: {}", e.at),
             what: e.what,
@@ -367,6 +388,49 @@ impl Bundle {
     pub fn from_bytes(bytes: &[u8]) -> Result<Bundle, BundleError> {
         Reader::new(bytes)?.bundle()
     }
+}
+
+/// Reads a safetensors header (its length, then its JSON) from `file` of `file_len`
+/// bytes and checks that the tensors it declares end where the file does. Returns the
+/// bytes read, in a buffer with room for the whole file.
+fn tensor_header(file: &mut impl std::io::Read, file_len: u64) -> Result<Vec<u8>, String> {
+    let not_a_bundle = |why: &str| format!("not a facecompose bundle ({why})");
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len)
+        .map_err(|_| not_a_bundle("shorter than a tensor header"))?;
+    let header_len = u64::from_le_bytes(len);
+    if header_len > MAX_HEADER_BYTES || 8 + header_len > file_len {
+        return Err(not_a_bundle("no tensor header at its start"));
+    }
+    let mut bytes = Vec::with_capacity(file_len as usize);
+    bytes.extend_from_slice(&len);
+    std::io::Read::read_to_end(&mut std::io::Read::take(&mut *file, header_len), &mut bytes)
+        .map_err(|e| format!("cannot read: {e}"))?;
+    if bytes.len() as u64 != 8 + header_len {
+        return Err(not_a_bundle("its tensor header is cut short"));
+    }
+    #[derive(Deserialize)]
+    struct Entry {
+        data_offsets: (u64, u64),
+    }
+    let entries: BTreeMap<String, serde_json::Value> = serde_json::from_slice(&bytes[8..])
+        .map_err(|_| not_a_bundle("its tensor header is not JSON"))?;
+    let mut end = 0u64;
+    for (name, v) in entries {
+        if name == "__metadata__" {
+            continue;
+        }
+        let e: Entry =
+            serde_json::from_value(v).map_err(|_| not_a_bundle("a tensor without its offsets"))?;
+        end = end.max(e.data_offsets.1);
+    }
+    if 8 + header_len + end != file_len {
+        return Err(format!(
+            "{file_len} bytes, where its tensor header accounts for {} (a truncated or padded file)",
+            8 + header_len + end
+        ));
+    }
+    Ok(bytes)
 }
 
 // ------------------------------------------------------------------ reading

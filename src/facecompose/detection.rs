@@ -22,6 +22,8 @@ struct Slot {
     spare: Vec<u8>,
     busy: bool,
     quit: bool,
+    /// What the last detection that panicked said, until the element takes it.
+    failure: Option<String>,
 }
 
 struct Shared {
@@ -37,6 +39,20 @@ pub struct DetectionWorker {
 
 impl DetectionWorker {
     pub fn new() -> std::io::Result<DetectionWorker> {
+        DetectionWorker::with_detector(|| {
+            let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
+            move |view: &ImageView| detector.detect(view)
+        })
+    }
+
+    /// A worker whose detections are made by a detector from `make` (made again after
+    /// one panics).
+    pub fn with_detector<D>(
+        make: impl Fn() -> D + Send + 'static,
+    ) -> std::io::Result<DetectionWorker>
+    where
+        D: FnMut(&ImageView) -> Vec<FaceBox>,
+    {
         let shared = Arc::new(Shared {
             slot: Mutex::new(Slot::default()),
             wake: Condvar::new(),
@@ -44,11 +60,18 @@ impl DetectionWorker {
         let s = shared.clone();
         let thread = std::thread::Builder::new()
             .name("facecompose-detect".into())
-            .spawn(move || run(&s))?;
+            .spawn(move || run(&s, make))?;
         Ok(DetectionWorker {
             shared,
             thread: Some(thread),
         })
+    }
+
+    /// Why the last failed detection failed, once: a detector that panicked (the frame
+    /// found no face and the next detection runs on a new detector).
+    pub fn take_failure(&self) -> Option<String> {
+        let mut slot = self.shared.slot.lock().unwrap_or_else(|e| e.into_inner());
+        slot.failure.take()
     }
 
     /// Whether a detection is queued or running.
@@ -112,8 +135,11 @@ impl DetectionWorker {
     }
 }
 
-fn run(shared: &Shared) {
-    let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
+fn run<D>(shared: &Shared, make: impl Fn() -> D)
+where
+    D: FnMut(&ImageView) -> Vec<FaceBox>,
+{
+    let mut detector = make();
     loop {
         let (data, w, h, time, generation, reduction) = {
             let mut slot = shared.slot.lock().unwrap_or_else(|e| e.into_inner());
@@ -128,14 +154,34 @@ fn run(shared: &Shared) {
                 slot = shared.wake.wait(slot).unwrap_or_else(|e| e.into_inner());
             }
         };
-        let mut faces = match ImageView::new(&data, w, h, w, 1) {
-            Ok(view) => detector.detect(&view),
-            Err(_) => Vec::new(),
+        // A detector that panics fails this detection, not the thread: `busy` is cleared
+        // below whatever happened, so that the element goes on asking.
+        let found =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                match ImageView::new(&data, w, h, w, 1) {
+                    Ok(view) => detector(&view),
+                    Err(_) => Vec::new(),
+                }
+            }));
+        let (mut faces, failure) = match found {
+            Ok(faces) => (faces, None),
+            Err(panic) => {
+                detector = make();
+                let what = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "no message".into());
+                (Vec::new(), Some(what))
+            }
         };
         reduction.to_frame(&mut faces);
         let mut slot = shared.slot.lock().unwrap_or_else(|e| e.into_inner());
         slot.busy = false;
         slot.spare = data;
+        if failure.is_some() {
+            slot.failure = failure;
+        }
         if !slot.quit && slot.generation == generation {
             slot.result = Some((faces, time));
         }
@@ -179,6 +225,43 @@ mod tests {
             }
             std::thread::sleep(Duration::from_millis(2));
         }
+    }
+
+    /// A detector that panics fails that detection only: the worker is not left busy, the
+    /// element learns why once, and the next detection runs on a new detector.
+    #[test]
+    fn a_detector_panic_fails_one_detection_not_the_worker() {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        let calls = Arc::new(AtomicUsize::new(0));
+        let c = calls.clone();
+        let worker = DetectionWorker::with_detector(move || {
+            let c = c.clone();
+            move |_: &ImageView| {
+                if c.fetch_add(1, Ordering::SeqCst) == 0 {
+                    panic!("the detector broke");
+                }
+                vec![FaceBox {
+                    x: 1.0,
+                    y: 2.0,
+                    width: 30.0,
+                    height: 30.0,
+                    score: 1.0,
+                }]
+            }
+        })
+        .unwrap();
+        let pixels = vec![128u8; 64 * 64];
+        let luma = ImageView::new(&pixels, 64, 64, 64, 1).unwrap();
+        assert!(worker.request(&luma, None, 0.0));
+        worker.wait();
+        assert!(!worker.busy());
+        assert_eq!(worker.take_result().map(|(f, _)| f.len()), Some(0));
+        assert_eq!(worker.take_failure().as_deref(), Some("the detector broke"));
+        assert_eq!(worker.take_failure(), None);
+        assert!(worker.request(&luma, None, 0.1));
+        worker.wait();
+        assert_eq!(worker.take_result().map(|(f, _)| f.len()), Some(1));
+        assert_eq!(calls.load(Ordering::SeqCst), 2);
     }
 
     /// The drift check's detection on a crop around the face finds the face the whole

@@ -855,7 +855,9 @@ impl BaseTransformImpl for FaceCompose {
     }
 
     fn stop(&self) -> Result<(), gst::ErrorMessage> {
-        *lock(&self.state) = None;
+        // Its threads are joined after the lock is released.
+        let state = lock(&self.state).take();
+        drop(state);
         *lock(&self.bundle) = None;
         self.tracking.store(false, Ordering::SeqCst);
         self.enrolment.store(0, Ordering::SeqCst);
@@ -939,6 +941,18 @@ impl BaseTransformImpl for FaceCompose {
                     );
                     gst::FlowError::Error
                 })?;
+            if let Err(what) = check_planes(&frame) {
+                gst::element_imp_error!(
+                    self,
+                    gst::StreamError::Format,
+                    ("Buffer refused: {}", what),
+                    [
+                        "Its video meta or size does not match the caps {:?}",
+                        state.info
+                    ]
+                );
+                return Err(gst::FlowError::Error);
+            }
             process(state, &mut frame, time)
         };
         state.last_state = now;
@@ -990,6 +1004,16 @@ impl BaseTransformImpl for FaceCompose {
         }
         if let Some(news) = state.enrolment_news.take() {
             self.post_enrolment(news);
+        }
+        if let Some(why) = state.detection.take_failure() {
+            gst::element_imp_warning!(
+                self,
+                gst::LibraryError::Failed,
+                (
+                    "Face detection failed on a frame ({}); detecting again on the next",
+                    why
+                )
+            );
         }
         Ok(gst::FlowSuccess::Ok)
     }
@@ -1062,6 +1086,42 @@ impl FaceCompose {
             }
         }
     }
+}
+
+/// Checks every plane of a mapped frame against its format before any of it is read: a
+/// positive row stride that holds a row, and rows that end inside the buffer (the frame's
+/// strides and offsets come from the buffer's video meta, which may say anything).
+fn check_planes(frame: &gst_video::VideoFrameRef<&mut gst::BufferRef>) -> Result<(), String> {
+    let f = frame.format_info();
+    let size = frame.buffer().size();
+    let mut row = [0usize; 4];
+    for c in 0..f.n_components() as usize {
+        let plane = f.plane()[c] as usize;
+        let w = f.scale_width(c as u8, frame.width()) as usize;
+        let pstride = f.pixel_stride()[c].max(0) as usize;
+        let bytes = f.poffset()[c] as usize
+            + w.saturating_sub(1) * pstride
+            + f.depth()[c].div_ceil(8) as usize;
+        row[plane] = row[plane].max(bytes);
+    }
+    for (p, &row) in row.iter().enumerate().take(frame.n_planes() as usize) {
+        let stride = frame.plane_stride()[p];
+        if stride <= 0 || (stride as usize) < row {
+            return Err(format!(
+                "plane {p} has a row stride of {stride} bytes, where a row of {} pixels takes {row} bytes",
+                frame.width(),
+            ));
+        }
+        let end =
+            frame.plane_offset()[p] as u128 + stride as u128 * frame.plane_height(p as u32) as u128;
+        if end > size as u128 {
+            return Err(format!(
+                "plane {p} ends at byte {end} (offset {}, stride {stride}), past the buffer's {size} bytes",
+                frame.plane_offset()[p]
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Tracks, retargets and renders one mapped frame; returns the tracker's state.
@@ -1341,11 +1401,18 @@ impl VideoFilterImpl for FaceCompose {
         let bundle = lock(&self.bundle)
             .clone()
             .ok_or_else(|| gst::loggable_error!(CAT, "caps set before the element started"))?;
-        // New caps keep the fitters of the bundle in use.
-        let fitters = lock(&self.state)
+        // The state of the caps before, taken out so that what it holds is dropped (its
+        // enrolment thread joined) without the lock held. New caps keep its fitters, if
+        // of the bundle in use, and its detection thread.
+        let old = lock(&self.state).take();
+        let fitters = old
             .as_ref()
             .filter(|st| Arc::ptr_eq(&st.engine.bundle, &bundle))
             .map(|st| st.engine.fitters.clone());
+        let old_detection = old.map(|State { detection, .. }| {
+            detection.clear();
+            detection
+        });
         let engine = match fitters {
             Some(f) => Engine::with_fitters(bundle, f, &names, &tuning),
             None => Engine::new(bundle, &names, &tuning),
@@ -1354,14 +1421,17 @@ impl VideoFilterImpl for FaceCompose {
             gst::element_imp_error!(self, gst::LibraryError::Settings, ("{}", e));
             gst::loggable_error!(CAT, "{}", e)
         })?;
-        let detection = DetectionWorker::new().map_err(|e| {
-            gst::element_imp_error!(
-                self,
-                gst::CoreError::Thread,
-                ("Cannot start the detection thread: {}", e)
-            );
-            gst::loggable_error!(CAT, "no detection thread: {}", e)
-        })?;
+        let detection = old_detection
+            .map(Ok)
+            .unwrap_or_else(DetectionWorker::new)
+            .map_err(|e| {
+                gst::element_imp_error!(
+                    self,
+                    gst::CoreError::Thread,
+                    ("Cannot start the detection thread: {}", e)
+                );
+                gst::loggable_error!(CAT, "no detection thread: {}", e)
+            })?;
         let n = engine.bundle.scheme.n_points;
         *lock(&self.state) = Some(State {
             info: in_info.clone(),

@@ -40,18 +40,52 @@ fn probe_size(input: &Path) -> Result<(u32, u32), String> {
         "filesrc location={} ! decodebin ! videoconvert ! appsink name=sink sync=false max-buffers=1",
         quote(input)
     ))?;
-    pipeline
-        .set_state(gst::State::Playing)
-        .map_err(|e| format!("cannot play {}: {e}", input.display()))?;
-    let caps = sink
-        .pull_preroll()
-        .ok()
-        .and_then(|s| s.caps().map(|c| c.to_owned()));
+    if let Err(e) = play(&pipeline) {
+        return Err(format!(
+            "{}: cannot decode it as a video ({e})",
+            input.display()
+        ));
+    }
+    // Bounded waits: input that does not decode posts an error instead of a frame.
+    let first = next_sample(&pipeline, &sink);
     let _ = pipeline.set_state(gst::State::Null);
-    let caps = caps.ok_or_else(|| format!("{}: no video could be decoded", input.display()))?;
+    let caps = match first {
+        Ok(Some(sample)) => sample.caps().map(|c| c.to_owned()),
+        Ok(None) => None,
+        Err(e) => {
+            return Err(format!(
+                "{}: cannot decode it as a video ({e})",
+                input.display()
+            ));
+        }
+    };
+    let caps =
+        caps.ok_or_else(|| format!("{}: no video frame could be decoded", input.display()))?;
     let info = gst_video::VideoInfo::from_caps(&caps)
         .map_err(|_| format!("{}: decoded caps are not raw video", input.display()))?;
     Ok((info.width(), info.height()))
+}
+
+/// Refuses an output that is the input itself (written before the input is read, it
+/// would be truncated) or another output.
+fn distinct_files(input: &Path, outputs: &[&Path]) -> Result<(), String> {
+    // A path names the file it resolves to; one that does not exist yet is new.
+    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => a == b,
+    };
+    for (i, out) in outputs.iter().enumerate() {
+        if same(input, out) {
+            return Err(format!(
+                "{}: the output is the input; give another output file",
+                out.display()
+            ));
+        }
+        if outputs[..i].iter().any(|o| same(o, out)) {
+            return Err(format!("{}: given as two outputs", out.display()));
+        }
+    }
+    Ok(())
 }
 
 /// Sets `pipeline` playing; when it cannot start, the error it posted (the element's,
@@ -135,6 +169,8 @@ pub fn transcode(
 ) -> Result<TranscodeReport, String> {
     gst::init().map_err(|e| e.to_string())?;
     crate::plugin_register_static().map_err(|e| format!("cannot register the element: {e}"))?;
+    let outputs: Vec<&Path> = std::iter::once(output).chain(side_by_side).collect();
+    distinct_files(input, &outputs)?;
     let (width, height) = probe_size(input)?;
     let encode = "videoconvert ! x264enc speed-preset=veryfast tune=zerolatency ! mp4mux";
     let mut desc = format!(
@@ -304,7 +340,12 @@ pub fn for_each_pair(
                 }
             }
             Ok(None) => break Ok(index),
-            Err(e) => break Err(format!("{}: {e}", input.display())),
+            Err(e) => {
+                break Err(format!(
+                    "{}: cannot decode it as a video ({e})",
+                    input.display()
+                ));
+            }
         }
     };
     let _ = pipeline.set_state(gst::State::Null);
