@@ -290,6 +290,133 @@ fn video_commands_refuse_input_that_does_not_decode() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `build` checks its options up front with the accepted range in the message, and never
+/// exits 0 without the bundle asked for: a regressor it cannot train is an error, and a
+/// bundle its loader would refuse is not written.
+#[test]
+fn build_refuses_what_it_cannot_train() {
+    let dir = temp("build-options");
+    write_set(&dir, "g", 6, 21);
+    let m = dir.join("m.toml");
+    let out = dir.join("out.fcb");
+    let build = |regression: &str, images: &str| {
+        std::fs::write(
+            &m,
+            format!(
+                "scheme = \"ibug68\"\n[options]\nframe_width = 32\n{regression}\n[generic]\nimages = [\"{images}\"]\n"
+            ),
+        )
+        .unwrap();
+        run_within(
+            &["build", m.to_str().unwrap(), "-o", out.to_str().unwrap()],
+            120,
+        )
+    };
+    for (options, says) in [
+        (
+            "stages = 0",
+            "regression.stages = 0 is out of range: must be 1 to 50",
+        ),
+        (
+            "trees = 0",
+            "regression.trees = 0 is out of range: must be 1 to 2000",
+        ),
+        (
+            "depth = 9",
+            "regression.depth = 9 is out of range: must be 1 to 8",
+        ),
+        ("depth = 40", "must be 1 to 8"),
+        (
+            "features = 1",
+            "regression.features = 1 is out of range: must be 2 to 4096",
+        ),
+        ("stages = 1000000\ntrees = 1000000", "must be 1 to 50"),
+        ("stages = 50\ntrees = 1000", "must be at most 20000 trees"),
+        ("shrinkage = 0", "regression.shrinkage = 0 is out of range"),
+    ] {
+        let o = build(&format!("[options.regression]\n{options}"), "g*.png");
+        assert_clean_failure(&o, says);
+        assert!(!out.exists(), "{options}: nothing written");
+    }
+    // Synthetic faces the detector does not find: no regressor can be trained.
+    assert_clean_failure(
+        &build("[options.regression]\nstages = 2\ntrees = 2", "g*.png"),
+        "a box → shape regressor was asked for",
+    );
+    // A single image gives no generic model that loads.
+    let o = build("", "g00.png");
+    assert!(!o.status.success(), "a one-image bundle was written");
+    assert!(!out.exists());
+    // Without a regressor, the set trains and the bundle loads.
+    let o = build("", "g*.png");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(run(&["inspect", out.to_str().unwrap()]).status.success());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Evaluations with nothing to evaluate are errors, not `NaN` and exit 0.
+#[test]
+fn evaluations_without_input_are_errors() {
+    let dir = temp("nothing");
+    let bundle = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb");
+    let (b, d) = (bundle.to_str().unwrap(), dir.to_str().unwrap());
+    assert_clean_failure(&run(&["eval", "images", b, d]), "no annotated image");
+    assert_clean_failure(&run(&["eval", "shape", b, d]), "matches no image");
+    std::fs::write(dir.join("a.pts"), "version: 1\nn_points: 3\n{\n1 2\n}\n").unwrap();
+    let o = run(&["eval", "shape", b, d]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("skipped") && stderr(&o).contains("error: "));
+    assert!(
+        stderr(&o).contains("no readable pts landmark file"),
+        "{}",
+        stderr(&o)
+    );
+    // A photo without a face the detector finds (noise).
+    image::RgbImage::from_fn(200, 200, |x, y| image::Rgb([(x * 7 + y * 13) as u8; 3]))
+        .save(dir.join("a.png"))
+        .unwrap();
+    let mut pts = String::from("version: 1\nn_points: 68\n{\n");
+    for k in 0..68 {
+        pts += &format!("{} {}\n", 50 + k, 60 + k % 9);
+    }
+    std::fs::write(dir.join("a.pts"), pts + "}\n").unwrap();
+    assert_clean_failure(
+        &run(&["eval", "images", b, d]),
+        "found no face in any of its 1 images",
+    );
+    // Long names are not echoed whole.
+    let long = "x".repeat(100_000);
+    let o = run(&["eval", "images", b, d, "--identity", &long]);
+    assert_clean_failure(&o, "(100000 bytes)");
+    assert!(
+        stderr(&o).len() < 1000,
+        "{} bytes of message",
+        stderr(&o).len()
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `figures` for a frame past the clip's end is an error naming it.
+#[test]
+fn figures_past_the_end_is_an_error() {
+    let data = require_data!();
+    let clip = data.join("clips/webcam-talking-head.webm");
+    let dir = temp("figures-end");
+    let o = run_within(
+        &[
+            "figures",
+            clip.to_str().unwrap(),
+            "-o",
+            dir.to_str().unwrap(),
+            "--frames",
+            "2,100000",
+        ],
+        300,
+    );
+    assert_clean_failure(&o, "no frame 100000 (it has 1316 frames");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn imm_bundle_of_forty_identities() {
     let data = require_data!();

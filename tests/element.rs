@@ -411,6 +411,12 @@ fn properties_change_while_playing() {
                 "no-such-donor",
                 "wide-mouth",
             ];
+            // What each property must read back: the last valid value set (the
+            // unknown donor, identity and the bad model keep the one before).
+            let mut nose = element.property::<String>("nose");
+            let mut identity = element.property::<String>("identity");
+            let mut strength = element.property::<f64>("strength");
+            let mut smoothing = element.property::<f64>("smoothing");
             let mut seen = 0;
             let mut i = 0u64;
             while !done.load(Ordering::SeqCst) {
@@ -422,19 +428,40 @@ fn properties_change_while_playing() {
                 seen = f;
                 i += 1;
                 let name = names[(i % names.len() as u64) as usize];
+                let valid = name != "no-such-donor";
                 match i % 12 {
-                    0 => element.set_property("strength", (i % 11) as f64 / 10.0),
-                    1 => element.set_property("donor", name),
-                    2 => element.set_property(Component::ALL[(i % 5) as usize].name(), name),
+                    0 => {
+                        strength = (i % 11) as f64 / 10.0;
+                        element.set_property("strength", strength)
+                    }
+                    1 => {
+                        element.set_property("donor", name);
+                        if valid {
+                            nose = name.to_string();
+                        }
+                    }
+                    2 => {
+                        let c = Component::ALL[(i % 5) as usize];
+                        element.set_property(c.name(), name);
+                        if valid && c == Component::Nose {
+                            nose = name.to_string();
+                        }
+                    }
                     3 => element.set_property_from_str(
                         "overlay",
                         ["none", "tracked", "synthesized", "mesh"][(i % 4) as usize],
                     ),
-                    4 => element.set_property(
-                        "identity",
-                        ["auto", "generic", "franck", "nobody"][(i % 4) as usize],
-                    ),
-                    5 => element.set_property("smoothing", (i % 7) as f64),
+                    4 => {
+                        let id = ["auto", "generic", "franck", "nobody"][(i % 4) as usize];
+                        element.set_property("identity", id);
+                        if id != "nobody" {
+                            identity = id.to_string();
+                        }
+                    }
+                    5 => {
+                        smoothing = (i % 7) as f64;
+                        element.set_property("smoothing", smoothing)
+                    }
                     6 => element.set_property("loss-threshold", 0.3 + (i % 5) as f64 * 0.1),
                     7 => element.set_property("detection-interval", (i % 300) as u32),
                     8 => element.set_property("post-messages", i % 2 == 0),
@@ -447,7 +474,13 @@ fn properties_change_while_playing() {
                         let _ = element.property::<f64>("residual");
                     }
                 }
+                // Each change took effect (or, refused, left the value before).
+                assert_eq!(element.property::<String>("nose"), nose, "set {i}");
+                assert_eq!(element.property::<String>("identity"), identity, "set {i}");
+                assert_eq!(element.property::<f64>("strength"), strength, "set {i}");
+                assert_eq!(element.property::<f64>("smoothing"), smoothing, "set {i}");
             }
+            i
         })
     };
     let n = 10_000;
@@ -465,13 +498,47 @@ fn properties_change_while_playing() {
         while h.try_pull_event().is_some() {}
     }
     done.store(true, Ordering::SeqCst);
-    changer.join().unwrap();
+    let changes = changer.join().unwrap();
+    assert!(changes > 1000, "{changes} changes");
     // The bad model was refused: the property still names the bundle in use.
     assert_ne!(
         element.property::<Option<String>>("model").as_deref(),
         Some(bad_model.to_str().unwrap())
     );
     let _ = std::fs::remove_file(bad_model);
+}
+
+/// Two threads changing two donors at once: neither change is lost (each change reads,
+/// modifies and writes the names as one step).
+#[test]
+fn concurrent_donor_changes_both_take_effect() {
+    let h = harness(&[]);
+    let element = h.element().unwrap();
+    let lost = Arc::new(AtomicU64::new(0));
+    let threads: Vec<_> = [
+        ("nose", ["takeo", "lenna"]),
+        ("mouth", ["einstein", "franck"]),
+    ]
+    .into_iter()
+    .map(|(property, names)| {
+        let (element, lost) = (element.clone(), lost.clone());
+        std::thread::spawn(move || {
+            for k in 0..20_000 {
+                let name = names[k % 2];
+                element.set_property(property, name);
+                if element.property::<String>(property) != name {
+                    lost.fetch_add(1, Ordering::SeqCst);
+                }
+            }
+        })
+    })
+    .collect();
+    for t in threads {
+        t.join().unwrap();
+    }
+    assert_eq!(lost.load(Ordering::SeqCst), 0, "changes lost");
+    assert_eq!(element.property::<String>("nose"), "lenna");
+    assert_eq!(element.property::<String>("mouth"), "franck");
 }
 
 fn bus_messages(pipeline: &gst::Element) -> Vec<gst::Message> {
@@ -535,6 +602,8 @@ fn unknown_donor_while_playing_is_a_warning_and_keeps_the_setting() {
     let fc = p.downcast_ref::<gst::Bin>().unwrap().by_name("fc").unwrap();
     fc.set_property("nose", "nobody");
     fc.set_property("model", "/nonexistent/other.fcb");
+    // A name pasted by mistake is not echoed whole.
+    fc.set_property("mouth", "m".repeat(100_000));
     std::thread::sleep(Duration::from_millis(100));
     assert_eq!(
         fc.property::<String>("nose"),
@@ -561,6 +630,11 @@ fn unknown_donor_while_playing_is_a_warning_and_keeps_the_setting() {
             .any(|w| w.contains("/nonexistent/other.fcb")),
         "{warnings:?}"
     );
+    let long = warnings
+        .iter()
+        .find(|w| w.contains("(100000 bytes)"))
+        .expect("a warning for the long name");
+    assert!(long.len() < 1000, "{} bytes of warning", long.len());
     p.set_state(gst::State::Null).unwrap();
 }
 

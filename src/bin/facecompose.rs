@@ -596,7 +596,8 @@ fn eval_shape(
     let bundle = Bundle::load(bundle)?;
     let Some(id) = bundle.identity(identity) else {
         bail!(
-            "no identity '{identity}' in the bundle (it has: {})",
+            "no identity {} in the bundle (it has: {})",
+            facecompose::engine::model::quoted(identity),
             bundle.names().join(", ")
         );
     };
@@ -635,6 +636,14 @@ fn eval_shape(
                 eprintln!("skipped {e}");
             }
         }
+    }
+    if errors.is_empty() {
+        bail!(
+            "{}: no readable {} landmark file ({} found, {bad} unreadable)",
+            dir.display(),
+            format.extension(),
+            files.len()
+        );
     }
     let s = summarize(&errors);
     if as_json {

@@ -334,9 +334,27 @@ impl Bundle {
         safetensors::serialize(views, &Some(meta)).expect("tensors serialize")
     }
 
+    /// Writes the bundle, after checking that it reads back: a bundle its own loader
+    /// would refuse is an error here, not a file.
     pub fn save(&self, path: &Path) -> std::io::Result<()> {
+        let bytes = self.to_bytes();
+        if bytes.len() as u64 > MAX_FILE_BYTES {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                format!(
+                    "the trained bundle is {} bytes, more than a bundle may be ({MAX_FILE_BYTES}); train a smaller regressor",
+                    bytes.len()
+                ),
+            ));
+        }
+        if let Err(e) = Bundle::from_bytes(&bytes) {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                format!("the trained bundle would not load ({e}); too few or too alike images?"),
+            ));
+        }
         let tmp = path.with_extension("partial");
-        std::fs::write(&tmp, self.to_bytes())?;
+        std::fs::write(&tmp, bytes)?;
         std::fs::rename(&tmp, path)
     }
 

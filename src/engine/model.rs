@@ -70,6 +70,16 @@ impl Identity {
 /// The name under which the generic, person-independent identity is stored.
 pub const GENERIC: &str = "generic";
 
+/// `name` quoted for a message: whole when short, else its first 48 characters and its
+/// length (a name typed or pasted by mistake may be any size).
+pub fn quoted(name: &str) -> String {
+    const SHOWN: usize = 48;
+    match name.char_indices().nth(SHOWN) {
+        None => format!("'{name}'"),
+        Some((end, _)) => format!("'{}…' ({} bytes)", &name[..end], name.len()),
+    }
+}
+
 /// A model bundle: everything the element and the tools load.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Bundle {

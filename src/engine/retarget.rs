@@ -162,9 +162,13 @@ impl Retargeter {
     pub fn new(bundle: &Bundle, tracked: &str, donors: &Donors) -> Result<Retargeter, String> {
         let scheme = bundle.scheme.clone();
         let valid = || bundle.names().join(", ");
-        let tracked_id = bundle
-            .identity(tracked)
-            .ok_or_else(|| format!("unknown tracked identity '{tracked}' (known: {})", valid()))?;
+        let tracked_id = bundle.identity(tracked).ok_or_else(|| {
+            format!(
+                "unknown tracked identity {} (known: {})",
+                super::model::quoted(tracked),
+                valid()
+            )
+        })?;
         let mut offsets = [0usize; 6];
         for c in Component::ALL {
             offsets[c.index() + 1] = offsets[c.index()] + component_values(&scheme, c);
@@ -186,7 +190,8 @@ impl Retargeter {
             };
             let donor = bundle.identity(name).ok_or_else(|| {
                 format!(
-                    "unknown donor '{name}' for the {} (known: {})",
+                    "unknown donor {} for the {} (known: {})",
+                    super::model::quoted(name),
                     c.name(),
                     valid()
                 )

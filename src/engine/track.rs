@@ -337,7 +337,8 @@ impl Tracker {
                 None => {
                     let names: Vec<&str> = fitters.iter().map(|(n, _)| n.as_str()).collect();
                     return Err(format!(
-                        "no AAM for identity '{identity}' (identities with an AAM: {}, or auto)",
+                        "no AAM for identity {} (identities with an AAM: {}, or auto)",
+                        super::model::quoted(identity),
                         names.join(", ")
                     ));
                 }

@@ -72,10 +72,28 @@ pub enum TrainError {
         value: String,
         why: &'static str,
     },
+    #[error(
+        "a box → shape regressor was asked for, but the detector found the face in {detected} of the {images} generic images (it needs at least 2); add images or drop [options.regression]"
+    )]
+    NoRegressor { detected: usize, images: usize },
+    // Not `#[from]`: the message holds the cause already, so that a printed chain of
+    // causes does not repeat it.
     #[error("the reference shape cannot be meshed: {0}")]
-    Mesh(#[from] MeshError),
+    Mesh(MeshError),
     #[error("the reference frame cannot be built: {0}")]
-    Frame(#[from] FrameError),
+    Frame(FrameError),
+}
+
+impl From<MeshError> for TrainError {
+    fn from(e: MeshError) -> Self {
+        TrainError::Mesh(e)
+    }
+}
+
+impl From<FrameError> for TrainError {
+    fn from(e: FrameError) -> Self {
+        TrainError::Frame(e)
+    }
 }
 
 /// One annotated image.
@@ -149,6 +167,9 @@ fn check_options(o: &TrainOptions) -> Result<(), TrainError> {
             why: "must be 1 to 5",
         });
     }
+    if let Some(r) = &o.regression {
+        check_regression(r)?;
+    }
     if o.min_aam_images < 2 || o.min_component_images < 2 {
         return Err(TrainError::BadOption {
             name: "min_aam_images / min_component_images",
@@ -158,6 +179,83 @@ fn check_options(o: &TrainOptions) -> Result<(), TrainError> {
     }
     Ok(())
 }
+
+/// The regressor's options within what trains in bounded time and loads back.
+fn check_regression(r: &RegressionOptions) -> Result<(), TrainError> {
+    let bad = |name, value: String, why| Err(TrainError::BadOption { name, value, why });
+    let count = |name, v: usize, lo: usize, hi: usize, why| {
+        if (lo..=hi).contains(&v) {
+            Ok(())
+        } else {
+            bad(name, v.to_string(), why)
+        }
+    };
+    count("regression.stages", r.stages, 1, 50, "must be 1 to 50")?;
+    count("regression.trees", r.trees, 1, 2000, "must be 1 to 2000")?;
+    count("regression.depth", r.depth as usize, 1, 8, "must be 1 to 8")?;
+    count(
+        "regression.features",
+        r.features,
+        2,
+        4096,
+        "must be 2 to 4096",
+    )?;
+    count(
+        "regression.candidates",
+        r.candidates,
+        1,
+        1000,
+        "must be 1 to 1000",
+    )?;
+    count(
+        "regression.oversampling",
+        r.oversampling,
+        1,
+        100,
+        "must be 1 to 100",
+    )?;
+    if r.stages * r.trees > MAX_REGRESSION_TREES {
+        return bad(
+            "regression.stages × trees",
+            (r.stages * r.trees).to_string(),
+            "must be at most 20000 trees (4 times the default bundle's, about an hour on two cores)",
+        );
+    }
+    let leaves = (r.stages * r.trees) << r.depth;
+    if leaves > MAX_REGRESSION_LEAVES {
+        return bad(
+            "regression.stages × trees × 2^depth",
+            leaves.to_string(),
+            "must be at most 2097152 leaves (the bundle's size limit)",
+        );
+    }
+    let unit = |name, v: f64, why| {
+        if v > 0.0 && v <= 1.0 {
+            Ok(())
+        } else {
+            bad(name, v.to_string(), why)
+        }
+    };
+    unit(
+        "regression.shrinkage",
+        r.shrinkage as f64,
+        "must be in (0, 1]",
+    )?;
+    unit("regression.variance", r.variance, "must be in (0, 1]")?;
+    if !(r.locality > 0.0 && r.locality <= 10.0) {
+        return bad(
+            "regression.locality",
+            r.locality.to_string(),
+            "must be in (0, 10]",
+        );
+    }
+    Ok(())
+}
+
+/// Trees and leaves of a regressor at most: the default bundle's 10 stages × 500 trees of
+/// depth 5 are 5000 trees, 160 000 leaves.
+const MAX_REGRESSION_TREES: usize = 20_000;
+const MAX_REGRESSION_LEAVES: usize = 1 << 21;
 
 /// Rows of a matrix from vectors of one length.
 fn rows(vectors: &[Vec<f64>]) -> DMatrix<f64> {
@@ -590,6 +688,12 @@ pub fn train(
         (Some(ro), Some(b2p)) => learn_regressor(scheme, generic_set, &found, b2p, ro, progress),
         _ => None,
     };
+    if o.regression.is_some() && regression.is_none() {
+        return Err(TrainError::NoRegressor {
+            detected: found.len(),
+            images: generic_set.len(),
+        });
+    }
     let (regressor, regression_report) = regression.unzip();
     let report = TrainReport {
         generic: generic_report,

@@ -22,7 +22,7 @@ use crate::engine::enrolment::{
 };
 use crate::engine::fit::Fitter;
 use crate::engine::image::ImageView;
-use crate::engine::model::Bundle;
+use crate::engine::model::{Bundle, quoted};
 use crate::engine::retarget::{Donors, Retargeter, STRENGTH_RANGE, Strength};
 use crate::engine::scheme::Component;
 use crate::engine::track::{
@@ -129,7 +129,8 @@ fn check_names(bundle: &Bundle, names: &Names) -> Result<(), String> {
     let id = names.identity.as_str();
     if !(id == "auto" || id.is_empty() || with_aam.contains(&id)) {
         return Err(format!(
-            "identity '{id}' has no AAM in the bundle; valid: auto, {}",
+            "identity {} has no AAM in the bundle; valid: auto, {}",
+            quoted(id),
             with_aam.join(", ")
         ));
     }
@@ -137,7 +138,8 @@ fn check_names(bundle: &Bundle, names: &Names) -> Result<(), String> {
         let d = names.donors[c.index()].as_str();
         if !d.is_empty() && bundle.identity(d).is_none() {
             return Err(format!(
-                "unknown donor '{d}' for {}; valid: {} (or empty for the tracked person's own)",
+                "unknown donor {} for {}; valid: {} (or empty for the tracked person's own)",
+                quoted(d),
                 c.name(),
                 bundle.names().join(", ")
             ));
@@ -357,6 +359,10 @@ struct State {
 #[derive(Default)]
 pub struct FaceCompose {
     settings: Mutex<Settings>,
+    /// Held through each change of the names (read, modify, check, write), so that two
+    /// threads setting two donors at once both take effect. Not held by the streaming
+    /// thread.
+    names_update: Mutex<()>,
     /// The bundle in use while started.
     bundle: Mutex<Option<Arc<Bundle>>>,
     state: Mutex<Option<State>>,
@@ -367,6 +373,12 @@ pub struct FaceCompose {
     confidence: AtomicU64,
     /// Self-enrolment after the last frame: [`ENROLMENT_PHASES`] index.
     enrolment: AtomicU8,
+}
+
+/// What a change of names warns about, posted once no lock is held.
+enum NamesWarning {
+    Settings(String),
+    Model(String),
 }
 
 /// The values of the read-only `enrolment` property.
@@ -560,6 +572,7 @@ impl ObjectImpl for FaceCompose {
 
     fn set_property(&self, _id: usize, value: &glib::Value, pspec: &glib::ParamSpec) {
         let name = pspec.name();
+        let update = lock(&self.names_update);
         let mut new_names = lock(&self.settings).names.clone();
         match name {
             "model" => {
@@ -621,7 +634,19 @@ impl ObjectImpl for FaceCompose {
                 }
             }
         }
-        self.set_names(new_names);
+        let warnings = self.set_names(new_names);
+        // Posted with no lock held: a synchronous bus handler may set properties.
+        drop(update);
+        for w in warnings {
+            match w {
+                NamesWarning::Settings(m) => {
+                    gst::element_imp_warning!(self, gst::LibraryError::Settings, ("{}", m))
+                }
+                NamesWarning::Model(m) => {
+                    gst::element_imp_warning!(self, gst::ResourceError::OpenRead, ("{}", m))
+                }
+            }
+        }
     }
 
     fn property(&self, _id: usize, pspec: &glib::ParamSpec) -> glib::Value {
@@ -664,13 +689,14 @@ impl FaceCompose {
     /// Applies new names. While started they are checked against the bundle in use (a
     /// new model is loaded here, on the caller's thread): a bad choice is a warning
     /// naming the valid ones, and the previous setting stays.
-    fn set_names(&self, mut names: Names) {
+    fn set_names(&self, mut names: Names) -> Vec<NamesWarning> {
+        let mut warnings = Vec::new();
         let current = lock(&self.bundle).clone();
         let Some(current) = current else {
             let mut s = lock(&self.settings);
             s.names = names;
             s.generation += 1;
-            return;
+            return warnings;
         };
         let old = lock(&self.settings).names.clone();
         let bundle = if names.model != old.model {
@@ -678,14 +704,9 @@ impl FaceCompose {
                 Ok(b) => {
                     // Choices the new bundle does not have fall back to their defaults.
                     if let Err(e) = check_names(&b, &names) {
-                        gst::element_imp_warning!(
-                            self,
-                            gst::LibraryError::Settings,
-                            (
-                                "New model: {}; using the tracked person's own components and identity 'auto' instead",
-                                e
-                            )
-                        );
+                        warnings.push(NamesWarning::Settings(format!(
+                            "New model: {e}; using the tracked person's own components and identity 'auto' instead"
+                        )));
                         names.identity = DEFAULT_IDENTITY.into();
                         for d in &mut names.donors {
                             if !d.is_empty() && b.identity(d).is_none() {
@@ -696,29 +717,26 @@ impl FaceCompose {
                     b
                 }
                 Err(e) => {
-                    gst::element_imp_warning!(
-                        self,
-                        gst::ResourceError::OpenRead,
-                        ("Cannot use {}; keeping the bundle in use", e)
-                    );
-                    return;
+                    warnings.push(NamesWarning::Model(format!(
+                        "Cannot use {e}; keeping the bundle in use"
+                    )));
+                    return warnings;
                 }
             }
         } else {
             current
         };
         if let Err(e) = check_names(&bundle, &names) {
-            gst::element_imp_warning!(
-                self,
-                gst::LibraryError::Settings,
-                ("{}; keeping the previous setting", e)
-            );
-            return;
+            warnings.push(NamesWarning::Settings(format!(
+                "{e}; keeping the previous setting"
+            )));
+            return warnings;
         }
         *lock(&self.bundle) = Some(bundle);
         let mut s = lock(&self.settings);
         s.names = names;
         s.generation += 1;
+        warnings
     }
 
     fn post(&self, state: &State, running_time: Option<gst::ClockTime>) {

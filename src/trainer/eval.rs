@@ -116,7 +116,8 @@ pub fn eval_images(
 
     let id = bundle.identity(identity).ok_or_else(|| {
         format!(
-            "no identity '{identity}' in the bundle (it has: {})",
+            "no identity {} in the bundle (it has: {})",
+            crate::engine::model::quoted(identity),
             bundle.names().join(", ")
         )
     })?;
@@ -206,6 +207,24 @@ pub fn eval_images(
     let ok: Vec<&One> = results.iter().flatten().collect();
     let det: Vec<f64> = ok.iter().filter(|r| r.detected).map(|r| r.nme).collect();
     let undet: Vec<f64> = ok.iter().filter(|r| !r.detected).map(|r| r.nme).collect();
+    if ok.is_empty() {
+        return Err(format!(
+            "{}: no annotated image{} ({unreadable} unreadable)",
+            dir.display(),
+            if pattern.as_str() == "*" {
+                String::new()
+            } else {
+                format!(" matching '{}'", pattern.as_str())
+            }
+        ));
+    }
+    if det.is_empty() {
+        return Err(format!(
+            "{}: the detector found no face in any of its {} images",
+            dir.display(),
+            ok.len()
+        ));
+    }
     let s = summarize(&det);
     let seconds: f64 = ok.iter().map(|r| r.seconds).sum();
     Ok(ImagesReport {

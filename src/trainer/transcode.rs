@@ -381,7 +381,7 @@ fn collect_pairs(
         Some(img)
     };
     let mut out = Vec::new();
-    for_each_pair(input, "RGB", properties, |index, a, b| {
+    let decoded = for_each_pair(input, "RGB", properties, |index, a, b| {
         if frames.contains(&index)
             && let (Some(ia), Some(ib)) = (to_image(a), to_image(b))
         {
@@ -389,6 +389,18 @@ fn collect_pairs(
         }
         index < last
     })?;
+    let missing: Vec<String> = frames
+        .iter()
+        .filter(|f| !out.iter().any(|(i, ..)| i == *f))
+        .map(|f| f.to_string())
+        .collect();
+    if !missing.is_empty() {
+        return Err(format!(
+            "{}: no frame {} (it has {decoded} frames, numbered from 0)",
+            input.display(),
+            missing.join(", ")
+        ));
+    }
     Ok(out)
 }
 
