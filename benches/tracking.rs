@@ -33,12 +33,7 @@ fn frames(bundle: &Bundle) -> Vec<OwnedImage> {
                         .to_luma8();
                 let g =
                     image::imageops::resize(&g, 640, 480, image::imageops::FilterType::Triangle);
-                OwnedImage {
-                    width: 640,
-                    height: 480,
-                    channels: 1,
-                    data: g.into_raw(),
-                }
+                OwnedImage::from_raw(g.into_raw(), 640, 480, 1).expect("640×480 grey")
             })
             .collect();
     }
@@ -48,7 +43,7 @@ fn frames(bundle: &Bundle) -> Vec<OwnedImage> {
     let tex: Vec<f32> = level.model.mean.iter().map(|v| v * 255.0).collect();
     let dense = level.frame.texture_image(&tex, 1);
     let mut img = OwnedImage::new(640, 480, 1);
-    img.data
+    img.data_mut()
         .iter_mut()
         .enumerate()
         .for_each(|(i, v)| *v = (90 + (i % 640) / 8) as u8);
@@ -133,18 +128,18 @@ fn bench(c: &mut Criterion) {
             b.iter(|| {
                 retargeter.retarget(&start.shape, false, &mut synthesized);
                 compositor.prepare(&start.shape, &mut synthesized);
-                let (width, height) = (luma.width, luma.height);
-                compositor.warp(&mut Plane::grey(&mut luma.data, width, height));
+                let (width, height) = (luma.width(), luma.height());
+                compositor.warp(&mut Plane::grey(luma.data_mut(), width, height));
             })
         });
         // The same warp of a four-byte RGBx frame (three channels written, the fourth
         // kept).
-        let mut rgbx: Vec<u8> = luma.data.iter().flat_map(|&v| [v, v, v, 255]).collect();
+        let mut rgbx: Vec<u8> = luma.data().iter().flat_map(|&v| [v, v, v, 255]).collect();
         c.bench_function("composition 640x480 RGBx (franck, default donors)", |b| {
             b.iter(|| {
                 retargeter.retarget(&start.shape, false, &mut synthesized);
                 compositor.prepare(&start.shape, &mut synthesized);
-                let (width, height) = (luma.width, luma.height);
+                let (width, height) = (luma.width(), luma.height());
                 compositor.warp(&mut Plane {
                     data: &mut rgbx,
                     width,

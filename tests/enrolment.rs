@@ -89,7 +89,7 @@ fn a_new_person_starts_enrolment_again() {
         &data.join("clips/webcam-talking-head.webm"),
         FrameNumbering::Decode,
         |n, view, time| {
-            let b = blank.get_or_insert_with(|| OwnedImage::new(view.width, view.height, 1));
+            let b = blank.get_or_insert_with(|| OwnedImage::new(view.width(), view.height(), 1));
             let frame = if gone.is_some_and(|(a, z)| (a..z).contains(&n)) {
                 b.view()
             } else {

@@ -45,7 +45,7 @@ fn render(
     let mut img = OwnedImage::new(size, size, 1);
     for y in 0..size {
         for x in 0..size {
-            img.data[y * size + x] =
+            img.data_mut()[y * size + x] =
                 (100.0 + 40.0 * ((x as f32) * 0.05).sin() * ((y as f32) * 0.04).cos()) as u8;
         }
     }

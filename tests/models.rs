@@ -104,8 +104,9 @@ fn psnr(a: &OwnedImage, b: &OwnedImage, mask: &[bool]) -> f64 {
     let mut n = 0usize;
     for (i, m) in mask.iter().enumerate() {
         if *m {
-            for c in 0..a.channels {
-                let d = a.data[i * a.channels + c] as f64 - b.data[i * b.channels + c] as f64;
+            for c in 0..a.channels() {
+                let d =
+                    a.data()[i * a.channels() + c] as f64 - b.data()[i * b.channels() + c] as f64;
                 se += d * d;
                 n += 1;
             }
@@ -137,7 +138,7 @@ fn warp_into_the_reference_frame_and_back_reproduces_a_real_photo() {
     frame.sample(&image.view(), &sample.shape, &mesh, &mut texture);
     let dense = frame.texture_image(&texture, 3);
     let mut back = image.clone();
-    back.data.iter_mut().for_each(|v| *v = 0);
+    back.data_mut().iter_mut().for_each(|v| *v = 0);
     warp_piecewise_affine(
         &dense.view(),
         &frame.shape,
@@ -145,22 +146,25 @@ fn warp_into_the_reference_frame_and_back_reproduces_a_real_photo() {
         &sample.shape,
         &mesh,
     );
-    let mut mask = vec![false; image.width * image.height];
+    let mut mask = vec![false; image.width() * image.height()];
     for t in 0..mesh.triangles.len() {
         facecompose::engine::mesh::rasterize(
             mesh.corners(t, &sample.shape),
-            image.width,
-            image.height,
-            |x, y, _| mask[y * image.width + x] = true,
+            image.width(),
+            image.height(),
+            |x, y, _| mask[y * image.width() + x] = true,
         );
     }
     for &t in &folded {
         let [a, b, c] = mesh.corners(t, &sample.shape);
         // Degenerate or flipped: clear its pixels whichever way round it lies.
         for corners in [[a, b, c], [a, c, b]] {
-            facecompose::engine::mesh::rasterize(corners, image.width, image.height, |x, y, _| {
-                mask[y * image.width + x] = false
-            });
+            facecompose::engine::mesh::rasterize(
+                corners,
+                image.width(),
+                image.height(),
+                |x, y, _| mask[y * image.width() + x] = false,
+            );
         }
     }
     let inside = mask.iter().filter(|m| **m).count();

@@ -96,8 +96,8 @@ fn tracked_frames_allocate_nothing() {
             );
             retargeter.retarget(tracker.shape(), true, &mut synthesized);
             compositor.prepare(tracker.shape(), &mut synthesized);
-            let (w, h) = (out.width, out.height);
-            compositor.warp(&mut Plane::grey(&mut out.data, w, h));
+            let (w, h) = (out.width(), out.height());
+            compositor.warp(&mut Plane::grey(out.data_mut(), w, h));
             s
         };
         frame(5, &mut tracker, &mut rendered[5]);

@@ -10,10 +10,10 @@ use facecompose::engine::track::{TrackState, Tracker, TrackerOptions};
 
 /// The top-left corner of a frame (background only), scaled up to the frame's size.
 fn background_of(frame: &OwnedImage) -> OwnedImage {
-    let mut out = OwnedImage::new(frame.width, frame.height, 1);
-    for y in 0..frame.height {
-        for x in 0..frame.width {
-            out.data[y * frame.width + x] = frame.data[(y / 4) * frame.width + x / 4];
+    let mut out = OwnedImage::new(frame.width(), frame.height(), 1);
+    for y in 0..frame.height() {
+        for x in 0..frame.width() {
+            out.data_mut()[y * frame.width() + x] = frame.data()[(y / 4) * frame.width() + x / 4];
         }
     }
     out
@@ -116,7 +116,7 @@ fn a_blank_frame_loses_the_track() {
                 TrackState::Tracking
             );
             let mut blank = img.clone();
-            blank.data.fill(level);
+            blank.data_mut().fill(level);
             assert_eq!(
                 tracker.step(&blank.view(), 0.04, None),
                 TrackState::Lost,

@@ -40,7 +40,7 @@ pub struct Span {
 pub fn vector_usable(region: &Region) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        avx2::usable(region) && std::arch::is_x86_feature_detected!("avx2")
+        avx2::usable(region) && crate::engine::cpu::avx2()
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -50,7 +50,9 @@ pub fn vector_usable(region: &Region) -> bool {
 }
 
 /// Writes the span's samples of channels at byte `offsets` inside each pixel: the
-/// vector loop where [`vector_usable`], else the portable one.
+/// vector loop where [`vector_usable`] and the span is checked to lie inside the region
+/// and `row`, else the portable one (whose slice indexing panics on a span that does
+/// not, rather than reading outside).
 pub fn blend_span<const N: usize>(
     region: &Region,
     row: &mut [u8],
@@ -58,12 +60,36 @@ pub fn blend_span<const N: usize>(
     span: &Span,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if vector_usable(region) {
-        // SAFETY: AVX2 is present and the region suits the vector loop.
+    if vector_usable(region) && span_inside(region, row.len(), &offsets, span) {
+        // SAFETY: AVX2 is present, the region suits the vector loop and every point of
+        // the span lies inside it (its two ends do, the rest lie between them).
         unsafe { avx2::blend_span_avx2(region, row, offsets, span) };
         return;
     }
     blend_span_portable(region, row, offsets, span);
+}
+
+/// Whether both ends of `span` sample inside `region` (a pixel and its right and lower
+/// neighbours) and its last pixel's channels lie inside a row of `row_len` bytes.
+fn span_inside(region: &Region, row_len: usize, offsets: &[usize], span: &Span) -> bool {
+    if span.count == 0 {
+        return true;
+    }
+    let last = (span.count - 1) as i64;
+    let inside = |x: i64, y: i64| {
+        x >= 0
+            && y >= 0
+            && ((x >> 16) as usize) < region.width
+            && ((y >> 16) as usize) < region.height
+    };
+    let written = (span.count - 1)
+        .checked_mul(span.out_stride)
+        .and_then(|o| o.checked_add(offsets.iter().copied().max().unwrap_or(0)));
+    let end = |start: i64, step: i64| last.checked_mul(step).and_then(|d| start.checked_add(d));
+    let ends = end(span.x, span.dx).zip(end(span.y, span.dy));
+    inside(span.x, span.y)
+        && ends.is_some_and(|(x, y)| inside(x, y))
+        && written.is_some_and(|w| w < row_len)
 }
 
 /// As [`blend_span`], the loop chosen by `VECTOR`, for callers that check
@@ -569,10 +595,62 @@ mod avx2 {
 mod tests {
     use super::*;
 
+    /// A span that leaves the region or the row is not given to the vector loop: the
+    /// portable loop's slice indexing stops it (a panic, not a read outside).
+    #[test]
+    fn a_span_outside_the_region_is_not_read_unchecked() {
+        let (w, h, ps) = (16usize, 8usize, 1usize);
+        let stride = w + 1;
+        let data = vec![7u8; stride * (h + 1) + PADDING];
+        let region = Region {
+            data: &data,
+            width: w,
+            height: h,
+            stride,
+            pixel_stride: ps,
+        };
+        let inside = Span {
+            x: 0,
+            y: 0,
+            dx: 1 << 16,
+            dy: 0,
+            count: 8,
+            out_stride: 1,
+        };
+        assert!(span_inside(&region, 8, &[0], &inside));
+        assert!(!span_inside(&region, 7, &[0], &inside), "past the row");
+        for span in [
+            Span {
+                x: -(1 << 16),
+                ..inside
+            },
+            Span {
+                dy: 1 << 20,
+                ..inside
+            },
+            Span {
+                dx: i64::MAX / 4,
+                ..inside
+            },
+            Span {
+                y: (4 * h as i64) << 16,
+                ..inside
+            },
+        ] {
+            assert!(!span_inside(&region, 8, &[0], &span));
+            let mut row = vec![0u8; 8];
+            let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                blend_span::<1>(&region, &mut row, [0], &span)
+            }));
+            assert!(run.is_err(), "a span outside the region stops");
+        }
+    }
+
     /// The vector loop (where the machine has it) writes the portable loop's bytes, for
     /// every pixel layout the element uses and spans in every direction.
     #[test]
     fn every_span_writes_the_portable_loops_bytes() {
+        eprintln!("bilinear spans: {}", crate::engine::cpu::loops());
         for ps in 1..=4usize {
             let (w, h) = (37usize, 23usize);
             let stride = (w + 1) * ps;
@@ -587,6 +665,8 @@ mod tests {
                 stride,
                 pixel_stride: ps,
             };
+            // The vector loop runs wherever the machine has it.
+            assert_eq!(vector_usable(&region), crate::engine::cpu::avx2());
             let m = |v: usize| ((v - 1) << 16) as i64;
             let spans = [
                 (0, 0, m(w) / 30, m(h) / 30, 31),

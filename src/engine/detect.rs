@@ -93,12 +93,12 @@ impl Reduction {
     ) -> Option<Reduction> {
         let (cx0, cy0, cx1, cy1) = match crop {
             Some((x0, y0, x1, y1)) => (
-                x0.min(luma.width),
-                y0.min(luma.height),
-                x1.min(luma.width),
-                y1.min(luma.height),
+                x0.min(luma.width()),
+                y0.min(luma.height()),
+                x1.min(luma.width()),
+                y1.min(luma.height()),
             ),
-            None => (0, 0, luma.width, luma.height),
+            None => (0, 0, luma.width(), luma.height()),
         };
         let (cw, ch) = (cx1.saturating_sub(cx0), cy1.saturating_sub(cy0));
         let long = cw.max(ch);
@@ -185,20 +185,20 @@ impl FaceDetector {
 
     /// Faces in a grey image, best score first, in the image's pixels.
     pub fn detect(&mut self, image: &ImageView) -> Vec<FaceBox> {
-        let long = image.width.max(image.height);
+        let long = image.width().max(image.height());
         let f = if long > self.max_side {
             self.max_side as f32 / long as f32
         } else {
             1.0
         };
-        let w = ((image.width as f32 * f).round() as usize).max(1);
-        let h = ((image.height as f32 * f).round() as usize).max(1);
+        let w = ((image.width() as f32 * f).round() as usize).max(1);
+        let h = ((image.height() as f32 * f).round() as usize).max(1);
         if w < MIN_FACE as usize || h < MIN_FACE as usize {
             return Vec::new();
         }
         self.buffer.resize(w * h, 0);
         let mut v = [0.0f32; 4];
-        let ch = image.channels.min(4);
+        let ch = image.channels().min(4);
         for y in 0..h {
             for x in 0..w {
                 // Box-ish downscale: the bilinear sample at the center of the target pixel.

@@ -434,15 +434,16 @@ impl Enrolment {
 /// ([`CROP_SIDE`]), reduced if larger (averaging the pixels each output pixel covers),
 /// and `shape` into the crop's pixels as `points`.
 fn crop(frame: &ImageView, shape: &[Vec2], out: &mut OwnedImage, points: &mut [Vec2]) {
-    let (x0, y0, x1, y1) = face_region(shape, frame.width, frame.height);
+    let (x0, y0, x1, y1) = face_region(shape, frame.width(), frame.height());
     let side = (x1 - x0).max(y1 - y0).max(1);
     let scale = (CROP_SIDE as f32 / side as f32).min(1.0);
     // Each output pixel averages a `taps × taps` grid of bilinear samples.
     let step = 1.0 / scale;
     let taps = step.ceil().clamp(1.0, 4.0) as usize;
     let origin = Vec2::new(x0 as f32, y0 as f32);
-    for y in 0..out.height {
-        for x in 0..out.width {
+    let out_width = out.width();
+    for y in 0..out.height() {
+        for x in 0..out_width {
             let mut sum = 0.0;
             for j in 0..taps {
                 for i in 0..taps {
@@ -452,7 +453,7 @@ fn crop(frame: &ImageView, shape: &[Vec2], out: &mut OwnedImage, points: &mut [V
                     sum += frame.sample1(sx, sy);
                 }
             }
-            out.data[y * out.width + x] =
+            out.data_mut()[y * out_width + x] =
                 (sum / (taps * taps) as f32).round().clamp(0.0, 255.0) as u8;
         }
     }
@@ -529,12 +530,7 @@ fn train_collected(bundle: &Bundle, job: &Job) -> Result<(Arc<Bundle>, Arc<Fitte
         .take(frames)
         .map(|(c, s)| Sample {
             shape: s.clone(),
-            image: OwnedImage {
-                data: c.data.iter().flat_map(|&v| [v, v, v]).collect(),
-                width: c.width,
-                height: c.height,
-                channels: 3,
-            },
+            image: c.grey_to_rgb(),
         })
         .collect();
     let (identity, _) = train_added_identity(bundle, &job.name, &samples, &Quiet)
@@ -576,7 +572,7 @@ mod tests {
         for y in 0..height {
             for x in 0..width {
                 let v = 40.0 + 0.15 * x as f32 + 0.1 * y as f32;
-                img.data[y * width + x] = v.round() as u8;
+                img.data_mut()[y * width + x] = v.round() as u8;
             }
         }
         img

@@ -147,8 +147,8 @@ fn within(start: &Similarity, pose: &Similarity) -> bool {
 #[inline]
 fn dot<T: Copy + Into<f32>>(a: &[T], b: &[f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: AVX2 is present.
+    if crate::engine::cpu::avx2() {
+        // SAFETY: AVX2 is present (`cpu::avx2` asks the CPU).
         return unsafe { dot_avx2(a, b) };
     }
     dot_lanes(a, b)

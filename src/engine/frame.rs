@@ -135,7 +135,7 @@ impl ReferenceFrame {
     /// The texture `I(W(x; p))` for `x` in the frame: `image` sampled at the points of
     /// `shape` (in image pixels), `image.channels` values per frame pixel, interleaved.
     pub fn sample(&self, image: &ImageView, shape: &[Vec2], mesh: &Mesh, out: &mut [f32]) {
-        let ch = image.channels;
+        let ch = image.channels();
         for (px, o) in self.pixels.iter().zip(out.chunks_exact_mut(ch)) {
             let p = self.locate(px, mesh, shape);
             image.sample(p.x, p.y, o);
@@ -164,7 +164,10 @@ impl ReferenceFrame {
         let mut filled = vec![false; w * h];
         for (px, v) in self.pixels.iter().zip(texture.chunks_exact(channels)) {
             let i = px.y as usize * w + px.x as usize;
-            for (o, x) in img.data[i * channels..(i + 1) * channels].iter_mut().zip(v) {
+            for (o, x) in img.data_mut()[i * channels..(i + 1) * channels]
+                .iter_mut()
+                .zip(v)
+            {
                 *o = x.round().clamp(0.0, 255.0) as u8;
             }
             filled[i] = true;
@@ -187,13 +190,13 @@ impl ReferenceFrame {
                     n += 1;
                     for (s, v) in sum
                         .iter_mut()
-                        .zip(&img.data[j * channels..(j + 1) * channels])
+                        .zip(&img.data()[j * channels..(j + 1) * channels])
                     {
                         *s += *v as u32;
                     }
                 }
                 if n > 0 {
-                    for (o, s) in img.data[i * channels..(i + 1) * channels]
+                    for (o, s) in img.data_mut()[i * channels..(i + 1) * channels]
                         .iter_mut()
                         .zip(&sum)
                     {

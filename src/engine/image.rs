@@ -24,14 +24,23 @@ pub enum ImageError {
 }
 
 /// A borrowed 8-bit image: `channels` interleaved samples per pixel, rows `stride`
-/// bytes apart.
+/// bytes apart. Its size cannot be changed after [`ImageView::new`] checked it against
+/// the bytes:
+///
+/// ```compile_fail
+/// let pixels = [0u8; 4];
+/// let mut view = facecompose::engine::image::ImageView::new(&pixels, 2, 2, 2, 1).unwrap();
+/// view.width = 4000;
+/// ```
 #[derive(Clone, Copy, Debug)]
 pub struct ImageView<'a> {
+    // Private: `new` checks that `data` holds every pixel, and the samplers (the AVX2
+    // ones read without bounds checks) rely on it.
     data: &'a [u8],
-    pub width: usize,
-    pub height: usize,
-    pub stride: usize,
-    pub channels: usize,
+    width: usize,
+    height: usize,
+    stride: usize,
+    channels: usize,
 }
 
 impl<'a> ImageView<'a> {
@@ -72,6 +81,28 @@ impl<'a> ImageView<'a> {
     #[inline]
     pub fn bytes(&self) -> &'a [u8] {
         self.data
+    }
+
+    #[inline]
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    #[inline]
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    /// Bytes from a row to the next.
+    #[inline]
+    pub fn stride(&self) -> usize {
+        self.stride
+    }
+
+    /// Bytes per pixel.
+    #[inline]
+    pub fn channels(&self) -> usize {
+        self.channels
     }
 
     #[inline]
@@ -148,10 +179,12 @@ impl<'a> ImageView<'a> {
 /// An owned, tightly packed 8-bit image.
 #[derive(Clone, Debug, PartialEq)]
 pub struct OwnedImage {
-    pub data: Vec<u8>,
-    pub width: usize,
-    pub height: usize,
-    pub channels: usize,
+    // Private: `data` holds exactly `width · height · channels` bytes, which `view` relies
+    // on.
+    data: Vec<u8>,
+    width: usize,
+    height: usize,
+    channels: usize,
 }
 
 impl OwnedImage {
@@ -162,6 +195,78 @@ impl OwnedImage {
             height,
             channels,
         }
+    }
+
+    /// An image of tightly packed rows: `data` must hold `width · height · channels` bytes.
+    pub fn from_raw(
+        data: Vec<u8>,
+        width: usize,
+        height: usize,
+        channels: usize,
+    ) -> Result<OwnedImage, ImageError> {
+        if width == 0 || height == 0 || channels == 0 {
+            return Err(ImageError::Malformed {
+                width,
+                height,
+                channels,
+            });
+        }
+        if data.len() != width * height * channels {
+            return Err(ImageError::TooSmall {
+                len: data.len(),
+                width,
+                height,
+                stride: width * channels,
+                channels,
+            });
+        }
+        Ok(OwnedImage {
+            data,
+            width,
+            height,
+            channels,
+        })
+    }
+
+    #[inline]
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    #[inline]
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    #[inline]
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// A one-channel image as RGB, each grey level in all three channels (other images
+    /// as they are).
+    pub fn grey_to_rgb(&self) -> OwnedImage {
+        if self.channels != 1 {
+            return self.clone();
+        }
+        OwnedImage {
+            data: self.data.iter().flat_map(|&v| [v, v, v]).collect(),
+            width: self.width,
+            height: self.height,
+            channels: 3,
+        }
+    }
+
+    /// The pixels, row after row.
+    #[inline]
+    pub fn data(&self) -> &[u8] {
+        &self.data
+    }
+
+    /// The pixels to write (the size stays).
+    #[inline]
+    pub fn data_mut(&mut self) -> &mut [u8] {
+        &mut self.data
     }
 
     pub fn view(&self) -> ImageView<'_> {
@@ -250,8 +355,8 @@ pub fn half_into(src: &ImageView, out: &mut OwnedImage) {
 #[inline]
 fn half_row(dst: &mut [u8], a: &[u8], b: &[u8]) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: AVX2 is present.
+    if crate::engine::cpu::avx2() {
+        // SAFETY: AVX2 is present (`cpu::avx2` asks the CPU).
         return unsafe { half_row_avx2(dst, a, b) };
     }
     half_row_lanes(dst, a, b);
@@ -387,10 +492,10 @@ mod tests {
 #[derive(Debug)]
 pub struct ImageViewMut<'a> {
     data: &'a mut [u8],
-    pub width: usize,
-    pub height: usize,
-    pub stride: usize,
-    pub channels: usize,
+    width: usize,
+    height: usize,
+    stride: usize,
+    channels: usize,
 }
 
 impl<'a> ImageViewMut<'a> {
@@ -409,6 +514,21 @@ impl<'a> ImageViewMut<'a> {
             stride,
             channels,
         })
+    }
+
+    #[inline]
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    #[inline]
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    #[inline]
+    pub fn channels(&self) -> usize {
+        self.channels
     }
 
     #[inline]

@@ -174,12 +174,12 @@ pub fn warp_piecewise_affine(
     dst_shape: &[Vec2],
     mesh: &Mesh,
 ) {
-    let ch = src.channels.min(dst.channels).min(4);
+    let ch = src.channels().min(dst.channels()).min(4);
     let mut value = [0.0f32; 4];
     for t in 0..mesh.triangles.len() {
         let [sa, sb, sc] = mesh.corners(t, src_shape);
         let corners = mesh.corners(t, dst_shape);
-        let (w, h) = (dst.width, dst.height);
+        let (w, h) = (dst.width(), dst.height());
         rasterize(corners, w, h, |x, y, [w0, w1, w2]| {
             let s = sa * w0 + sb * w1 + sc * w2;
             src.sample(s.x, s.y, &mut value[..ch]);

@@ -6,6 +6,7 @@ pub mod bilinear;
 pub mod bundle;
 pub mod component;
 pub mod compose;
+pub mod cpu;
 pub mod detect;
 pub mod enrolment;
 pub mod fit;

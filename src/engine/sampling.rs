@@ -54,8 +54,7 @@ impl TriangleRuns {
     pub fn sample_into(&self, view: &ImageView, corners: &[[Vec2; 3]], gain: f32, out: &mut [f32]) {
         let out = &mut out[..self.len()];
         #[cfg(target_arch = "x86_64")]
-        let vector =
-            view.width >= 2 && view.height >= 2 && std::arch::is_x86_feature_detected!("avx2");
+        let vector = view.width() >= 2 && view.height() >= 2 && crate::engine::cpu::avx2();
         for &(t, start, end) in &self.runs {
             let r = start as usize..end as usize;
             let run = Run::new(
@@ -107,7 +106,7 @@ impl<'a> Run<'a> {
 
 /// The portable loop.
 fn sample_run(view: &ImageView, run: &Run, gain: f32, out: &mut [f32]) {
-    if view.width < 2 || view.height < 2 {
+    if view.width() < 2 || view.height() < 2 {
         for (k, o) in out.iter_mut().enumerate() {
             let (x, y) = run.point(k);
             *o = view.sample1(x, y) * gain;
@@ -115,9 +114,9 @@ fn sample_run(view: &ImageView, run: &Run, gain: f32, out: &mut [f32]) {
         return;
     }
     let data = view.bytes();
-    let (ch, stride) = (view.channels, view.stride);
-    let (maxx, maxy) = ((view.width - 1) as f32, (view.height - 1) as f32);
-    let (lastx, lasty) = (view.width - 2, view.height - 2);
+    let (ch, stride) = (view.channels(), view.stride());
+    let (maxx, maxy) = ((view.width() - 1) as f32, (view.height() - 1) as f32);
+    let (lastx, lasty) = (view.width() - 2, view.height() - 2);
     for (k, o) in out.iter_mut().enumerate() {
         let (x, y) = run.point(k);
         // `max` then `min` maps NaN to 0. The left neighbour column stops one short of
@@ -151,17 +150,17 @@ mod avx2 {
     #[target_feature(enable = "avx2")]
     pub unsafe fn sample_run(view: &ImageView, run: &Run, gain: f32, out: &mut [f32]) {
         let data = view.bytes();
-        let (ch, stride) = (view.channels, view.stride);
+        let (ch, stride) = (view.channels(), view.stride());
         let n = out.len();
         unsafe {
             let (ax, ay) = (_mm256_set1_ps(run.a.x), _mm256_set1_ps(run.a.y));
             let (e1x, e1y) = (_mm256_set1_ps(run.e1.x), _mm256_set1_ps(run.e1.y));
             let (e2x, e2y) = (_mm256_set1_ps(run.e2.x), _mm256_set1_ps(run.e2.y));
             let zero = _mm256_setzero_ps();
-            let maxx = _mm256_set1_ps((view.width - 1) as f32);
-            let maxy = _mm256_set1_ps((view.height - 1) as f32);
-            let lastx = _mm256_set1_epi32((view.width - 2) as i32);
-            let lasty = _mm256_set1_epi32((view.height - 2) as i32);
+            let maxx = _mm256_set1_ps((view.width() - 1) as f32);
+            let maxy = _mm256_set1_ps((view.height() - 1) as f32);
+            let lastx = _mm256_set1_epi32((view.width() - 2) as i32);
+            let lasty = _mm256_set1_epi32((view.height() - 2) as i32);
             let vstride = _mm256_set1_epi32(stride as i32);
             let vch = _mm256_set1_epi32(ch as i32);
             let vgain = _mm256_set1_ps(gain);
@@ -240,6 +239,7 @@ mod tests {
     /// shapes inside, across and outside the image, and non-finite ones.
     #[test]
     fn samples_match_the_barycentric_points_and_both_loops_agree() {
+        eprintln!("triangle runs: {}", crate::engine::cpu::loops());
         let reference = vec![
             Vec2::new(0.0, 0.0),
             Vec2::new(1.0, 0.0),
@@ -252,7 +252,7 @@ mod tests {
         assert_eq!(runs.len(), frame.len());
         for channels in [1, 2] {
             let mut img = OwnedImage::new(61, 47, channels);
-            for (i, v) in img.data.iter_mut().enumerate() {
+            for (i, v) in img.data_mut().iter_mut().enumerate() {
                 *v = (i.wrapping_mul(2654435761) >> 9) as u8;
             }
             let view = img.view();

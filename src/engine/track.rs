@@ -462,12 +462,12 @@ impl Tracker {
     /// nowhere else), unless `whole`; otherwise the whole frame.
     fn build_pyramid(&mut self, frame: &ImageView, whole: bool) {
         let (mut x0, mut y0, mut x1, mut y1) = if self.state == TrackState::Tracking && !whole {
-            face_region(&self.fit.shape, frame.width, frame.height)
+            face_region(&self.fit.shape, frame.width(), frame.height())
         } else {
-            (0, 0, frame.width, frame.height)
+            (0, 0, frame.width(), frame.height())
         };
         let mut n = 0;
-        let (mut w, mut h) = (frame.width, frame.height);
+        let (mut w, mut h) = (frame.width(), frame.height());
         while n + 1 < OCTAVES && w >= 32 && h >= 32 {
             if self.octaves.len() <= n {
                 self.octaves.push(OwnedImage::new(0, 0, 1));
@@ -587,7 +587,7 @@ impl Tracker {
             return false;
         }
         let c = centroid(&f.shape);
-        if c.x < 0.0 || c.y < 0.0 || c.x >= frame.width as f32 || c.y >= frame.height as f32 {
+        if c.x < 0.0 || c.y < 0.0 || c.x >= frame.width() as f32 || c.y >= frame.height() as f32 {
             return false;
         }
         match check {

@@ -551,7 +551,7 @@ struct Mirrored {
 
 fn mirror_sample(s: &Prepared, face: &FaceBox, mirror: &[usize]) -> Mirrored {
     let image = &s.grey.octaves[0];
-    let w = image.width as f32;
+    let w = image.width() as f32;
     Mirrored {
         grey: Pyramid::new(image.mirrored(), s.grey.octaves.len()),
         shape: mirror

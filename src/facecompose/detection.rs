@@ -295,7 +295,7 @@ mod tests {
                 continue;
             };
             compared += 1;
-            let crop = face_region(&sample.shape, luma.width, luma.height);
+            let crop = face_region(&sample.shape, luma.width(), luma.height());
             let t = std::time::Instant::now();
             let cropped = detect(&worker, &luma, Some(crop));
             crop_s.push(t.elapsed().as_secs_f64());

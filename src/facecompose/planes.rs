@@ -237,8 +237,8 @@ pub fn grey(r: u8, g: u8, b: u8) -> u8 {
 /// compiled each with their offsets, so that the loop vectorizes.
 pub fn grey_row(src: &[u8], out: &mut [u8], pixel_stride: usize, rgb: [usize; 3]) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: AVX2 is present.
+    if crate::engine::cpu::avx2() {
+        // SAFETY: AVX2 is present (`cpu::avx2` asks the CPU).
         return unsafe { grey_row_avx2(src, out, pixel_stride, rgb) };
     }
     grey_row_layouts(src, out, pixel_stride, rgb);
@@ -349,6 +349,7 @@ mod tests {
     /// Every layout's row conversion gives each pixel's [`grey`].
     #[test]
     fn grey_rows_match_each_pixels_grey() {
+        eprintln!("grey rows: {}", crate::engine::cpu::loops());
         let src: Vec<u8> = (0..4 * 77).map(|i| (i * 89 % 256) as u8).collect();
         for (ps, rgb) in [
             (4, [0, 1, 2]),

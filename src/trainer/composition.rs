@@ -99,14 +99,14 @@ fn grey(sample: &gst::Sample) -> Option<OwnedImage> {
     );
     let mut img = OwnedImage::new(w, h, 1);
     for y in 0..h {
-        img.data[y * w..(y + 1) * w].copy_from_slice(map.get(y * stride..y * stride + w)?);
+        img.data_mut()[y * w..(y + 1) * w].copy_from_slice(map.get(y * stride..y * stride + w)?);
     }
     Some(img)
 }
 
 /// Gradient magnitude (central differences) at pixel `(x, y)`.
 fn gradient(img: &ImageView, x: usize, y: usize) -> f32 {
-    let (w, h) = (img.width, img.height);
+    let (w, h) = (img.width(), img.height());
     if x == 0 || y == 0 || x + 1 >= w || y + 1 >= h {
         return 0.0;
     }
@@ -129,7 +129,7 @@ fn band_gradients(
     } else {
         points.len().saturating_sub(1)
     };
-    let (w, h) = (a.width as f32, a.height as f32);
+    let (w, h) = (a.width() as f32, a.height() as f32);
     let mut seen = std::collections::HashSet::new();
     for k in 0..segments {
         let (p, q) = (points[k], points[(k + 1) % points.len()]);
@@ -155,13 +155,13 @@ fn band_gradients(
 
 /// Mean absolute difference of `a` and `b` over the box of `shape` (clamped).
 fn box_difference(a: &OwnedImage, b: &OwnedImage, shape: &[Vec2]) -> Option<f64> {
-    let (x0, y0, x1, y1) = crate::engine::track::face_region(shape, a.width, a.height);
+    let (x0, y0, x1, y1) = crate::engine::track::face_region(shape, a.width(), a.height());
     let mut sum = 0.0;
     let mut n = 0usize;
     for y in y0..y1 {
         for x in x0..x1 {
-            let i = y * a.width + x;
-            sum += (a.data[i] as f64 - b.data[i] as f64).abs();
+            let i = y * a.width() + x;
+            sum += (a.data()[i] as f64 - b.data()[i] as f64).abs();
             n += 1;
         }
     }

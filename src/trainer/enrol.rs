@@ -141,11 +141,11 @@ fn most_varied(shapes: &[Vec<Vec2>], k: usize) -> Vec<usize> {
 
 /// The copy of a decoded RGB frame.
 fn owned(view: &ImageView) -> OwnedImage {
-    let mut out = OwnedImage::new(view.width, view.height, 3);
-    for y in 0..view.height {
-        for x in 0..view.width {
+    let mut out = OwnedImage::new(view.width(), view.height(), 3);
+    for y in 0..view.height() {
+        for x in 0..view.width() {
             for c in 0..3 {
-                out.data[(y * view.width + x) * 3 + c] = view.get(x, y, c);
+                out.data_mut()[(y * view.width() + x) * 3 + c] = view.get(x, y, c);
             }
         }
     }

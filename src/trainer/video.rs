@@ -375,7 +375,7 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
             Some(detector.detect(view))
         } else if last_check.is_none_or(|t| time - t >= REDETECTION_INTERVAL || time < t) {
             last_check = Some(time);
-            let crop = face_region(tracker.shape(), view.width, view.height);
+            let crop = face_region(tracker.shape(), view.width(), view.height());
             Reduction::reduce(view, Some(crop), &mut reduced).map(|r| {
                 let mut faces = ImageView::new(&reduced, r.width, r.height, r.width, 1)
                     .map(|v| detector.detect(&v))

@@ -130,7 +130,7 @@ pub fn synthetic_samples(n: usize, seed: u64) -> Vec<Sample> {
                         let v = 128.0
                             + 60.0 * ((x as f32 * 0.11 + c as f32) + k as f32 * 0.3).sin()
                             + 50.0 * (y as f32 * 0.07 - c as f32 * 0.5).cos();
-                        image.data[(y * 160 + x) * 3 + c] = v.clamp(0.0, 255.0) as u8;
+                        image.data_mut()[(y * 160 + x) * 3 + c] = v.clamp(0.0, 255.0) as u8;
                     }
                 }
             }
@@ -147,12 +147,8 @@ pub fn default_bundle() -> Bundle {
 /// An image file as grey levels.
 pub fn grey(path: &Path) -> OwnedImage {
     let g = image::open(path).unwrap().to_luma8();
-    OwnedImage {
-        width: g.width() as usize,
-        height: g.height() as usize,
-        channels: 1,
-        data: g.into_raw(),
-    }
+    let (w, h) = (g.width() as usize, g.height() as usize);
+    OwnedImage::from_raw(g.into_raw(), w, h, 1).unwrap()
 }
 
 /// The files of `dir` with extension `ext`, sorted.
