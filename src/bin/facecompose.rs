@@ -821,8 +821,25 @@ fn compose(
             bail!("--set takes name=value, got '{p}'");
         }
     }
-    let r = facecompose::trainer::transcode::transcode(input, output, side_by_side, properties)
-        .map_err(anyhow::Error::msg)?;
+    // A line that counts on a terminal (indicatif hides it elsewhere), as `build` shows.
+    let bar = ProgressBar::new_spinner();
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_spinner()),
+    );
+    let show = |p: facecompose::trainer::transcode::TranscodeProgress| {
+        bar.set_message(format!(
+            "{} frames, {} tracked, {:.1} frames/s",
+            p.frames,
+            p.tracked,
+            p.frames as f64 / p.seconds.max(1e-9)
+        ));
+        bar.tick();
+    };
+    let r =
+        facecompose::trainer::transcode::transcode(input, output, side_by_side, properties, &show);
+    bar.finish_and_clear();
+    let r = r.map_err(anyhow::Error::msg)?;
     if as_json {
         println!("{}", serde_json::to_string_pretty(&r)?);
         return Ok(());

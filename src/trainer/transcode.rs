@@ -159,13 +159,23 @@ pub fn set_properties(element: &gst::Element, properties: &[String]) -> Result<(
     Ok(())
 }
 
+/// How far a transcode is, handed to its progress callback a few times a second.
+#[derive(Clone, Copy, Debug)]
+pub struct TranscodeProgress {
+    pub frames: u64,
+    pub tracked: u64,
+    pub seconds: f64,
+}
+
 /// Runs `input` through `facecompose` with `properties` (`name=value`, set through the
-/// property API) into the H.264 MP4 `output`, and into `side_by_side` when given.
+/// property API) into the H.264 MP4 `output`, and into `side_by_side` when given;
+/// `progress` hears how far it is every quarter of a second.
 pub fn transcode(
     input: &Path,
     output: &Path,
     side_by_side: Option<&Path>,
     properties: &[String],
+    progress: &dyn Fn(TranscodeProgress),
 ) -> Result<TranscodeReport, String> {
     gst::init().map_err(|e| e.to_string())?;
     crate::plugin_register_static().map_err(|e| format!("cannot register the element: {e}"))?;
@@ -243,7 +253,15 @@ pub fn transcode(
     play(&pipeline)?;
     let bus = pipeline.bus().ok_or("no bus")?;
     let mut failure = None;
-    for msg in bus.iter_timed(gst::ClockTime::NONE) {
+    loop {
+        let Some(msg) = bus.timed_pop(gst::ClockTime::from_mseconds(250)) else {
+            progress(TranscodeProgress {
+                frames: frames.load(Ordering::Relaxed),
+                tracked: tracked.load(Ordering::Relaxed),
+                seconds: start.elapsed().as_secs_f64(),
+            });
+            continue;
+        };
         match msg.view() {
             gst::MessageView::Eos(_) => break,
             gst::MessageView::Error(e) => {
