@@ -4,7 +4,8 @@
 # facecompose element with the embedded default model
 #   filesrc ! decodebin ! videoconvert ! facecompose ! videoconvert ! x264enc ! mp4mux ! filesink
 # and write the result and a side-by-side (input | output) MP4 to target/main-job/,
-# printing frames, tracked fraction and speed.
+# printing frames, tracked fraction and speed; then install the plugin for the user
+# (scripts/install.sh) and run the clip once more through gst-launch-1.0 with it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install-deps.sh
@@ -27,4 +28,11 @@ for clip in franck cap12_edit; do
   target/release/facecompose compose "$cache/$clip.webm" \
     -o "$out/$clip-facecompose.mp4" --side-by-side "$out/$clip-side-by-side.mp4"
 done
-echo "webcam: GST_PLUGIN_PATH=$PWD/target/release gst-launch-1.0 v4l2src ! videoconvert ! facecompose ! videoconvert ! autovideosink"
+# The installed plugin, as a user runs it: gst-launch-1.0 finds it without GST_PLUGIN_PATH.
+bash scripts/install.sh >/dev/null
+start=$(date +%s%N)
+env -u GST_PLUGIN_PATH gst-launch-1.0 -q filesrc location="$cache/franck.webm" ! decodebin ! \
+  videoconvert ! facecompose ! videoconvert ! x264enc speed-preset=veryfast ! mp4mux ! \
+  filesink location="$out/franck-gst-launch.mp4"
+echo "gst-launch-1.0 with the installed plugin: $out/franck-gst-launch.mp4 in $(( ($(date +%s%N) - start) / 1000000 )) ms"
+echo "webcam: gst-launch-1.0 v4l2src ! videoconvert ! facecompose ! videoconvert ! autovideosink"

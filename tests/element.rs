@@ -592,6 +592,71 @@ fn a_bad_model_at_start_is_an_error_naming_the_file() {
     let _ = std::fs::remove_file(garbage);
 }
 
+/// `model=` a bundle of one's own that lacks the default donors: the element starts with
+/// the tracked person's own components for them and a warning (not an element error),
+/// `identities` lists the bundle's names and `donor` reads back.
+#[test]
+fn a_bundle_without_the_default_donors_starts() {
+    use facecompose::engine::train::{IdentitySamples, Quiet, TrainOptions, train};
+    common::init_gst();
+    let options = TrainOptions {
+        frame_width: 24.0,
+        levels: 2,
+        ..TrainOptions::default()
+    };
+    let (bundle, _) = train(
+        &facecompose::engine::scheme::Scheme::ibug68(),
+        Some(common::synthetic_samples(12, 7)),
+        vec![IdentitySamples {
+            name: "alice".into(),
+            samples: common::synthetic_samples(6, 11),
+        }],
+        &options,
+        &Quiet,
+    )
+    .unwrap();
+    let path = std::env::temp_dir().join(format!("facecompose-own-{}.fcb", std::process::id()));
+    bundle.save(&path).unwrap();
+    let p = gst::parse::launch(&format!(
+        "videotestsrc num-buffers=5 ! facecompose name=fc model=\"{}\" ! fakesink",
+        path.display()
+    ))
+    .unwrap();
+    let fc = p.downcast_ref::<gst::Bin>().unwrap().by_name("fc").unwrap();
+    // Before start, with a model named: not read yet. Without one: the embedded bundle's.
+    assert_eq!(fc.property::<String>("identities"), "");
+    let fresh = gst::ElementFactory::make("facecompose").build().unwrap();
+    let embedded = fresh.property::<String>("identities");
+    assert!(
+        embedded.starts_with("generic,") && embedded.contains("takeo"),
+        "{embedded}"
+    );
+    p.set_state(gst::State::Playing).unwrap();
+    let _ = p.state(gst::ClockTime::from_seconds(5));
+    assert_eq!(fc.property::<String>("identities"), "generic,alice");
+    let messages = bus_messages(&p);
+    assert!(
+        !messages
+            .iter()
+            .any(|m| matches!(m.view(), gst::MessageView::Error(_))),
+        "no error"
+    );
+    assert!(messages.iter().any(|m| match m.view() {
+        gst::MessageView::Warning(w) => w.error().to_string().contains("no default donor"),
+        _ => false,
+    }));
+    for c in Component::ALL {
+        assert_eq!(fc.property::<String>(c.name()), "", "{}", c.name());
+    }
+    assert_eq!(fc.property::<String>("donor"), "");
+    fc.set_property("mouth", "alice");
+    assert_eq!(fc.property::<String>("donor"), ",,,alice,");
+    fc.set_property("donor", "alice");
+    assert_eq!(fc.property::<String>("donor"), "alice");
+    p.set_state(gst::State::Null).unwrap();
+    std::fs::remove_file(&path).ok();
+}
+
 #[test]
 fn unknown_donor_while_playing_is_a_warning_and_keeps_the_setting() {
     common::init_gst();

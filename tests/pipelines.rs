@@ -78,5 +78,87 @@ fn every_pipeline_runs_with_files_and_fakesink() {
         );
         ran += 1;
     }
-    assert_eq!(ran, 3, "webcam, transcode and broadcast");
+    assert_eq!(ran, 4, "webcam, transcode, broadcast and virtual camera");
+}
+
+/// The plugin file as `scripts/install.sh` installs it (`libgstfacecompose.so` in the
+/// user's GStreamer plugin folder) is found by `gst-inspect-1.0` with no
+/// `GST_PLUGIN_PATH`, and says whose data the embedded model comes from.
+#[test]
+fn the_installed_plugin_is_found_without_a_plugin_path() {
+    // The cdylib cargo built beside this test's executable (target/<profile>/).
+    let exe = std::env::current_exe().unwrap();
+    let library = exe
+        .parent()
+        .and_then(|deps| deps.parent())
+        .map(|dir| dir.join("libfacecompose.so"))
+        .unwrap();
+    if !library.exists() {
+        eprintln!(
+            "SKIPPED: no {} (the cdylib was not built)",
+            library.display()
+        );
+        return;
+    }
+    let home = std::env::temp_dir().join(format!("facecompose-install-{}", std::process::id()));
+    let plugins = home.join("gstreamer-1.0/plugins");
+    std::fs::create_dir_all(&plugins).unwrap();
+    std::fs::copy(&library, plugins.join("libgstfacecompose.so")).unwrap();
+    let out = std::process::Command::new("gst-inspect-1.0")
+        .arg("facecompose")
+        .env_remove("GST_PLUGIN_PATH")
+        .env("XDG_DATA_HOME", &home)
+        .env("GST_REGISTRY", home.join("registry.bin"))
+        .output()
+        .expect("gst-inspect-1.0 runs");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.contains("Face composer"), "{text}");
+    assert!(text.contains("libgstfacecompose.so"), "{text}");
+    assert!(text.contains("non-commercial"), "the data's terms: {text}");
+    std::fs::remove_dir_all(&home).ok();
+}
+
+/// The Python example reads the element's messages and face metas.
+#[test]
+fn the_python_example_reads_messages_and_metas() {
+    let data = require_data!();
+    let exe = std::env::current_exe().unwrap();
+    let libdir = exe.parent().and_then(|d| d.parent()).unwrap().to_path_buf();
+    let has_gi = std::process::Command::new("/usr/bin/python3")
+        .args(["-c", "import gi; gi.require_version('GstVideo', '1.0')"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !has_gi || !libdir.join("libfacecompose.so").exists() {
+        eprintln!(
+            "SKIPPED: no PyGObject with GstVideo (python3-gi, gir1.2-gst-plugins-base-1.0) or no cdylib"
+        );
+        return;
+    }
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/landmarks.py");
+    let out = std::process::Command::new("/usr/bin/python3")
+        .arg(&script)
+        .arg(data.join("clips/webcam-talking-head.webm"))
+        .env("GST_PLUGIN_PATH", &libdir)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let last = text.lines().last().unwrap_or_default();
+    assert!(last.starts_with("1316 frames, "), "{last}");
+    let tracked: u64 = last["1316 frames, ".len()..]
+        .split(' ')
+        .next()
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(0);
+    assert!(tracked > 1200, "{last}");
+    assert!(last.contains("'tracking': "), "{last}");
 }
