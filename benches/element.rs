@@ -1,6 +1,6 @@
 //! The element's per-frame cost while tracking (push one frame through a Harness and
 //! pull it, the face tracked, retargeted to the default donors and re-rendered), on
-//! talking-face frames scaled to 640×480 and 1280×720, I420 and RGBx. Needs the face
+//! talking-face frames scaled to 640×480, 1280×720 and 1920×1080, I420 and RGBx. Needs the face
 //! data at ../shared/data (or $FACECOMPOSE_DATA).
 //!
 //!     cargo bench --bench element
@@ -22,7 +22,7 @@ fn bench(c: &mut Criterion) {
     let video = common::talking_face(&data);
     let mut group = c.benchmark_group("element");
     group.measurement_time(Duration::from_secs(5));
-    for (w, h) in [(640, 480), (1280, 720)] {
+    for (w, h) in [(640, 480), (1280, 720), (1920, 1080)] {
         for format in ["I420", "RGBx"] {
             let (caps, frames) = common::decode(
                 &video,
