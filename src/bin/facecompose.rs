@@ -461,6 +461,20 @@ fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool) -> Result<
             comps.join(", ")
         );
     }
+    // Donors whose photos show a head turned too far for their geometry to be taken
+    // free of pose.
+    for r in &report.identities {
+        if let Some(a) = r
+            .asymmetry
+            .filter(|&a| a > facecompose::engine::shape::TURNED_ASYMMETRY)
+        {
+            println!(
+                "warning: identity '{}': its photos' head is turned (asymmetry {a:.2} inter-ocular distances, beyond {}); as a donor its component shapes keep some of the turn — give frontal photos",
+                r.name,
+                facecompose::engine::shape::TURNED_ASYMMETRY
+            );
+        }
+    }
     Ok(())
 }
 

@@ -119,18 +119,45 @@ pub fn pose_free(shape: &[Vec2], mirror: &[usize], reference: &[Vec2]) -> Vec<Ve
     if mirror.len() != shape.len() || reference.len() != shape.len() {
         return shape.to_vec();
     }
+    let mirrored = mirror_image(shape, mirror);
+    let average: Vec<Vec2> = shape
+        .iter()
+        .zip(&mirrored)
+        .map(|(&p, &m)| 0.5 * (p + m))
+        .collect();
+    Similarity::align(&average, reference).apply_all(&average)
+}
+
+/// `shape`'s mirror image (points swapped by `mirror`, reflected) laid back on `shape`
+/// by the least-squares similarity.
+fn mirror_image(shape: &[Vec2], mirror: &[usize]) -> Vec<Vec2> {
     let mirrored: Vec<Vec2> = mirror
         .iter()
         .map(|&j| Vec2::new(-shape[j].x, shape[j].y))
         .collect();
-    let back = Similarity::align(&mirrored, shape);
-    let average: Vec<Vec2> = shape
-        .iter()
-        .zip(&mirrored)
-        .map(|(&p, &m)| 0.5 * (p + back.apply(m)))
-        .collect();
-    Similarity::align(&average, reference).apply_all(&average)
+    Similarity::align(&mirrored, shape).apply_all(&mirrored)
 }
+
+/// How far `shape` is from its own mirror image, in inter-ocular distances (`eyes`):
+/// the mean distance of its points from their mirror-image counterparts laid back on it.
+/// A frontal face measures its person's own asymmetry (faces68/train: median 0.09, 10th
+/// percentile 0.03); a turned head more (`einstein` 0.21, `breakingbad` 0.38, the
+/// training faces' 90th percentile 0.24). `None` without a mirror permutation of the
+/// shape's length.
+pub fn asymmetry(shape: &[Vec2], mirror: Option<&[usize]>, eyes: (usize, usize)) -> Option<f64> {
+    let mirror = mirror.filter(|m| m.len() == shape.len() && !shape.is_empty())?;
+    // Over the shape's own inter-ocular distance (the laid-back mirror image is smaller
+    // the more the two differ).
+    Some(normalized_distance(
+        &mirror_image(shape, mirror),
+        shape,
+        eyes,
+    ))
+}
+
+/// Beyond this [`asymmetry`] a donor's photos show a head turned too far for
+/// [`pose_free`] to correct: its mirror average keeps the turn's foreshortening.
+pub const TURNED_ASYMMETRY: f64 = 0.25;
 
 /// The mean distance of `a`'s points from `truth`'s, over the distance between `truth`'s
 /// outer eye corners `eyes` (the normalized mean error, NME).

@@ -136,6 +136,10 @@ pub struct IdentityReport {
     pub appearance_variance: Vec<f64>,
     /// Eigen-shapes per component (0: uses the generic basis).
     pub component_eigen_shapes: Vec<(String, usize)>,
+    /// [`shape::asymmetry`] of the identity's mean shape: beyond
+    /// [`shape::TURNED_ASYMMETRY`] its photos' head is turned too far to take its
+    /// geometry free of pose.
+    pub asymmetry: Option<f64>,
 }
 
 fn check_options(o: &TrainOptions) -> Result<(), TrainError> {
@@ -380,6 +384,7 @@ fn train_identity(
         appearance_components: Vec::new(),
         appearance_variance: Vec::new(),
         component_eigen_shapes: Vec::new(),
+        asymmetry: None,
     };
     let has_aam = generic.is_none() || n >= o.min_aam_images;
     let (mean, shape) = if has_aam {
@@ -398,6 +403,8 @@ fn train_identity(
     } else {
         (mean_shape(&aligned), None)
     };
+    report.asymmetry =
+        super::shape::asymmetry(&mean, scheme.mirror.as_deref(), scheme.outer_eye_corners);
 
     // Textures: grey per level for the appearance model, RGB at level 0 for display.
     let texture_frame = ReferenceFrame::new(&mean, mesh, frame_scale)?;
