@@ -595,20 +595,24 @@ mod avx2 {
 mod tests {
     use super::*;
 
+    /// A region of `w × h` pixels of `ps` bytes in `data`, with the extra row and column.
+    fn region_of(data: &[u8], w: usize, h: usize, ps: usize) -> Region<'_> {
+        Region {
+            data,
+            width: w,
+            height: h,
+            stride: (w + 1) * ps,
+            pixel_stride: ps,
+        }
+    }
+
     /// A span that leaves the region or the row is not given to the vector loop: the
     /// portable loop's slice indexing stops it (a panic, not a read outside).
     #[test]
     fn a_span_outside_the_region_is_not_read_unchecked() {
-        let (w, h, ps) = (16usize, 8usize, 1usize);
-        let stride = w + 1;
-        let data = vec![7u8; stride * (h + 1) + PADDING];
-        let region = Region {
-            data: &data,
-            width: w,
-            height: h,
-            stride,
-            pixel_stride: ps,
-        };
+        let (w, h) = (16usize, 8usize);
+        let data = vec![7u8; (w + 1) * (h + 1) + PADDING];
+        let region = region_of(&data, w, h, 1);
         let inside = Span {
             x: 0,
             y: 0,
@@ -658,13 +662,7 @@ mod tests {
                 .map(|i| (i.wrapping_mul(2654435761) >> 7) as u8)
                 .collect();
             data[stride * (h + 1)..].fill(0);
-            let region = Region {
-                data: &data,
-                width: w,
-                height: h,
-                stride,
-                pixel_stride: ps,
-            };
+            let region = region_of(&data, w, h, ps);
             // The vector loop runs wherever the machine has it.
             assert_eq!(vector_usable(&region), crate::engine::cpu::avx2());
             let m = |v: usize| ((v - 1) << 16) as i64;

@@ -23,6 +23,27 @@ pub enum ImageError {
     },
 }
 
+/// `width()`, `height()` and `channels()` (bytes per pixel) of an image type whose
+/// fields of those names are private.
+macro_rules! size_accessors {
+    () => {
+        #[inline]
+        pub fn width(&self) -> usize {
+            self.width
+        }
+
+        #[inline]
+        pub fn height(&self) -> usize {
+            self.height
+        }
+
+        #[inline]
+        pub fn channels(&self) -> usize {
+            self.channels
+        }
+    };
+}
+
 /// A borrowed 8-bit image: `channels` interleaved samples per pixel, rows `stride`
 /// bytes apart. Its size cannot be changed after [`ImageView::new`] checked it against
 /// the bytes:
@@ -83,26 +104,12 @@ impl<'a> ImageView<'a> {
         self.data
     }
 
-    #[inline]
-    pub fn width(&self) -> usize {
-        self.width
-    }
-
-    #[inline]
-    pub fn height(&self) -> usize {
-        self.height
-    }
+    size_accessors!();
 
     /// Bytes from a row to the next.
     #[inline]
     pub fn stride(&self) -> usize {
         self.stride
-    }
-
-    /// Bytes per pixel.
-    #[inline]
-    pub fn channels(&self) -> usize {
-        self.channels
     }
 
     #[inline]
@@ -228,20 +235,7 @@ impl OwnedImage {
         })
     }
 
-    #[inline]
-    pub fn width(&self) -> usize {
-        self.width
-    }
-
-    #[inline]
-    pub fn height(&self) -> usize {
-        self.height
-    }
-
-    #[inline]
-    pub fn channels(&self) -> usize {
-        self.channels
-    }
+    size_accessors!();
 
     /// A one-channel image as RGB, each grey level in all three channels (other images
     /// as they are).
@@ -516,20 +510,7 @@ impl<'a> ImageViewMut<'a> {
         })
     }
 
-    #[inline]
-    pub fn width(&self) -> usize {
-        self.width
-    }
-
-    #[inline]
-    pub fn height(&self) -> usize {
-        self.height
-    }
-
-    #[inline]
-    pub fn channels(&self) -> usize {
-        self.channels
-    }
+    size_accessors!();
 
     #[inline]
     pub fn pixel_mut(&mut self, x: usize, y: usize) -> &mut [u8] {
