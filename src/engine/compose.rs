@@ -215,30 +215,58 @@ impl Compositor {
         pulled
     }
 
-    /// The region the warp touches, in frame pixels: `(x0, y0, x1, y1)`, exclusive ends,
-    /// clamped to a `width × height` frame. Empty when the face is outside.
+    /// The region the warp may touch, in frame pixels: `(x0, y0, x1, y1)`, exclusive
+    /// ends, clamped to a `width × height` frame (the mesh and its ring of anchors). Empty
+    /// when the face is outside.
     pub fn region(&self, width: usize, height: usize) -> (usize, usize, usize, usize) {
-        let lo = self
-            .source
-            .iter()
-            .chain(&self.target)
-            .fold(Vec2::splat(f32::MAX), |m, p| m.min(*p));
-        let hi = self
-            .source
-            .iter()
-            .chain(&self.target)
-            .fold(Vec2::splat(f32::MIN), |m, p| m.max(*p));
-        if !(lo.is_finite() && hi.is_finite()) {
-            return (0, 0, 0, 0);
-        }
-        let clamp = |v: f32, max: usize| (v.max(0.0) as usize).min(max);
-        let x0 = clamp(lo.x.floor() - 1.0, width);
-        let y0 = clamp(lo.y.floor() - 1.0, height);
-        let x1 = clamp(hi.x.ceil() + 2.0, width);
-        let y1 = clamp(hi.y.ceil() + 2.0, height);
-        (x0, y0, x1.max(x0), y1.max(y0))
+        let all = self.source.iter().chain(&self.target).copied();
+        bounded_region(all, width, height)
     }
 
+    /// The part of [`Compositor::region`] that the triangles that move read and write:
+    /// where the composition keeps the tracked geometry (the person's own bare face) the
+    /// warp copies and rasterizes nothing, so that its cost follows what changes.
+    fn moving_region(&self, width: usize, height: usize) -> (usize, usize, usize, usize) {
+        let moving = self
+            .mesh
+            .triangles
+            .iter()
+            .filter(|tri| {
+                !tri.iter().all(|&i| {
+                    let i = i as usize;
+                    (self.source[i] - self.target[i]).abs().max_element() < STILL
+                })
+            })
+            .flat_map(|tri| {
+                tri.iter()
+                    .flat_map(|&i| [self.source[i as usize], self.target[i as usize]])
+            });
+        bounded_region(moving, width, height)
+    }
+}
+
+/// The pixel box around `points` with the bilinear neighbours' margin, clamped to a
+/// `width × height` frame: `(x0, y0, x1, y1)`, exclusive ends; empty without points or
+/// with a non-finite one.
+fn bounded_region(
+    points: impl Iterator<Item = Vec2> + Clone,
+    width: usize,
+    height: usize,
+) -> (usize, usize, usize, usize) {
+    let lo = points.clone().fold(Vec2::splat(f32::MAX), |m, p| m.min(p));
+    let hi = points.fold(Vec2::splat(f32::MIN), |m, p| m.max(p));
+    if !(lo.is_finite() && hi.is_finite()) {
+        return (0, 0, 0, 0);
+    }
+    let clamp = |v: f32, max: usize| (v.max(0.0) as usize).min(max);
+    let x0 = clamp(lo.x.floor() - 1.0, width);
+    let y0 = clamp(lo.y.floor() - 1.0, height);
+    let x1 = clamp(hi.x.ceil() + 2.0, width);
+    let y1 = clamp(hi.y.ceil() + 2.0, height);
+    (x0, y0, x1.max(x0), y1.max(y0))
+}
+
+impl Compositor {
     /// Warps one plane from the prepared tracked shape to the synthesized one, in place.
     /// Reads and writes only inside [`Compositor::region`] (at the plane's subsampling).
     pub fn warp(&mut self, plane: &mut Plane) {
@@ -267,7 +295,7 @@ impl Compositor {
         let (sx, sy) = (plane.log2_sub.0, plane.log2_sub.1);
         let fw = plane.width << sx;
         let fh = plane.height << sy;
-        let (x0, y0, x1, y1) = self.region(fw, fh);
+        let (x0, y0, x1, y1) = self.moving_region(fw, fh);
         let (px0, py0) = (x0 >> sx, y0 >> sy);
         let px1 = (x1.div_ceil(1 << sx)).min(plane.width);
         let py1 = (y1.div_ceil(1 << sy)).min(plane.height);
