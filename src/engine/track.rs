@@ -498,6 +498,12 @@ impl Tracker {
     /// mean on the last frame's shape, while tracking). False when the bundle has no
     /// regressor.
     fn regress(&mut self, frame: &ImageView, pose: &Similarity) -> bool {
+        self.regress_from(frame, pose, false)
+    }
+
+    /// As [`Tracker::regress`]; `from_box`: `pose` is a detector box's, and the cascade
+    /// runs from it and the boxes near it, averaged.
+    fn regress_from(&mut self, frame: &ImageView, pose: &Similarity, from_box: bool) -> bool {
         let Some(r) = self.regressor.clone() else {
             return false;
         };
@@ -505,7 +511,11 @@ impl Tracker {
         let mut ws = std::mem::take(&mut self.regression_ws);
         let (views, n) = self.views(frame);
         let mirror = self.mirror.as_deref().filter(|_| self.options.symmetric);
-        r.predict_symmetric_into(&views[..n], pose, mirror, &mut ws, &mut regressed);
+        if from_box {
+            r.predict_from_box_into(&views[..n], pose, mirror, &mut ws, &mut regressed);
+        } else {
+            r.predict_symmetric_into(&views[..n], pose, mirror, &mut ws, &mut regressed);
+        }
         self.regressed = regressed;
         self.regression_ws = ws;
         true
@@ -637,7 +647,7 @@ impl Tracker {
         // and the regressor's shape differ by 0.06 inter-ocular distances on average on
         // the talking face though both are right, so it has the pose check only.
         if !self.regressor_tracks()
-            || !self.regress(frame, &p)
+            || !self.regress_from(frame, &p, true)
             || self.regressed.len() != self.fit.shape.len()
         {
             return None;
@@ -686,7 +696,7 @@ impl Tracker {
         self.state = TrackState::Searching;
         self.disagreement = None;
         let pose = self.box_to_pose.pose(face);
-        let (start, options) = if self.regress(frame, &pose) {
+        let (start, options) = if self.regress_from(frame, &pose, true) {
             (Start::Regressed, self.options.acquire_regressed)
         } else {
             (Start::Pose(pose), self.options.acquire)

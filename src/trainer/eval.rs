@@ -177,7 +177,8 @@ pub fn eval_images(
                             let mut shape = Vec::new();
                             let mut ws = Default::default();
                             let mirror = bundle.scheme.mirror.as_deref().filter(|_| symmetric);
-                            r.predict_symmetric_into(&views, &pose, mirror, &mut ws, &mut shape);
+                            // As the tracker does when a face is found.
+                            r.predict_from_box_into(&views, &pose, mirror, &mut ws, &mut shape);
                             Some(shape)
                         }
                         _ => None,
