@@ -81,18 +81,22 @@ fn every_pipeline_runs_with_files_and_fakesink() {
     assert_eq!(ran, 4, "webcam, transcode, broadcast and virtual camera");
 }
 
+/// Where cargo built the plugin's cdylib: beside this test's executable
+/// (`target/<profile>/`, the executable being in its `deps/`).
+fn cdylib_dir() -> std::path::PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    exe.parent()
+        .and_then(|deps| deps.parent())
+        .unwrap()
+        .to_path_buf()
+}
+
 /// The plugin file as `scripts/install.sh` installs it (`libgstfacecompose.so` in the
 /// user's GStreamer plugin folder) is found by `gst-inspect-1.0` with no
 /// `GST_PLUGIN_PATH`, and says whose data the embedded model comes from.
 #[test]
 fn the_installed_plugin_is_found_without_a_plugin_path() {
-    // The cdylib cargo built beside this test's executable (target/<profile>/).
-    let exe = std::env::current_exe().unwrap();
-    let library = exe
-        .parent()
-        .and_then(|deps| deps.parent())
-        .map(|dir| dir.join("libfacecompose.so"))
-        .unwrap();
+    let library = cdylib_dir().join("libfacecompose.so");
     if !library.exists() {
         eprintln!(
             "SKIPPED: no {} (the cdylib was not built)",
@@ -127,8 +131,7 @@ fn the_installed_plugin_is_found_without_a_plugin_path() {
 #[test]
 fn the_python_example_reads_messages_and_metas() {
     let data = require_data!();
-    let exe = std::env::current_exe().unwrap();
-    let libdir = exe.parent().and_then(|d| d.parent()).unwrap().to_path_buf();
+    let libdir = cdylib_dir();
     let has_gi = std::process::Command::new("/usr/bin/python3")
         .args(["-c", "import gi; gi.require_version('GstVideo', '1.0')"])
         .status()

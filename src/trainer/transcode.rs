@@ -12,7 +12,7 @@ use gst::glib;
 use gst::prelude::*;
 use serde::Serialize;
 
-use super::video::{appsink_pipeline, bus_error, next_sample};
+use super::video::{appsink_pipeline, bus_error, cannot_decode, next_sample};
 
 /// What a transcode measured.
 #[derive(Clone, Debug, Serialize)]
@@ -41,10 +41,7 @@ fn probe_size(input: &Path) -> Result<(u32, u32), String> {
         quote(input)
     ))?;
     if let Err(e) = play(&pipeline) {
-        return Err(format!(
-            "{}: cannot decode it as a video ({e})",
-            input.display()
-        ));
+        return Err(cannot_decode(input, &e));
     }
     // Bounded waits: input that does not decode posts an error instead of a frame.
     let first = next_sample(&pipeline, &sink);
@@ -53,10 +50,7 @@ fn probe_size(input: &Path) -> Result<(u32, u32), String> {
         Ok(Some(sample)) => sample.caps().map(|c| c.to_owned()),
         Ok(None) => None,
         Err(e) => {
-            return Err(format!(
-                "{}: cannot decode it as a video ({e})",
-                input.display()
-            ));
+            return Err(cannot_decode(input, &e));
         }
     };
     let caps =
@@ -359,10 +353,7 @@ pub fn for_each_pair(
             }
             Ok(None) => break Ok(index),
             Err(e) => {
-                break Err(format!(
-                    "{}: cannot decode it as a video ({e})",
-                    input.display()
-                ));
+                break Err(cannot_decode(input, &e));
             }
         }
     };

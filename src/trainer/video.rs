@@ -229,6 +229,11 @@ pub fn next_sample(
     }
 }
 
+/// What a command says of input that does not decode: the file and the pipeline's error.
+pub fn cannot_decode(path: &std::path::Path, error: &dyn std::fmt::Display) -> String {
+    format!("{}: cannot decode it as a video ({error})", path.display())
+}
+
 /// The first error message on the pipeline's bus, if any.
 pub fn bus_error(pipeline: &gst::Pipeline) -> Option<String> {
     let bus = pipeline.bus()?;
@@ -290,10 +295,7 @@ fn decode(
             Ok(Some(s)) => s,
             Ok(None) => break Ok(()),
             Err(e) => {
-                break Err(format!(
-                    "{}: cannot decode it as a video ({e})",
-                    video.display()
-                ));
+                break Err(cannot_decode(video, &e));
             }
         };
         let (Some(buffer), Some(caps)) = (sample.buffer(), sample.caps()) else {
@@ -326,10 +328,7 @@ fn decode(
     let bus_error = bus_error(&pipeline);
     let _ = pipeline.set_state(gst::State::Null);
     if let Some(e) = bus_error {
-        return Err(format!(
-            "{}: cannot decode it as a video ({e})",
-            video.display()
-        ));
+        return Err(cannot_decode(video, &e));
     }
     result.map(|_| count)
 }
