@@ -456,6 +456,74 @@ fn imm_bundle_of_forty_identities() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `[[enrol]]` in a manifest: after training, each listed person is landmarked by the
+/// generic model just trained and added as `enrol` adds them (what was used and why not
+/// in the report); one whose photos show no face fails the build, saying whose.
+#[test]
+fn build_enrols_people_from_plain_photos() {
+    let data = require_data!();
+    let dir = temp("build-enrol");
+    let m = dir.join("m.toml");
+    let out = dir.join("out.fcb");
+    let grey = dir.join("grey.png");
+    image::GrayImage::from_pixel(320, 240, image::Luma([128]))
+        .save(&grey)
+        .unwrap();
+    let faces = data.join("faces68/train");
+    let imm = data.join("imm");
+    let manifest = |enrol: &str| {
+        format!(
+            "scheme = \"ibug68\"\n[options]\nframe_width = 48\n[options.regression]\nstages = 4\ntrees = 40\noversampling = 4\n[generic]\nimages = [\"{}/lfpw_image_00*.jpg\"]\n{enrol}",
+            faces.display()
+        )
+    };
+    std::fs::write(
+        &m,
+        manifest(&format!(
+            "[[enrol]]\nname = \"imm-01\"\nimages = [\"{}/01-*.jpg\"]\n",
+            imm.display()
+        )),
+    )
+    .unwrap();
+    let s = run_json(&[
+        "build",
+        m.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    let e = &s["enrolled"][0];
+    assert_eq!(e["name"], "imm-01");
+    assert_eq!(e["looked_at"], 6);
+    let used = e["used"].as_u64().unwrap();
+    assert!((1..=6).contains(&used), "{e}");
+    let turned = e["verdicts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|v| v["used"] == false);
+    assert!(
+        turned.clone().all(|v| v["reason"].as_str().is_some()),
+        "{e}"
+    );
+    let b = facecompose::engine::model::Bundle::load(&out).unwrap();
+    assert_eq!(b.identity("imm-01").map(|i| i.images as u64), Some(used));
+    // A person whose photos show no face: the build fails and says whose.
+    std::fs::remove_file(&out).unwrap();
+    std::fs::write(
+        &m,
+        manifest(&format!(
+            "[[enrol]]\nname = \"nobody\"\nimages = [\"{}\"]\n",
+            grey.display()
+        )),
+    )
+    .unwrap();
+    let o = run(&["build", m.to_str().unwrap(), "-o", out.to_str().unwrap()]);
+    assert_clean_failure(&o, "enrol 'nobody': no usable face");
+    assert!(!out.exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// `eval video --json` of `bundle` on the talking-face video, its frames `frames`
 /// scored against their FGNet points.
 fn eval_talking_face(

@@ -17,7 +17,9 @@ use facecompose::engine::scheme::Component;
 use facecompose::engine::track::TrackerOptions;
 use facecompose::engine::train::{IdentitySamples, Progress, train};
 use facecompose::trainer::eval::{normalized_error, reconstruct, summarize};
-use facecompose::trainer::manifest::{Skipped, expand, read_landmarks, read_manifest, read_set};
+use facecompose::trainer::manifest::{
+    Skipped, expand, expand_patterns, read_landmarks, read_manifest, read_set,
+};
 use facecompose::trainer::render::render_all;
 
 #[derive(Parser)]
@@ -361,13 +363,30 @@ fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool) -> Result<
     }
     let used = generic.as_ref().map_or(0, Vec::len)
         + identities.iter().map(|i| i.samples.len()).sum::<usize>();
-    let (bundle, report) = train(
+    let (mut bundle, mut report) = train(
         &loaded.scheme,
         generic,
         identities,
         &loaded.manifest.options,
         &bars,
     )?;
+    let mut enrolled = Vec::new();
+    for e in &loaded.manifest.enrolled {
+        use facecompose::trainer::enrol::{Enrol, enrol};
+        let files = expand_patterns(&loaded.base, &e.images, manifest)?;
+        let inputs: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
+        bars.stage(&format!("enrolling {}", e.name), inputs.len() as u64);
+        let o = Enrol {
+            name: &e.name,
+            inputs: &inputs,
+            frames: e.frames.map(|[a, b]| (a, b)),
+        };
+        let (with, r) = enrol(&bundle, &o, &bars)
+            .map_err(|why| anyhow::anyhow!("{}: enrol '{}': {why}", manifest.display(), e.name))?;
+        bundle = with;
+        report.identities.push(r.identity.clone());
+        enrolled.push(json!({"name": r.name, "looked_at": r.looked_at, "usable": r.usable, "used": r.used, "verdicts": r.verdicts}));
+    }
     bars.done();
     bundle
         .save(output)
@@ -384,6 +403,7 @@ fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool) -> Result<
         "reference_frame": {"width": frame.width, "height": frame.height, "pixels": frame.len(), "levels": bundle.levels},
         "generic": report.generic,
         "identities": report.identities,
+        "enrolled": enrolled,
         "seconds": seconds,
         "file_bytes": size,
     });
@@ -404,6 +424,22 @@ fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool) -> Result<
     );
     for s in &skipped {
         println!("  skipped {}: {}", s.image.display(), s.reason);
+    }
+    for e in &enrolled {
+        println!(
+            "enrolled '{}' from {} of {} images and frames, landmarked by the generic model",
+            e["name"].as_str().unwrap_or_default(),
+            e["used"],
+            e["looked_at"]
+        );
+        for v in e["verdicts"].as_array().into_iter().flatten() {
+            if let Some(why) = v["reason"].as_str() {
+                println!(
+                    "  not used {}: {why}",
+                    v["input"].as_str().unwrap_or_default()
+                );
+            }
+        }
     }
     match &report.box_to_pose {
         Some(b) => println!(

@@ -1,16 +1,19 @@
 //! Rendering the synthesized face into the frame (paper Sec. III-C): the frame's own
 //! texture, warped piecewise-affinely from the tracked shape to the synthesized one.
 //!
-//! The render mesh is the Delaunay triangulation of the bundle's reference shape plus a
-//! ring of anchor points around the face. The anchors are placed by the tracked pose and
-//! do not move, so the warp fades into the untouched background with no seam; only the
-//! ring's bounding box is read or written. Triangles that the synthesized shape would fold
+//! The render mesh is the Delaunay triangulation of the bundle's reference shape, a ring
+//! of anchor points around the face and a lattice of points in the band between the
+//! face's outline and the ring. The anchors are placed by the tracked pose and do not
+//! move; the band's points move with the outline and fade smoothly to rest at the ring
+//! ([`super::displacement`]), so the warp meets the untouched background with no seam
+//! and no bend at the outline; only the ring's bounding box is read or written. Triangles that the synthesized shape would fold
 //! over are pulled back toward the tracked shape first ([`Compositor::prevent_folds`]).
 //! Every plane of a frame is warped at its own subsampling.
 
 use glam::Vec2;
 
 use super::bilinear::{PADDING, Region, Span, blend, blend_span_with, vector_usable};
+use super::displacement::Lattice;
 use super::mesh::{Mesh, MeshError, signed_area2};
 use super::shape::{Similarity, centroid};
 
@@ -97,6 +100,7 @@ pub struct Compositor {
     n_face: usize,
     reference: Vec<Vec2>,
     ring: Vec<Vec2>,
+    lattice: Lattice,
     source: Vec<Vec2>,
     target: Vec<Vec2>,
     /// The two shapes in the coordinates of the region of the plane being warped.
@@ -122,13 +126,16 @@ impl Compositor {
                 c + u * reach * RING_SCALE
             })
             .collect();
-        let all: Vec<Vec2> = reference.iter().chain(&ring).copied().collect();
+        let anchored: Vec<Vec2> = reference.iter().chain(&ring).copied().collect();
+        let lattice = Lattice::new(reference, &ring, &Mesh::delaunay(&anchored)?, RING_SCALE);
+        let all: Vec<Vec2> = anchored.iter().chain(lattice.points()).copied().collect();
         let mesh = Mesh::delaunay(&all)?;
         Ok(Compositor {
             mesh,
             n_face: reference.len(),
             reference: reference.to_vec(),
             ring,
+            lattice,
             source: Vec::with_capacity(all.len()),
             target: Vec::with_capacity(all.len()),
             plane_source: Vec::with_capacity(all.len()),
@@ -138,19 +145,27 @@ impl Compositor {
         })
     }
 
-    /// The render mesh (face points, then the ring's).
+    /// The render mesh (face points, then the ring's, then the lattice's).
     pub fn mesh(&self) -> &Mesh {
         &self.mesh
     }
 
-    /// The tracked and synthesized shapes with the anchor ring, as the last
-    /// [`Compositor::prepare`] left them (the synthesized one after fold prevention).
+    /// The tracked and synthesized shapes with the anchor ring and the lattice, as the
+    /// last [`Compositor::prepare`] left them (the synthesized one after fold prevention).
     pub fn shapes(&self) -> (&[Vec2], &[Vec2]) {
         (&self.source, &self.target)
     }
 
+    /// The anchor ring as the last [`Compositor::prepare`] laid it.
+    pub fn ring(&self) -> &[Vec2] {
+        self.source
+            .get(self.n_face..self.n_face + RING_POINTS)
+            .unwrap_or_default()
+    }
+
     /// Lays the anchor ring around `tracked` (by the similarity of the reference onto
-    /// it), sets up the warp from `tracked` to `synthesized`, and prevents folds. Returns
+    /// it) and the lattice between, sets up the warp from `tracked` to `synthesized`, and
+    /// prevents folds. Returns
     /// how many points were pulled back. `synthesized` is updated to the fold-free shape.
     pub fn prepare(&mut self, tracked: &[Vec2], synthesized: &mut [Vec2]) -> usize {
         let q = Similarity::align(&self.reference, tracked);
@@ -160,6 +175,7 @@ impl Compositor {
         self.target.clear();
         self.target.extend_from_slice(synthesized);
         self.target.extend_from_slice(&self.source[tracked.len()..]);
+        self.lattice.extend(&mut self.source, &mut self.target);
         let pulled = self.prevent_folds();
         synthesized.copy_from_slice(&self.target[..self.n_face.min(synthesized.len())]);
         pulled

@@ -8,6 +8,7 @@ pub mod component;
 pub mod compose;
 pub mod cpu;
 pub mod detect;
+pub mod displacement;
 pub mod enrolment;
 pub mod fit;
 pub mod frame;

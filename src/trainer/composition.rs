@@ -19,7 +19,7 @@ use glam::Vec2;
 use serde::Serialize;
 
 use crate::engine::annotation::read_pts;
-use crate::engine::compose::{Compositor, RING_POINTS};
+use crate::engine::compose::Compositor;
 use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
 use crate::engine::image::{ImageView, OwnedImage};
 use crate::engine::model::{Bundle, GENERIC};
@@ -291,8 +291,7 @@ pub fn eval_composition(
         // The warp's border: the anchor ring laid on the tracked shape.
         let mut synth = synthesized.clone();
         compositor.prepare(&tracked, &mut synth);
-        let (source, _) = compositor.shapes();
-        let ring_points = &source[source.len().saturating_sub(RING_POINTS)..];
+        let ring_points = compositor.ring();
         let add = |acc: &mut (f64, f64, usize), g: (f64, f64, usize)| {
             acc.0 += g.0;
             acc.1 += g.1;

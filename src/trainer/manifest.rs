@@ -38,6 +38,20 @@ pub struct Manifest {
     pub generic: Option<ImageSet>,
     #[serde(default, rename = "identity")]
     pub identities: Vec<NamedSet>,
+    /// Identities from plain photos or videos, landmarked by the bundle just trained and
+    /// added after it, as `facecompose enrol` adds them.
+    #[serde(default, rename = "enrol")]
+    pub enrolled: Vec<EnrolSet>,
+}
+
+/// An identity to enrol: its name and its photos or videos (files or globs).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnrolSet {
+    pub name: String,
+    pub images: Vec<String>,
+    /// Only frames A to B (inclusive) of each video.
+    pub frames: Option<[u64; 2]>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -95,29 +109,32 @@ pub fn read_manifest(path: &Path) -> Result<LoadedManifest, ManifestError> {
         ));
     };
     let mut names = BTreeSet::new();
-    for id in &manifest.identities {
-        if id.name.is_empty()
-            || id.name.len() > 128
-            || id.name.chars().any(|c| c.is_control() || c == ',')
-        {
+    let listed = manifest.identities.iter().map(|id| &id.name);
+    for name in listed.chain(manifest.enrolled.iter().map(|e| &e.name)) {
+        if name.is_empty() || name.len() > 128 || name.chars().any(|c| c.is_control() || c == ',') {
             return Err(invalid(
                 path,
-                format!(
-                    "identity name {:?} must be 1 to 128 characters, no commas",
-                    id.name
-                ),
+                format!("identity name {name:?} must be 1 to 128 characters, no commas"),
             ));
         }
-        if id.name == GENERIC || id.name == "auto" {
-            return Err(invalid(
-                path,
-                format!("identity name '{}' is reserved", id.name),
-            ));
+        if name == GENERIC || name == "auto" {
+            return Err(invalid(path, format!("identity name '{name}' is reserved")));
         }
-        if !names.insert(id.name.clone()) {
+        if !names.insert(name.clone()) {
+            return Err(invalid(path, format!("identity '{name}' is listed twice")));
+        }
+    }
+    if !manifest.enrolled.is_empty() && manifest.generic.is_none() {
+        return Err(invalid(
+            path,
+            "[[enrol]] needs [generic] images: the generic model landmarks the photos",
+        ));
+    }
+    for e in &manifest.enrolled {
+        if let Some([a, b]) = e.frames.filter(|[a, b]| a > b) {
             return Err(invalid(
                 path,
-                format!("identity '{}' is listed twice", id.name),
+                format!("enrol '{}': frames {a}-{b} run backwards", e.name),
             ));
         }
     }
@@ -145,8 +162,18 @@ pub struct Skipped {
 
 /// The images of one set matched by its globs, sorted, without duplicates.
 pub fn expand(base: &Path, set: &ImageSet, at: &Path) -> Result<Vec<PathBuf>, ManifestError> {
+    expand_patterns(base, &set.images, at)
+}
+
+/// The files matched by `patterns` (globs relative to `base`), sorted, without
+/// duplicates; a pattern matching nothing is an error.
+pub fn expand_patterns(
+    base: &Path,
+    patterns: &[String],
+    at: &Path,
+) -> Result<Vec<PathBuf>, ManifestError> {
     let mut out = BTreeSet::new();
-    for pattern in &set.images {
+    for pattern in patterns {
         let full = base.join(pattern);
         let full = full.to_string_lossy();
         let paths =
