@@ -34,7 +34,9 @@ use super::detect::BoxToPose;
 use super::frame::ReferenceFrame;
 use super::half;
 use super::mesh::{Mesh, signed_area2};
-use super::model::{Aam, AppearanceLevel, Bundle, ComponentAsm, GENERIC, Identity, ShapeModel};
+use super::model::{
+    Aam, AppearanceLevel, Bundle, ComponentAsm, GENERIC, Identity, ShapeModel, check_identity_name,
+};
 use super::pca::{LinearModel, orthonormality_error};
 use super::regress::{ShapeRegressor, Split, Stage};
 use super::scheme::{Component, Scheme};
@@ -48,7 +50,6 @@ pub const MAX_FILE_BYTES: u64 = 256 << 20;
 /// The largest tensor header read before the tensors.
 const MAX_HEADER_BYTES: u64 = 4 << 20;
 const MAX_IDENTITIES: usize = 4096;
-const MAX_NAME_LEN: usize = 128;
 /// Tolerance on `BᵀB = I` for stored bases (f32 storage).
 const ORTHONORMAL_TOLERANCE: f32 = 1e-3;
 
@@ -467,22 +468,6 @@ fn check_finite(name: &str, v: &[f32]) -> Result<(), BundleError> {
     Ok(())
 }
 
-fn check_name(name: &str, at: &str) -> Result<(), BundleError> {
-    if name.is_empty() || name.len() > MAX_NAME_LEN {
-        return fail(
-            at,
-            format!("identity name must be 1 to {MAX_NAME_LEN} bytes"),
-        );
-    }
-    if name.chars().any(|c| c.is_control() || c == ',') {
-        return fail(
-            at,
-            format!("identity name {name:?} has a control character or comma"),
-        );
-    }
-    Ok(())
-}
-
 impl<'a> Reader<'a> {
     fn new(bytes: &'a [u8]) -> Result<Self, BundleError> {
         let st = SafeTensors::deserialize(bytes)
@@ -580,10 +565,7 @@ impl<'a> Reader<'a> {
         let mut seen = HashSet::new();
         for (k, id) in header.identities.iter().enumerate() {
             let at = format!("header: identity {k}");
-            check_name(&id.name, &at)?;
-            if id.name == GENERIC || id.name == "auto" {
-                return fail(at, format!("'{}' is reserved", id.name));
-            }
+            check_identity_name(&id.name).or_else(|e| fail(at.as_str(), e.to_string()))?;
             if !seen.insert(id.name.clone()) {
                 return fail(at, format!("identity name '{}' appears twice", id.name));
             }

@@ -70,6 +70,66 @@ impl Identity {
 /// The name under which the generic, person-independent identity is stored.
 pub const GENERIC: &str = "generic";
 
+/// The name that asks for the best-fitting identity at each acquisition: not an identity.
+pub const AUTO: &str = "auto";
+
+/// The longest identity name, in bytes.
+pub const MAX_NAME_LEN: usize = 128;
+
+/// Why a name cannot name an identity of a bundle.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum NameError {
+    #[error("an identity name must be 1 to {MAX_NAME_LEN} bytes, {0} has {1}")]
+    Length(String, usize),
+    #[error(
+        "the identity name {0} has a control character or a comma (names are listed separated by commas)"
+    )]
+    Character(String),
+    #[error(
+        "the identity name '{0}' is reserved (generic: the person-independent model; auto: the choice of one)"
+    )]
+    Reserved(String),
+}
+
+/// Checks that `name` may name a new identity: 1 to [`MAX_NAME_LEN`] bytes, no control
+/// character or comma, not [`GENERIC`] or [`AUTO`]. The one rule of the bundle file, the
+/// manifests and enrolment.
+pub fn check_identity_name(name: &str) -> Result<(), NameError> {
+    if name.is_empty() || name.len() > MAX_NAME_LEN {
+        return Err(NameError::Length(quoted(name), name.len()));
+    }
+    if name.chars().any(|c| c.is_control() || c == ',') {
+        return Err(NameError::Character(quoted(name)));
+    }
+    if name == GENERIC || name == AUTO {
+        return Err(NameError::Reserved(name.to_string()));
+    }
+    Ok(())
+}
+
+/// Whose model tracks: the best fit at each acquisition, or one identity of the bundle
+/// (the generic model by its name, or by an empty name).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum TrackedIdentity {
+    Auto,
+    Named(String),
+}
+
+impl TrackedIdentity {
+    /// The choice a setting names: [`AUTO`], or an identity (empty: the generic model).
+    pub fn parse(setting: &str) -> TrackedIdentity {
+        match setting {
+            AUTO => TrackedIdentity::Auto,
+            "" => TrackedIdentity::Named(GENERIC.to_string()),
+            name => TrackedIdentity::Named(name.to_string()),
+        }
+    }
+
+    pub fn is_auto(&self) -> bool {
+        *self == TrackedIdentity::Auto
+    }
+}
+
 /// `name` quoted for a message: whole when short, else its first 48 characters and its
 /// length (a name typed or pasted by mistake may be any size).
 pub fn quoted(name: &str) -> String {
@@ -131,5 +191,29 @@ impl Bundle {
         std::iter::once(GENERIC)
             .chain(self.identities.iter().map(|i| i.name.as_str()))
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One rule for every name: the bundle file, manifests and enrolment agree.
+    #[test]
+    fn identity_names_follow_one_rule() {
+        assert_eq!(check_identity_name("imm-01"), Ok(()));
+        assert_eq!(check_identity_name(&"é".repeat(64)), Ok(()));
+        for bad in ["", "a,b", "tab\there", GENERIC, AUTO] {
+            assert!(check_identity_name(bad).is_err(), "{bad:?}");
+        }
+        let long = "x".repeat(MAX_NAME_LEN + 1);
+        let e = check_identity_name(&long).unwrap_err().to_string();
+        assert!(e.contains("1 to 128 bytes") && e.len() < 200, "{e}");
+        assert_eq!(TrackedIdentity::parse(AUTO), TrackedIdentity::Auto);
+        assert_eq!(
+            TrackedIdentity::parse(""),
+            TrackedIdentity::Named(GENERIC.into())
+        );
+        assert!(!TrackedIdentity::parse("franck").is_auto());
     }
 }

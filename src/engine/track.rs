@@ -17,7 +17,7 @@ use glam::Vec2;
 use super::detect::{BoxToPose, FaceBox};
 use super::fit::{Fit, FitOptions, FitWorkspace, Fitter};
 use super::image::{ImageView, OwnedImage, half_region_into};
-use super::model::{Bundle, GENERIC};
+use super::model::{Bundle, GENERIC, TrackedIdentity};
 use super::regress::{RegressionWorkspace, ShapeRegressor};
 use super::shape::{Similarity, centroid, normalized_distance};
 
@@ -324,15 +324,9 @@ impl Tracker {
         // Room for a person enrolled on the stream.
         let mut fitters = Vec::with_capacity(bundle_fitters.len() + 1);
         fitters.extend_from_slice(bundle_fitters);
-        let fixed = if identity == "auto" {
-            None
-        } else {
-            let name = if identity.is_empty() {
-                GENERIC
-            } else {
-                identity
-            };
-            match fitters.iter().position(|(n, _)| n == name) {
+        let fixed = match TrackedIdentity::parse(identity) {
+            TrackedIdentity::Auto => None,
+            TrackedIdentity::Named(name) => match fitters.iter().position(|(n, _)| *n == name) {
                 Some(i) => Some(i),
                 None => {
                     let names: Vec<&str> = fitters.iter().map(|(n, _)| n.as_str()).collect();
@@ -342,7 +336,7 @@ impl Tracker {
                         names.join(", ")
                     ));
                 }
-            }
+            },
         };
         Ok(Tracker {
             current: fixed.unwrap_or(0),

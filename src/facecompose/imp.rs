@@ -22,7 +22,7 @@ use crate::engine::enrolment::{
 };
 use crate::engine::fit::Fitter;
 use crate::engine::image::ImageView;
-use crate::engine::model::{Bundle, quoted};
+use crate::engine::model::{AUTO, Bundle, TrackedIdentity, quoted};
 use crate::engine::retarget::{Donors, Retargeter, STRENGTH_RANGE, Strength};
 use crate::engine::scheme::Component;
 use crate::engine::track::{
@@ -57,8 +57,8 @@ pub fn default_bundle() -> Result<Arc<Bundle>, String> {
 /// and background where it did) with the eyes, nose and mouth of three of the embedded
 /// bundle's donors, chosen by looking at the result on the webcam clip and the talking
 /// face for a change that shows and still looks like a person (`models/README.md`).
-pub const DEFAULT_DONORS: [&str; 5] = ["takeo", "takeo", "breakingbad", "lenna", ""];
-const DEFAULT_IDENTITY: &str = "auto";
+pub const DEFAULT_DONORS: [&str; 5] = ["imm-37", "imm-37", "imm-11", "imm-07", ""];
+const DEFAULT_IDENTITY: &str = AUTO;
 const DEFAULT_STRENGTH: f64 = 1.0;
 const DEFAULT_DETECTION_INTERVAL_MS: u32 = 100;
 const DEFAULT_REDETECTION_INTERVAL_MS: u32 = (REDETECTION_INTERVAL * 1000.0) as u32;
@@ -127,7 +127,11 @@ fn check_names(bundle: &Bundle, names: &Names) -> Result<(), String> {
         .map(|i| i.name.as_str())
         .collect();
     let id = names.identity.as_str();
-    if !(id == "auto" || id.is_empty() || with_aam.contains(&id)) {
+    let known = match TrackedIdentity::parse(id) {
+        TrackedIdentity::Auto => true,
+        TrackedIdentity::Named(name) => with_aam.contains(&name.as_str()),
+    };
+    if !known {
         return Err(format!(
             "identity {} has no AAM in the bundle; valid: auto, {}",
             quoted(id),
@@ -1150,7 +1154,8 @@ impl FaceCompose {
 
     /// Self-enrolment on or off as the settings say; one made for the bundle in use.
     fn keep_enrolment(&self, state: &mut State) {
-        let wants = state.tuning.enrol && state.engine.names.identity == "auto";
+        let wants =
+            state.tuning.enrol && TrackedIdentity::parse(&state.engine.names.identity).is_auto();
         let current = state
             .enrolment
             .as_ref()

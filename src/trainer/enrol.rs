@@ -12,7 +12,7 @@ use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
 use crate::engine::enrolment::turn;
 pub use crate::engine::enrolment::{MAX_RESIDUAL, MAX_TURN};
 use crate::engine::image::{ImageView, OwnedImage};
-use crate::engine::model::{Bundle, GENERIC};
+use crate::engine::model::{Bundle, GENERIC, check_identity_name};
 use crate::engine::track::{TrackState, Tracker, TrackerOptions};
 use crate::engine::train::{IdentityReport, Progress, Sample, normalize, train_added_identity};
 use crate::trainer::video::{FrameNumbering, decode_rgb};
@@ -159,12 +159,7 @@ pub fn enrol(
     progress: &dyn Progress,
 ) -> Result<(Bundle, EnrolReport), String> {
     let name = o.name.trim();
-    if name.is_empty() || name == GENERIC || name == "auto" || name.chars().count() > 64 {
-        return Err(format!(
-            "'{}' cannot name an identity: give 1 to 64 characters, not generic or auto",
-            o.name.chars().take(64).collect::<String>()
-        ));
-    }
+    check_identity_name(name).map_err(|e| e.to_string())?;
     if bundle.identity(name).is_some() {
         return Err(format!("the bundle already has an identity '{name}'"));
     }

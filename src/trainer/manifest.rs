@@ -25,7 +25,7 @@ use serde::Deserialize;
 
 use crate::engine::annotation::{self, AnnotationError, AnnotationFormat};
 use crate::engine::image::OwnedImage;
-use crate::engine::model::GENERIC;
+use crate::engine::model::check_identity_name;
 use crate::engine::scheme::Scheme;
 use crate::engine::train::{Progress, Sample, TrainOptions};
 
@@ -111,15 +111,7 @@ pub fn read_manifest(path: &Path) -> Result<LoadedManifest, ManifestError> {
     let mut names = BTreeSet::new();
     let listed = manifest.identities.iter().map(|id| &id.name);
     for name in listed.chain(manifest.enrolled.iter().map(|e| &e.name)) {
-        if name.is_empty() || name.len() > 128 || name.chars().any(|c| c.is_control() || c == ',') {
-            return Err(invalid(
-                path,
-                format!("identity name {name:?} must be 1 to 128 characters, no commas"),
-            ));
-        }
-        if name == GENERIC || name == "auto" {
-            return Err(invalid(path, format!("identity name '{name}' is reserved")));
-        }
+        check_identity_name(name).map_err(|e| invalid(path, e.to_string()))?;
         if !names.insert(name.clone()) {
             return Err(invalid(path, format!("identity '{name}' is listed twice")));
         }

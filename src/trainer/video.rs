@@ -15,7 +15,7 @@ use std::sync::Arc;
 use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector, Reduction};
 use crate::engine::enrolment::{Enrolled, Enrolment, EnrolmentEvent, EnrolmentOptions};
 use crate::engine::image::ImageView;
-use crate::engine::model::Bundle;
+use crate::engine::model::{Bundle, TrackedIdentity};
 use crate::engine::track::{
     REDETECTION_INTERVAL, TrackState, Tracker, TrackerOptions, face_region,
 };
@@ -344,7 +344,7 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
     }
     let mut tracker = Tracker::new(bundle, o.identity, TrackerOptions::default())?;
     let mut enrolment = if o.enrol {
-        if o.identity != "auto" {
+        if !TrackedIdentity::parse(o.identity).is_auto() {
             return Err("self-enrolment needs the identity auto, as in the element".into());
         }
         Some(

@@ -9,7 +9,7 @@ use serde_json::json;
 
 use facecompose::engine::annotation::AnnotationFormat;
 use facecompose::engine::fit::FitOptions;
-use facecompose::engine::model::{Bundle, GENERIC};
+use facecompose::engine::model::{Bundle, GENERIC, TrackedIdentity};
 use facecompose::engine::track::TrackerOptions;
 use facecompose::trainer::eval::{normalized_error, reconstruct, summarize};
 use facecompose::trainer::manifest::{expand, read_landmarks};
@@ -351,11 +351,14 @@ pub(crate) fn run(what: Eval) -> Result<()> {
             json,
         } => {
             let enrol = match enrol {
-                Some(OnOff::On) if identity != "auto" => {
+                Some(OnOff::On) if !TrackedIdentity::parse(&identity).is_auto() => {
                     anyhow::bail!("--enrol on needs --identity auto, as in the element")
                 }
                 Some(e) => e == OnOff::On,
-                None => facecompose::engine::enrolment::ENROL_BY_DEFAULT && identity == "auto",
+                None => {
+                    facecompose::engine::enrolment::ENROL_BY_DEFAULT
+                        && TrackedIdentity::parse(&identity).is_auto()
+                }
             };
             let o = facecompose::trainer::video::VideoEval {
                 video: &video,
