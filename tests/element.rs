@@ -631,6 +631,18 @@ fn a_bundle_without_the_default_donors_starts() {
         embedded.starts_with("generic,") && embedded.contains("takeo"),
         "{embedded}"
     );
+    // The default donors are the embedded bundle's, and the element starts with them.
+    let listed: Vec<&str> = embedded.split(',').collect();
+    for d in facecompose::facecompose::DEFAULT_DONORS {
+        assert!(
+            d.is_empty() || listed.contains(&d),
+            "default donor {d} not in {embedded}"
+        );
+    }
+    assert_eq!(
+        fresh.property::<String>("donor"),
+        facecompose::facecompose::DEFAULT_DONORS.join(",")
+    );
     p.set_state(gst::State::Playing).unwrap();
     let _ = p.state(gst::ClockTime::from_seconds(5));
     assert_eq!(fc.property::<String>("identities"), "generic,alice");
