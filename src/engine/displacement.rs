@@ -24,11 +24,12 @@ use super::shape::centroid;
 
 /// The lattice's spacing as a fraction of the reference face's width.
 const STEP: f32 = 1.0 / 12.0;
-/// A lattice point this close (in steps) to a mesh point or to the ring's outline is left
-/// out: it would only make slivers.
+/// A lattice point this close (in steps) to a face or ring point, to the face's outline or
+/// to the ring is left out: it would only make slivers.
 const CLEARANCE: f32 = 0.5;
 
-/// The interior points of the render mesh and how each one moves.
+/// The render mesh's points in the band between the face's outline and the ring, and how
+/// each one moves.
 #[derive(Clone, Debug, Default)]
 pub struct Lattice {
     /// The points in the reference frame.
@@ -43,7 +44,7 @@ pub struct Lattice {
 }
 
 impl Lattice {
-    /// The lattice inside `ring` around the face `reference` (the reference frame), with
+    /// The lattice between the face `reference` (the reference frame) and `ring`, with
     /// `coarse` the Delaunay mesh of the face points followed by the ring's. `ring_scale`
     /// is how far out the ring sits, as a multiple of the face's reach from its center.
     pub fn new(reference: &[Vec2], ring: &[Vec2], coarse: &Mesh, ring_scale: f32) -> Lattice {
