@@ -6,16 +6,17 @@
 //! face's outline and the ring. The anchors are placed by the tracked pose and do not
 //! move; the band's points move with the outline and fade smoothly to rest at the ring
 //! ([`super::displacement`]), so the warp meets the untouched background with no seam
-//! and no bend at the outline; only the ring's bounding box is read or written. Triangles that the synthesized shape would fold
-//! over are pulled back toward the tracked shape first ([`Compositor::prevent_folds`]).
+//! and no bend at the outline; only the ring's bounding box is read or written.
+//! Triangles that the synthesized shape would fold over are pulled back toward the
+//! tracked shape first ([`Compositor::prevent_folds`]).
 //! Every plane of a frame is warped at its own subsampling.
 
 use glam::Vec2;
 
 use super::bilinear::{PADDING, Region, Span, blend, blend_span_with, vector_usable};
-use super::displacement::Lattice;
+use super::displacement::{Lattice, anchor_ring};
 use super::mesh::{Mesh, MeshError, signed_area2};
-use super::shape::{Similarity, centroid};
+use super::shape::Similarity;
 
 /// One plane of a frame, borrowed mutably: `channels` samples at byte offsets
 /// `offsets[..channels]` inside each pixel, pixels `pixel_stride` bytes apart, rows
@@ -114,18 +115,7 @@ pub struct Compositor {
 impl Compositor {
     /// A compositor for shapes of the bundle whose common reference is `reference`.
     pub fn new(reference: &[Vec2]) -> Result<Compositor, MeshError> {
-        let c = centroid(reference);
-        let ring: Vec<Vec2> = (0..RING_POINTS)
-            .map(|k| {
-                let a = std::f32::consts::TAU * k as f32 / RING_POINTS as f32;
-                let u = Vec2::new(a.cos(), a.sin());
-                let reach = reference
-                    .iter()
-                    .map(|&p| (p - c).dot(u))
-                    .fold(0.0f32, f32::max);
-                c + u * reach * RING_SCALE
-            })
-            .collect();
+        let ring = anchor_ring(reference, RING_POINTS, RING_SCALE);
         let anchored: Vec<Vec2> = reference.iter().chain(&ring).copied().collect();
         let lattice = Lattice::new(reference, &ring, &Mesh::delaunay(&anchored)?, RING_SCALE);
         let all: Vec<Vec2> = anchored.iter().chain(lattice.points()).copied().collect();
@@ -165,8 +155,8 @@ impl Compositor {
 
     /// Lays the anchor ring around `tracked` (by the similarity of the reference onto
     /// it) and the lattice between, sets up the warp from `tracked` to `synthesized`, and
-    /// prevents folds. Returns
-    /// how many points were pulled back. `synthesized` is updated to the fold-free shape.
+    /// prevents folds. Returns how many points were pulled back. `synthesized` is updated
+    /// to the fold-free shape.
     pub fn prepare(&mut self, tracked: &[Vec2], synthesized: &mut [Vec2]) -> usize {
         let q = Similarity::align(&self.reference, tracked);
         self.source.clear();

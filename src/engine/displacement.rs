@@ -148,6 +148,29 @@ impl Lattice {
     }
 }
 
+/// How far the face `points` reach from their center `c` in the direction `u` (a unit
+/// vector): the farthest projection on it. The anchor ring and the window's end are both
+/// this reach times the ring's scale.
+fn reach(points: &[Vec2], c: Vec2, u: Vec2) -> f32 {
+    points
+        .iter()
+        .map(|&p| (p - c).dot(u))
+        .fold(0.0f32, f32::max)
+}
+
+/// `n` anchor points around the face `reference`, evenly spaced in angle about its
+/// center, each at `scale` times the face's reach in its direction.
+pub fn anchor_ring(reference: &[Vec2], n: usize, scale: f32) -> Vec<Vec2> {
+    let c = centroid(reference);
+    (0..n)
+        .map(|k| {
+            let a = std::f32::consts::TAU * k as f32 / n as f32;
+            let u = Vec2::new(a.cos(), a.sin());
+            c + u * reach(reference, c, u) * scale
+        })
+        .collect()
+}
+
 /// The window at `q`: 1 inside the face's reach from its center `c` (in q's direction),
 /// falling to 0 at `ring_scale` times that reach, with zero slope at both ends.
 fn falloff(reference: &[Vec2], c: Vec2, ring_scale: f32, q: Vec2) -> f32 {
@@ -156,11 +179,7 @@ fn falloff(reference: &[Vec2], c: Vec2, ring_scale: f32, q: Vec2) -> f32 {
     if len <= 0.0 {
         return 1.0;
     }
-    let u = r / len;
-    let reach = reference
-        .iter()
-        .map(|&p| (p - c).dot(u))
-        .fold(0.0f32, f32::max);
+    let reach = reach(reference, c, r / len);
     if reach <= 0.0 {
         return 0.0;
     }
@@ -243,15 +262,7 @@ mod tests {
         face.push(Vec2::new(-12.0, -10.0));
         face.push(Vec2::new(12.0, -10.0));
         face.push(Vec2::new(0.0, 15.0));
-        let c = centroid(&face);
-        let ring: Vec<Vec2> = (0..20)
-            .map(|k| {
-                let a = std::f32::consts::TAU * k as f32 / 20.0;
-                let u = Vec2::new(a.cos(), a.sin());
-                let reach = face.iter().map(|&p| (p - c).dot(u)).fold(0.0f32, f32::max);
-                c + u * reach * 1.35
-            })
-            .collect();
+        let ring = anchor_ring(&face, 20, 1.35);
         let all: Vec<Vec2> = face.iter().chain(&ring).copied().collect();
         let mesh = Mesh::delaunay(&all).unwrap();
         (face, ring, mesh)

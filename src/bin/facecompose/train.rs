@@ -130,7 +130,7 @@ pub(crate) fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool)
             .map_err(|why| anyhow::anyhow!("{}: enrol '{}': {why}", manifest.display(), e.name))?;
         bundle = with;
         report.identities.push(r.identity.clone());
-        enrolled.push(json!({"name": r.name, "looked_at": r.looked_at, "usable": r.usable, "used": r.used, "verdicts": r.verdicts}));
+        enrolled.push(r);
     }
     bars.done();
     bundle
@@ -148,7 +148,7 @@ pub(crate) fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool)
         "reference_frame": {"width": frame.width, "height": frame.height, "pixels": frame.len(), "levels": bundle.levels},
         "generic": report.generic,
         "identities": report.identities,
-        "enrolled": enrolled,
+        "enrolled": enrolled.iter().map(|r| json!({"name": r.name, "looked_at": r.looked_at, "usable": r.usable, "used": r.used, "verdicts": r.verdicts})).collect::<Vec<_>>(),
         "seconds": seconds,
         "file_bytes": size,
     });
@@ -170,19 +170,14 @@ pub(crate) fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool)
     for s in &skipped {
         println!("  skipped {}: {}", s.image.display(), s.reason);
     }
-    for e in &enrolled {
+    for r in &enrolled {
         println!(
             "enrolled '{}' from {} of {} images and frames, landmarked by the generic model",
-            e["name"].as_str().unwrap_or_default(),
-            e["used"],
-            e["looked_at"]
+            r.name, r.used, r.looked_at
         );
-        for v in e["verdicts"].as_array().into_iter().flatten() {
-            if let Some(why) = v["reason"].as_str() {
-                println!(
-                    "  not used {}: {why}",
-                    v["input"].as_str().unwrap_or_default()
-                );
+        for v in &r.verdicts {
+            if let Some(why) = &v.reason {
+                println!("  not used {}: {why}", v.input);
             }
         }
     }
