@@ -1,9 +1,9 @@
 //! `facecompose eval composition`: runs a video through the element and measures what it
 //! drew, frame by frame:
 //!
-//! - whether the geometry is really in the pixels: a fresh generic tracker on the output
-//!   against the synthesized landmarks, beside a fresh tracker on the input against the
-//!   tracked ones;
+//! - whether the geometry is really in the pixels: an independent landmarker (every
+//!   eighth frame found and fitted afresh) on the output against the synthesized
+//!   landmarks, beside the same on the input against the tracked ones;
 //! - how plausible the synthesized shapes are against the tracked ones: the share of
 //!   each beyond a bound on the squared Mahalanobis distance in the generic shape model
 //!   (the 99th percentile of real faces' when a folder of annotated faces is given, the
@@ -20,7 +20,7 @@ use serde::Serialize;
 
 use crate::engine::annotation::read_pts;
 use crate::engine::compose::Compositor;
-use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
+use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceBox, FaceDetector};
 use crate::engine::image::{ImageView, OwnedImage};
 use crate::engine::model::{Bundle, GENERIC};
 use crate::engine::plausibility::Plausibility;
@@ -29,6 +29,10 @@ use crate::engine::shape::normalized_distance;
 use crate::engine::track::{TrackState, Tracker, TrackerOptions};
 use crate::trainer::eval::summarize;
 use crate::trainer::transcode::{face_meta, for_each_pair, meta_points};
+
+/// Every how many tracked frames the output and the input are landmarked afresh (a
+/// detection and two acquisitions: tens of milliseconds).
+const RETRACK_EVERY: u64 = 8;
 
 /// Half the width of the bands along the ring and the outline, pixels.
 const BAND: f32 = 3.0;
@@ -48,13 +52,17 @@ pub struct CompositionReport {
     /// frames where it moved the composition.
     pub kept_mean: f64,
     pub bounded_frames: f64,
-    /// Mean NME of a fresh generic tracker on the input against the element's tracked
+    /// Mean NME of the independent landmarker on the input against the element's tracked
     /// landmarks, and on the output against the synthesized ones, over the frames both
-    /// re-tracked; their difference (output − input).
+    /// were landmarked; their difference (output − input).
     pub retrack_input_nme: f64,
     pub retrack_output_nme: f64,
     pub retrack_excess: f64,
     pub retracked_frames: usize,
+    /// Per component, in [`Component::ALL`] order: the mean distance of the input's fresh
+    /// landmarks from the tracked ones and of the output's from the synthesized ones
+    /// (inter-ocular distances).
+    pub retrack_components: Vec<(String, f64, f64)>,
     /// Mean distance each component's points moved from tracked to synthesized, in
     /// inter-ocular distances, in [`Component::ALL`] order.
     pub component_move: Vec<(String, f64)>,
@@ -168,7 +176,11 @@ fn box_difference(a: &OwnedImage, b: &OwnedImage, shape: &[Vec2]) -> Option<f64>
     (n > 0).then(|| sum / n as f64)
 }
 
-/// A tracker stepped on every frame, detecting on the whole frame while it searches.
+/// An independent landmarker: a frame found and fitted afresh (the detector, then the
+/// generic tracker's acquisition from its box), with nothing carried from the frame
+/// before. The element's own tracker, run again on unchanged pixels, would reproduce its
+/// track exactly and so measure nothing on the input; this one has its own error on
+/// both sides, and the difference between the sides is what the composition adds.
 struct Retracker {
     tracker: Tracker,
     detector: FaceDetector,
@@ -182,14 +194,22 @@ impl Retracker {
         })
     }
 
-    fn step(&mut self, img: &OwnedImage, time: f64) -> Option<&[Vec2]> {
-        let view = img.view();
-        let boxes = self
-            .tracker
-            .needs_detection()
-            .then(|| self.detector.detect(&view));
-        (self.tracker.step(&view, time, boxes.as_deref()) == TrackState::Tracking)
-            .then(|| self.tracker.shape())
+    /// The landmarks of the face nearest `near` (the element's shape on this frame) in
+    /// `input` and in `output`, both fitted from the box the detector finds in the input:
+    /// the two differ only by what the composition changed in the pixels.
+    fn landmark(
+        &mut self,
+        input: &OwnedImage,
+        output: &OwnedImage,
+        near: &[Vec2],
+    ) -> Option<(Vec<Vec2>, Vec<Vec2>)> {
+        let found = FaceBox::of_points(near).best_match(&self.detector.detect(&input.view()))?;
+        let mut fit = |img: &OwnedImage| {
+            self.tracker.reset();
+            (self.tracker.step(&img.view(), 0.0, Some(&[found])) == TrackState::Tracking)
+                .then(|| self.tracker.shape().to_vec())
+        };
+        Some((fit(input)?, fit(output)?))
     }
 }
 
@@ -217,8 +237,7 @@ pub fn eval_composition(
     };
     let mut props = vec![format!("model={}", bundle_path.display())];
     props.extend_from_slice(properties);
-    let (mut input_tracker, mut output_tracker) =
-        (Retracker::new(bundle)?, Retracker::new(bundle)?);
+    let mut retracker = Retracker::new(bundle)?;
     let mut compositor = Compositor::new(&bundle.reference)
         .map_err(|e| format!("the bundle's reference shape cannot be meshed: {e}"))?;
     let eyes = bundle.scheme.outer_eye_corners;
@@ -227,23 +246,18 @@ pub fn eval_composition(
     let mut kept = Vec::new();
     let (mut retrack_in, mut retrack_out) = (Vec::new(), Vec::new());
     let mut moved = [0.0f64; 5];
+    let mut retrack_parts = [(0.0f64, 0.0f64); 5];
     let (mut flicker_in, mut flicker_out) = (Vec::new(), Vec::new());
     let mut ring = (0.0, 0.0, 0usize);
     let mut outline = (0.0, 0.0, 0usize);
     let mut last: Option<(OwnedImage, OwnedImage)> = None;
     let mut failure = None;
     let outline_points: Vec<usize> = (0..17).chain((17..27).rev()).collect();
-    let frames = for_each_pair(video, "GRAY8", &props, |index, a, b| {
+    let frames = for_each_pair(video, "GRAY8", &props, |_, a, b| {
         let (Some(input), Some(output)) = (grey(a), grey(b)) else {
             failure = Some("a decoded frame could not be read".to_string());
             return false;
         };
-        let time = b
-            .buffer()
-            .and_then(|buf| buf.pts())
-            .map_or(index as f64 / 25.0, |t| t.nseconds() as f64 * 1e-9);
-        let retracked_in = input_tracker.step(&input, time).map(<[Vec2]>::to_vec);
-        let retracked_out = output_tracker.step(&output, time).map(<[Vec2]>::to_vec);
         let meta = face_meta(b);
         let shapes = meta.as_ref().and_then(|m| {
             let t = meta_points(m, "landmarks");
@@ -266,11 +280,25 @@ pub fn eval_composition(
         if f64::from(plausibility.distance2(&synthesized)) > bound {
             s_beyond += 1;
         }
-        if let (Some(i), Some(o)) = (&retracked_in, &retracked_out) {
-            retrack_in.push(normalized_distance(i, &tracked, eyes));
-            retrack_out.push(normalized_distance(o, &synthesized, eyes));
-        }
         let iod = tracked[eyes.0].distance(tracked[eyes.1]).max(1e-6) as f64;
+        let sampled = (tracked_frames - 1) % RETRACK_EVERY == 0;
+        if let Some((i, o)) = sampled
+            .then(|| retracker.landmark(&input, &output, &tracked))
+            .flatten()
+        {
+            for c in Component::ALL {
+                let idx = bundle.scheme.points(c);
+                let d = |a: &[Vec2], b: &[Vec2]| {
+                    idx.iter().map(|&k| a[k].distance(b[k]) as f64).sum::<f64>()
+                        / idx.len().max(1) as f64
+                        / iod
+                };
+                retrack_parts[c.index()].0 += d(&i, &tracked);
+                retrack_parts[c.index()].1 += d(&o, &synthesized);
+            }
+            retrack_in.push(normalized_distance(&i, &tracked, eyes));
+            retrack_out.push(normalized_distance(&o, &synthesized, eyes));
+        }
         for c in Component::ALL {
             let idx = bundle.scheme.points(c);
             let d: f64 = idx
@@ -332,6 +360,14 @@ pub fn eval_composition(
         retrack_output_nme: ro,
         retrack_excess: ro - ri,
         retracked_frames: retrack_in.len(),
+        retrack_components: Component::ALL
+            .iter()
+            .map(|c| {
+                let (i, o) = retrack_parts[c.index()];
+                let n = retrack_in.len().max(1) as f64;
+                (c.name().to_string(), i / n, o / n)
+            })
+            .collect(),
         component_move: Component::ALL
             .iter()
             .map(|c| {

@@ -448,8 +448,17 @@ pub(crate) fn run(what: Eval) -> Result<()> {
                 r.kept_mean
             );
             println!(
-                "  re-tracked {} frames: input against the tracked landmarks NME {:.4}, output against the synthesized {:.4} (excess {:+.4})",
+                "  landmarked afresh on {} frames: input against the tracked landmarks NME {:.4}, output against the synthesized {:.4} (excess {:+.4})",
                 r.retracked_frames, r.retrack_input_nme, r.retrack_output_nme, r.retrack_excess
+            );
+            let parts: Vec<String> = r
+                .retrack_components
+                .iter()
+                .map(|(c, i, o)| format!("{c} {i:.3}/{o:.3}"))
+                .collect();
+            println!(
+                "  per component, input/output (inter-ocular distances): {}",
+                parts.join(", ")
             );
             let moves: Vec<String> = r
                 .component_move
