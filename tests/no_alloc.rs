@@ -6,30 +6,32 @@ mod common;
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use facecompose::engine::compose::{Compositor, Plane};
 use std::sync::Arc;
 
 use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
 use facecompose::engine::enrolment::{Enrolment, EnrolmentOptions};
+use facecompose::engine::face::{FaceNames, FaceTrack, FaceTuning};
 use facecompose::engine::image::OwnedImage;
 use facecompose::engine::retarget::{Donors, Retargeter};
 use facecompose::engine::scheme::Component;
 use facecompose::engine::track::{TrackState, Tracker, TrackerOptions};
+use facecompose::facecompose::DEFAULT_DONORS;
 
 /// Counts the allocations of the thread that switched counting on.
 struct Counting;
 
 thread_local! {
     static ON: Cell<bool> = const { Cell::new(false) };
+    /// This thread's count: the tests run side by side.
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
 }
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         if ON.with(|c| c.get()) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+            ALLOCATIONS.with(|n| n.set(n.get() + 1));
         }
         unsafe { System.alloc(layout) }
     }
@@ -38,7 +40,7 @@ unsafe impl GlobalAlloc for Counting {
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
         if ON.with(|c| c.get()) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+            ALLOCATIONS.with(|n| n.set(n.get() + 1));
         }
         unsafe { System.realloc(ptr, layout, new_size) }
     }
@@ -101,7 +103,7 @@ fn tracked_frames_allocate_nothing() {
             s
         };
         frame(5, &mut tracker, &mut rendered[5]);
-        ALLOCATIONS.store(0, Ordering::Relaxed);
+        ALLOCATIONS.with(|n| n.set(0));
         ON.with(|c| c.set(true));
         for (k, out) in rendered.iter_mut().enumerate().skip(6) {
             let s = frame(k, &mut tracker, out);
@@ -115,10 +117,56 @@ fn tracked_frames_allocate_nothing() {
                 enrolment.frames()
             );
         }
-        let n = ALLOCATIONS.load(Ordering::Relaxed);
+        let n = ALLOCATIONS.with(Cell::get);
         assert_eq!(
             n, 0,
             "{identity}: {n} allocations over 24 tracked, retargeted and rendered frames"
         );
+    }
+}
+
+/// The element's per-face step as it runs it (`FaceTrack`: track, retarget, prevent
+/// folds, then the warp) allocates nothing once its buffers have grown, for the
+/// person's own model and for the generic one.
+#[test]
+fn face_track_steps_allocate_nothing() {
+    let data = require_data!();
+    let b = Arc::new(common::default_bundle());
+    let frames: Vec<OwnedImage> = (0..30)
+        .map(|n| common::grey(&data.join(format!("talking-face/images/franck_{n:05}.jpg"))))
+        .collect();
+    let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&frames[0].view());
+    for identity in ["franck", "generic"] {
+        let names = FaceNames {
+            identity: identity.to_string(),
+            donors: DEFAULT_DONORS.map(String::from),
+        };
+        let tuning = FaceTuning {
+            strength: 1.0,
+            component_strength: [1.0; 5],
+            loss_threshold: 0.6,
+            smoothing: 3.0,
+            enrol: false,
+        };
+        let mut face = FaceTrack::new(b.clone(), None, &names, &tuning).unwrap();
+        let mut rendered: Vec<OwnedImage> = frames.clone();
+        let frame = |k: usize, face: &mut FaceTrack, out: &mut OwnedImage| {
+            let first = (k == 0).then_some(&boxes[..]);
+            let s = face.step(&frames[k].view(), k as f64 / 25.0, first);
+            let (w, h) = (out.width(), out.height());
+            face.warp(&mut Plane::grey(out.data_mut(), w, h));
+            s.state
+        };
+        for (k, out) in rendered.iter_mut().enumerate().take(6) {
+            frame(k, &mut face, out);
+        }
+        ALLOCATIONS.with(|n| n.set(0));
+        ON.with(|c| c.set(true));
+        for (k, out) in rendered.iter_mut().enumerate().skip(6) {
+            assert_eq!(frame(k, &mut face, out), TrackState::Tracking);
+        }
+        ON.with(|c| c.set(false));
+        let n = ALLOCATIONS.with(Cell::get);
+        assert_eq!(n, 0, "{identity}: {n} allocations over 24 face-track steps");
     }
 }

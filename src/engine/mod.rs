@@ -10,6 +10,7 @@ pub mod cpu;
 pub mod detect;
 pub mod displacement;
 pub mod enrolment;
+pub mod face;
 pub mod fit;
 pub mod frame;
 pub mod half;

@@ -1,5 +1,6 @@
 //! The facecompose element: a BaseTransform (video filter) working in place. Thin glue
-//! over the face engine: caps, properties, buffer mapping, metas, messages, errors.
+//! over the face engine's face track (`engine::face`): caps, properties, buffer mapping, metas,
+//! messages, errors, and when to detect.
 
 use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
 use std::sync::{Arc, LazyLock, Mutex, MutexGuard, OnceLock};
@@ -15,19 +16,15 @@ use gst_video::subclass::prelude::*;
 use super::Overlay;
 use super::detection::DetectionWorker;
 use super::planes::{self, Luma, PlaneLayout};
-use crate::engine::compose::{self, Compositor};
+use crate::engine::compose;
 use crate::engine::detect::FaceBox;
-use crate::engine::enrolment::{
-    ENROL_BY_DEFAULT, Enrolment, EnrolmentEvent, EnrolmentOptions, Phase,
-};
-use crate::engine::fit::Fitter;
+use crate::engine::enrolment::{ENROL_BY_DEFAULT, EnrolmentEvent, Phase};
+use crate::engine::face::{FaceNames, FaceTrack, FaceTuning, check_names};
 use crate::engine::image::ImageView;
-use crate::engine::model::{AUTO, Bundle, TrackedIdentity, quoted};
-use crate::engine::retarget::{Donors, Retargeter, STRENGTH_RANGE, Strength};
+use crate::engine::model::{AUTO, Bundle};
+use crate::engine::retarget::STRENGTH_RANGE;
 use crate::engine::scheme::Component;
-use crate::engine::track::{
-    REDETECTION_INTERVAL, Smoothing, TrackState, Tracker, TrackerOptions, face_region,
-};
+use crate::engine::track::{REDETECTION_INTERVAL, TrackState, face_region};
 
 static CAT: LazyLock<gst::DebugCategory> = LazyLock::new(|| {
     gst::DebugCategory::new(
@@ -69,22 +66,17 @@ const DEFAULT_SMOOTHING: f64 = 3.0;
 #[derive(Clone, Debug, PartialEq)]
 struct Names {
     model: Option<String>,
-    identity: String,
-    donors: [String; 5],
+    face: FaceNames,
 }
 
 /// The numeric settings, copied every frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Tuning {
-    strength: f64,
-    component_strength: [f64; 5],
+    face: FaceTuning,
     overlay: Overlay,
     post_messages: bool,
     detection_interval_ms: u32,
     redetection_interval_ms: u32,
-    loss_threshold: f64,
-    smoothing: f64,
-    enrol: bool,
 }
 
 #[derive(Clone, Debug)]
@@ -100,56 +92,27 @@ impl Default for Settings {
         Settings {
             names: Names {
                 model: None,
-                identity: DEFAULT_IDENTITY.into(),
-                donors: DEFAULT_DONORS.map(String::from),
+                face: FaceNames {
+                    identity: DEFAULT_IDENTITY.into(),
+                    donors: DEFAULT_DONORS.map(String::from),
+                },
             },
             tuning: Tuning {
-                strength: DEFAULT_STRENGTH,
-                component_strength: [1.0; 5],
+                face: FaceTuning {
+                    strength: DEFAULT_STRENGTH,
+                    component_strength: [1.0; 5],
+                    loss_threshold: DEFAULT_LOSS_THRESHOLD,
+                    smoothing: DEFAULT_SMOOTHING,
+                    enrol: ENROL_BY_DEFAULT,
+                },
                 overlay: Overlay::None,
                 post_messages: false,
                 detection_interval_ms: DEFAULT_DETECTION_INTERVAL_MS,
                 redetection_interval_ms: DEFAULT_REDETECTION_INTERVAL_MS,
-                loss_threshold: DEFAULT_LOSS_THRESHOLD,
-                smoothing: DEFAULT_SMOOTHING,
-                enrol: ENROL_BY_DEFAULT,
             },
             generation: 0,
         }
     }
-}
-
-/// What a settings check finds wrong, with the valid choices.
-fn check_names(bundle: &Bundle, names: &Names) -> Result<(), String> {
-    let with_aam: Vec<&str> = std::iter::once(&bundle.generic)
-        .chain(&bundle.identities)
-        .filter(|i| i.aam.is_some())
-        .map(|i| i.name.as_str())
-        .collect();
-    let id = names.identity.as_str();
-    let known = match TrackedIdentity::parse(id) {
-        TrackedIdentity::Auto => true,
-        TrackedIdentity::Named(name) => with_aam.contains(&name.as_str()),
-    };
-    if !known {
-        return Err(format!(
-            "identity {} has no AAM in the bundle; valid: auto, {}",
-            quoted(id),
-            with_aam.join(", ")
-        ));
-    }
-    for c in Component::ALL {
-        let d = names.donors[c.index()].as_str();
-        if !d.is_empty() && bundle.identity(d).is_none() {
-            return Err(format!(
-                "unknown donor {} for {}; valid: {} (or empty for the tracked person's own)",
-                quoted(d),
-                c.name(),
-                bundle.names().join(", ")
-            ));
-        }
-    }
-    Ok(())
 }
 
 fn load_bundle(model: &Option<String>) -> Result<Arc<Bundle>, String> {
@@ -161,176 +124,6 @@ fn load_bundle(model: &Option<String>) -> Result<Arc<Bundle>, String> {
     }
 }
 
-fn tracker_options(t: &Tuning) -> TrackerOptions {
-    TrackerOptions {
-        loss_threshold: t.loss_threshold as f32,
-        smoothing: Smoothing {
-            min_cutoff: t.smoothing as f32,
-            ..Smoothing::default()
-        },
-        ..TrackerOptions::default()
-    }
-}
-
-fn strength(t: &Tuning) -> Strength {
-    Strength {
-        overall: t.strength as f32,
-        component: t.component_strength.map(|s| s as f32),
-    }
-}
-
-/// The tracker and the retargeters of one (bundle, identity, donors).
-struct Engine {
-    bundle: Arc<Bundle>,
-    names: Names,
-    fitters: Vec<(String, Arc<Fitter>)>,
-    tracker: Tracker,
-    /// One per identity the tracker may use.
-    retargeters: Vec<(String, Retargeter)>,
-    compositor: Compositor,
-    /// The bundle with the person enrolled on this stream added, while there is one.
-    enrolled: Option<(String, Arc<Bundle>)>,
-}
-
-impl Engine {
-    fn new(bundle: Arc<Bundle>, names: &Names, tuning: &Tuning) -> Result<Engine, String> {
-        let fitters = Tracker::fitters(&bundle);
-        Engine::with_fitters(bundle, fitters, names, tuning)
-    }
-
-    /// An engine over fitters already made for `bundle` (building them costs tens of
-    /// milliseconds per identity).
-    fn with_fitters(
-        bundle: Arc<Bundle>,
-        fitters: Vec<(String, Arc<Fitter>)>,
-        names: &Names,
-        tuning: &Tuning,
-    ) -> Result<Engine, String> {
-        check_names(&bundle, names)?;
-        let tracker =
-            Tracker::with_fitters(&bundle, &fitters, &names.identity, tracker_options(tuning))?;
-        let retargeters = Engine::retargeters(&bundle, names, tuning)?;
-        let compositor = Compositor::new(&bundle.reference)
-            .map_err(|e| format!("the bundle's reference shape cannot be meshed: {e}"))?;
-        Ok(Engine {
-            bundle,
-            names: names.clone(),
-            fitters,
-            tracker,
-            retargeters,
-            compositor,
-            enrolled: None,
-        })
-    }
-
-    /// A retargeter to `names.donors` for every identity that can track.
-    fn retargeters(
-        bundle: &Bundle,
-        names: &Names,
-        tuning: &Tuning,
-    ) -> Result<Vec<(String, Retargeter)>, String> {
-        let mut retargeters = Vec::new();
-        for id in std::iter::once(&bundle.generic).chain(&bundle.identities) {
-            if id.aam.is_some() {
-                retargeters.push((
-                    id.name.clone(),
-                    Engine::retargeter(bundle, &id.name, names, tuning)?,
-                ));
-            }
-        }
-        Ok(retargeters)
-    }
-
-    /// The retargeter of `tracked` (an identity of `bundle`) to the donors of `names`, at
-    /// the strength of `tuning`.
-    fn retargeter(
-        bundle: &Bundle,
-        tracked: &str,
-        names: &Names,
-        tuning: &Tuning,
-    ) -> Result<Retargeter, String> {
-        let donors: Donors = names.donors.clone().map(|d| (!d.is_empty()).then_some(d));
-        let mut r = Retargeter::new(bundle, tracked, &donors)?;
-        r.set_strength(strength(tuning));
-        Ok(r)
-    }
-
-    /// Takes on new names: new donors keep the track; a new identity starts a new
-    /// track with the same fitters; a new bundle starts a new engine. Returns whether
-    /// the track was reset.
-    fn renamed(
-        &mut self,
-        bundle: Arc<Bundle>,
-        names: &Names,
-        tuning: &Tuning,
-    ) -> Result<bool, String> {
-        if !Arc::ptr_eq(&bundle, &self.bundle) {
-            *self = Engine::new(bundle, names, tuning)?;
-            return Ok(true);
-        }
-        check_names(&bundle, names)?;
-        let mut retargeters = Engine::retargeters(&bundle, names, tuning)?;
-        // New donors, same person: the neutral estimated so far still holds.
-        for ((_, new), (_, old)) in retargeters.iter_mut().zip(&self.retargeters) {
-            new.adopt_neutral(old);
-        }
-        let reset = names.identity != self.names.identity;
-        if reset {
-            self.tracker = Tracker::with_fitters(
-                &bundle,
-                &self.fitters,
-                &names.identity,
-                tracker_options(tuning),
-            )?;
-            self.enrolled = None;
-        }
-        self.retargeters = retargeters;
-        self.names = names.clone();
-        if let Some((name, enrolled)) = self.enrolled.clone() {
-            self.retarget_enrolled(&name, &enrolled, tuning)?;
-        }
-        Ok(reset)
-    }
-
-    /// Tracks and retargets the person just enrolled, from the current shape.
-    fn adopt(
-        &mut self,
-        name: &str,
-        bundle: Arc<Bundle>,
-        fitter: Arc<Fitter>,
-        tuning: &Tuning,
-    ) -> Result<(), String> {
-        self.retarget_enrolled(name, &bundle, tuning)?;
-        self.tracker.adopt(name, fitter);
-        self.enrolled = Some((name.to_string(), bundle));
-        Ok(())
-    }
-
-    /// A retargeter for the enrolled person `name` of `bundle` (their component means
-    /// are `S^tr_0` of eq. 7), replacing the last enrolled person's.
-    fn retarget_enrolled(
-        &mut self,
-        name: &str,
-        bundle: &Bundle,
-        tuning: &Tuning,
-    ) -> Result<(), String> {
-        let r = Engine::retargeter(bundle, name, &self.names, tuning)?;
-        let old = self.enrolled.as_ref().map(|(n, _)| n.clone());
-        self.retargeters
-            .retain(|(n, _)| n != name && Some(n) != old.as_ref());
-        self.retargeters.push((name.to_string(), r));
-        Ok(())
-    }
-
-    /// Drops the enrolled person (a new person, or enrolment turned off).
-    fn forget_enrolled(&mut self) {
-        if let Some((name, _)) = self.enrolled.take() {
-            self.retargeters.retain(|(n, _)| *n != name);
-        }
-        self.tracker.forget();
-    }
-}
-
 /// Per-stream state, made in `set_info`.
 struct State {
     info: gst_video::VideoInfo,
@@ -338,21 +131,14 @@ struct State {
     luma_source: Luma,
     /// Luma computed from RGB (or copied out of UYVY), tightly packed.
     luma: Vec<u8>,
-    engine: Engine,
+    face: FaceTrack,
     generation: u64,
     tuning: Tuning,
-    synthesized: Vec<Vec2>,
-    /// Synthesized points that fold prevention pulled back on the last frame.
-    pulled: u32,
-    /// The share of the composition the plausibility bound kept on the last frame.
-    kept: f32,
     detection: DetectionWorker,
     /// Whether upstream is live (asked on the first frame of a stream): where it is not
     /// (a file transcode), a frame waits for its detection, so that the face is changed
     /// from the first frame it is seen, as in a live run; where it is, no frame waits.
     live: Option<bool>,
-    /// Self-enrolment, while `enrol` is on with `identity=auto`.
-    enrolment: Option<Enrolment>,
     /// What self-enrolment did on this frame (already acted on), to post.
     enrolment_news: Option<EnrolmentEvent>,
     last_request: Option<f64>,
@@ -388,8 +174,8 @@ enum NamesWarning {
 /// The values of the read-only `enrolment` property.
 const ENROLMENT_PHASES: [&str; 4] = ["off", "collecting", "training", "enrolled"];
 
-fn phase_index(e: Option<&Enrolment>) -> u8 {
-    match e.map(Enrolment::phase) {
+fn phase_index(e: Option<Phase>) -> u8 {
+    match e {
         None => 0,
         Some(Phase::Collecting) => 1,
         Some(Phase::Training) => 2,
@@ -599,7 +385,7 @@ impl ObjectImpl for FaceCompose {
                     .filter(|s| !s.is_empty());
             }
             "identity" => {
-                new_names.identity = value
+                new_names.face.identity = value
                     .get::<Option<String>>()
                     .ok()
                     .flatten()
@@ -611,11 +397,11 @@ impl ObjectImpl for FaceCompose {
                     .ok()
                     .flatten()
                     .unwrap_or_default();
-                new_names.donors = [d.clone(), d.clone(), d.clone(), d.clone(), d];
+                new_names.face.donors = [d.clone(), d.clone(), d.clone(), d.clone(), d];
             }
             _ => {
                 if let Some(c) = COMPONENT_PROPS.iter().position(|(d, _)| *d == name) {
-                    new_names.donors[c] = value
+                    new_names.face.donors[c] = value
                         .get::<Option<String>>()
                         .ok()
                         .flatten()
@@ -624,7 +410,7 @@ impl ObjectImpl for FaceCompose {
                     let mut s = lock(&self.settings);
                     let t = &mut s.tuning;
                     match name {
-                        "strength" => t.strength = value.get().unwrap_or(DEFAULT_STRENGTH),
+                        "strength" => t.face.strength = value.get().unwrap_or(DEFAULT_STRENGTH),
                         "overlay" => t.overlay = value.get().unwrap_or_default(),
                         "post-messages" => t.post_messages = value.get().unwrap_or(false),
                         "detection-interval" => {
@@ -636,13 +422,13 @@ impl ObjectImpl for FaceCompose {
                                 value.get().unwrap_or(DEFAULT_REDETECTION_INTERVAL_MS)
                         }
                         "loss-threshold" => {
-                            t.loss_threshold = value.get().unwrap_or(DEFAULT_LOSS_THRESHOLD)
+                            t.face.loss_threshold = value.get().unwrap_or(DEFAULT_LOSS_THRESHOLD)
                         }
-                        "smoothing" => t.smoothing = value.get().unwrap_or(DEFAULT_SMOOTHING),
-                        "enrol" => t.enrol = value.get().unwrap_or(ENROL_BY_DEFAULT),
+                        "smoothing" => t.face.smoothing = value.get().unwrap_or(DEFAULT_SMOOTHING),
+                        "enrol" => t.face.enrol = value.get().unwrap_or(ENROL_BY_DEFAULT),
                         _ => {
                             if let Some(c) = COMPONENT_PROPS.iter().position(|(_, s)| *s == name) {
-                                t.component_strength[c] = value.get().unwrap_or(1.0);
+                                t.face.component_strength[c] = value.get().unwrap_or(1.0);
                             }
                         }
                     }
@@ -670,15 +456,15 @@ impl ObjectImpl for FaceCompose {
         let name = pspec.name();
         match name {
             "model" => s.names.model.to_value(),
-            "identity" => s.names.identity.to_value(),
-            "strength" => s.tuning.strength.to_value(),
+            "identity" => s.names.face.identity.to_value(),
+            "strength" => s.tuning.face.strength.to_value(),
             "overlay" => s.tuning.overlay.to_value(),
             "post-messages" => s.tuning.post_messages.to_value(),
             "detection-interval" => s.tuning.detection_interval_ms.to_value(),
             "redetection-interval" => s.tuning.redetection_interval_ms.to_value(),
-            "loss-threshold" => s.tuning.loss_threshold.to_value(),
-            "smoothing" => s.tuning.smoothing.to_value(),
-            "enrol" => s.tuning.enrol.to_value(),
+            "loss-threshold" => s.tuning.face.loss_threshold.to_value(),
+            "smoothing" => s.tuning.face.smoothing.to_value(),
+            "enrol" => s.tuning.face.enrol.to_value(),
             "tracking" => self.tracking.load(Ordering::SeqCst).to_value(),
             "residual" => f64::from_bits(self.residual.load(Ordering::SeqCst)).to_value(),
             "confidence" => f64::from_bits(self.confidence.load(Ordering::SeqCst)).to_value(),
@@ -688,7 +474,7 @@ impl ObjectImpl for FaceCompose {
                 .unwrap_or(ENROLMENT_PHASES[0])
                 .to_value(),
             "donor" => {
-                let d = &s.names.donors;
+                let d = &s.names.face.donors;
                 if d.iter().all(|x| *x == d[0]) {
                     d[0].to_value()
                 } else {
@@ -708,9 +494,9 @@ impl ObjectImpl for FaceCompose {
             }
             _ => {
                 if let Some(c) = COMPONENT_PROPS.iter().position(|(d, _)| *d == name) {
-                    s.names.donors[c].to_value()
+                    s.names.face.donors[c].to_value()
                 } else if let Some(c) = COMPONENT_PROPS.iter().position(|(_, st)| *st == name) {
-                    s.tuning.component_strength[c].to_value()
+                    s.tuning.face.component_strength[c].to_value()
                 } else {
                     // Every property is named above; glib asks for no other.
                     None::<String>.to_value()
@@ -738,12 +524,12 @@ impl FaceCompose {
             match load_bundle(&names.model) {
                 Ok(b) => {
                     // Choices the new bundle does not have fall back to their defaults.
-                    if let Err(e) = check_names(&b, &names) {
+                    if let Err(e) = check_names(&b, &names.face) {
                         warnings.push(NamesWarning::Settings(format!(
                             "New model: {e}; using the tracked person's own components and identity 'auto' instead"
                         )));
-                        names.identity = DEFAULT_IDENTITY.into();
-                        for d in &mut names.donors {
+                        names.face.identity = DEFAULT_IDENTITY.into();
+                        for d in &mut names.face.donors {
                             if !d.is_empty() && b.identity(d).is_none() {
                                 d.clear();
                             }
@@ -761,7 +547,7 @@ impl FaceCompose {
         } else {
             current
         };
-        if let Err(e) = check_names(&bundle, &names) {
+        if let Err(e) = check_names(&bundle, &names.face) {
             warnings.push(NamesWarning::Settings(format!(
                 "{e}; keeping the previous setting"
             )));
@@ -776,19 +562,20 @@ impl FaceCompose {
 
     fn post(&self, state: &State, running_time: Option<gst::ClockTime>) {
         let tracking = state.last_state == TrackState::Tracking;
+        let face = &state.face;
         let (tracked, synth): (&[Vec2], &[Vec2]) = if tracking {
-            (state.engine.tracker.shape(), &state.synthesized)
+            (face.shape(), face.synthesized())
         } else {
             (&[], &[])
         };
         let s = gst::Structure::builder("facecompose")
             .field("state", state.last_state.name())
-            .field("residual", state.engine.tracker.fit().residual as f64)
-            .field("confidence", state.engine.tracker.confidence() as f64)
-            .field("identity", state.engine.tracker.identity())
+            .field("residual", face.fit().residual as f64)
+            .field("confidence", face.confidence() as f64)
+            .field("identity", face.identity())
             .field(
                 "enrolment",
-                ENROLMENT_PHASES[phase_index(state.enrolment.as_ref()) as usize],
+                ENROLMENT_PHASES[phase_index(face.enrolment()) as usize],
             )
             .field("landmarks", points_array(tracked))
             .field("synthesized", points_array(synth))
@@ -905,7 +692,7 @@ impl BaseTransformImpl for FaceCompose {
         let lacking: Vec<&str> = Component::ALL
             .iter()
             .filter(|c| {
-                let d = &names.donors[c.index()];
+                let d = &names.face.donors[c.index()];
                 !d.is_empty()
                     && d.as_str() == DEFAULT_DONORS[c.index()]
                     && bundle.identity(d).is_none()
@@ -915,7 +702,7 @@ impl BaseTransformImpl for FaceCompose {
         if !lacking.is_empty() {
             for c in Component::ALL {
                 if lacking.contains(&c.name()) {
-                    names.donors[c.index()].clear();
+                    names.face.donors[c.index()].clear();
                 }
             }
             lock(&self.settings).names = names.clone();
@@ -931,7 +718,7 @@ impl BaseTransformImpl for FaceCompose {
                 )
             );
         }
-        check_names(&bundle, &names)
+        check_names(&bundle, &names.face)
             .map_err(|e| gst::error_msg!(gst::LibraryError::Settings, ("{}", e)))?;
         gst::debug!(
             CAT,
@@ -979,7 +766,7 @@ impl BaseTransformImpl for FaceCompose {
         let new_stream = self.reset.swap(false, Ordering::SeqCst);
         let discontinuity = new_stream || buf.flags().contains(gst::BufferFlags::DISCONT);
         if discontinuity {
-            state.engine.tracker.reset();
+            state.face.reset();
             state.detection.clear();
             state.last_request = None;
         }
@@ -989,15 +776,11 @@ impl BaseTransformImpl for FaceCompose {
             let live = !self.obj().sink_pad().peer_query(&mut q) || q.result().0;
             state.live = Some(live);
         }
-        if new_stream && let Some(e) = state.enrolment.as_mut() {
-            // A new stream or a seek: maybe someone else.
-            e.restart();
-            state.engine.forget_enrolled();
+        if new_stream {
+            state.face.new_stream();
         }
         if self.calibrate.swap(false, Ordering::SeqCst) {
-            for (_, r) in &mut state.engine.retargeters {
-                r.calibrate();
-            }
+            state.face.calibrate();
         }
         let running_time = buf.pts().and_then(|pts| {
             self.obj()
@@ -1048,18 +831,16 @@ impl BaseTransformImpl for FaceCompose {
         let tracking = now == TrackState::Tracking;
         self.tracking.store(tracking, Ordering::SeqCst);
         self.residual.store(
-            (state.engine.tracker.fit().residual.max(0.0) as f64).to_bits(),
+            (state.face.fit().residual.max(0.0) as f64).to_bits(),
             Ordering::SeqCst,
         );
-        self.confidence.store(
-            (state.engine.tracker.confidence() as f64).to_bits(),
-            Ordering::SeqCst,
-        );
+        self.confidence
+            .store((state.face.confidence() as f64).to_bits(), Ordering::SeqCst);
         self.enrolment
-            .store(phase_index(state.enrolment.as_ref()), Ordering::SeqCst);
+            .store(phase_index(state.face.enrolment()), Ordering::SeqCst);
         if tracking {
             let (w, h) = (state.info.width() as usize, state.info.height() as usize);
-            let (x0, y0, x1, y1) = state.engine.compositor.region(w, h);
+            let (x0, y0, x1, y1) = state.face.compositor().region(w, h);
             // Whole 2×2 blocks, so that the rectangle also bounds what the warp touched
             // on subsampled chroma planes.
             let (x0, y0) = (x0 & !1, y0 & !1);
@@ -1078,10 +859,10 @@ impl BaseTransformImpl for FaceCompose {
             );
             meta.add_param(
                 gst::Structure::builder("facecompose")
-                    .field("landmarks", points_array(state.engine.tracker.shape()))
-                    .field("synthesized", points_array(&state.synthesized))
-                    .field("pulled", state.pulled)
-                    .field("kept", state.kept as f64)
+                    .field("landmarks", points_array(state.face.shape()))
+                    .field("synthesized", points_array(state.face.synthesized()))
+                    .field("pulled", state.face.pulled())
+                    .field("kept", state.face.kept() as f64)
                     .build(),
             );
         }
@@ -1120,16 +901,14 @@ impl FaceCompose {
             let names = lock(&self.settings).names.clone();
             let bundle = lock(&self.bundle).clone();
             if let Some(bundle) = bundle {
-                if names != state.engine.names || !Arc::ptr_eq(&bundle, &state.engine.bundle) {
-                    match state.engine.renamed(bundle, &names, &tuning) {
+                let face = &mut state.face;
+                if names.face != *face.names() || !Arc::ptr_eq(&bundle, face.bundle()) {
+                    match face.rename(bundle, &names.face, &tuning.face) {
                         Ok(false) => {}
                         Ok(true) => {
                             state.last_state = TrackState::Searching;
                             state.detection.clear();
                             state.last_request = None;
-                            if let Some(e) = state.enrolment.as_mut() {
-                                e.restart();
-                            }
                         }
                         Err(e) => gst::element_imp_warning!(
                             self,
@@ -1141,40 +920,15 @@ impl FaceCompose {
             }
             state.generation = generation;
         }
-        if tuning != state.tuning {
-            state.engine.tracker.set_options(tracker_options(&tuning));
-            for (_, r) in &mut state.engine.retargeters {
-                r.set_strength(strength(&tuning));
-            }
-            state.tuning = tuning;
+        state.tuning = tuning;
+        if let Err(e) = state.face.set_tuning(&tuning.face) {
+            gst::element_imp_warning!(
+                self,
+                gst::CoreError::Thread,
+                ("Cannot start the enrolment thread: {}; not enrolling", e)
+            );
         }
-        self.keep_enrolment(state);
         Ok(())
-    }
-
-    /// Self-enrolment on or off as the settings say; one made for the bundle in use.
-    fn keep_enrolment(&self, state: &mut State) {
-        let wants =
-            state.tuning.enrol && TrackedIdentity::parse(&state.engine.names.identity).is_auto();
-        let current = state
-            .enrolment
-            .as_ref()
-            .is_some_and(|e| Arc::ptr_eq(e.bundle(), &state.engine.bundle));
-        if wants == current {
-            return;
-        }
-        state.enrolment = None;
-        state.engine.forget_enrolled();
-        if wants {
-            match Enrolment::new(state.engine.bundle.clone(), EnrolmentOptions::default()) {
-                Ok(e) => state.enrolment = Some(e),
-                Err(e) => gst::element_imp_warning!(
-                    self,
-                    gst::CoreError::Thread,
-                    ("Cannot start the enrolment thread: {}; not enrolling", e)
-                ),
-            }
-        }
     }
 }
 
@@ -1229,7 +983,7 @@ fn process(
         };
         // While searching, detect every `detection-interval`; while tracking, every
         // `redetection-interval`, to catch a track that drifts off the face.
-        let searching = state.engine.tracker.needs_detection();
+        let searching = state.face.needs_detection();
         let interval_ms = if searching {
             state.tuning.detection_interval_ms
         } else {
@@ -1247,7 +1001,7 @@ fn process(
         let region = if searching || due || state.luma.len() != width * height {
             (0, 0, width, height)
         } else {
-            face_region(state.engine.tracker.shape(), width, height)
+            face_region(state.face.shape(), width, height)
         };
         let view = match state.luma_source {
             Luma::Direct { pixel_stride } => {
@@ -1293,12 +1047,11 @@ fn process(
         let Ok(view) = view else {
             return TrackState::Searching;
         };
-        let engine = &mut state.engine;
         let mut boxes: Option<Vec<FaceBox>> = state.detection.take_result().map(|(b, _)| b);
         if due {
             // While tracking, the drift check looks only around the face: it compares
             // the track with detections that overlap it (`Tracker::step` compares them).
-            let crop = (!searching).then(|| face_region(engine.tracker.shape(), width, height));
+            let crop = (!searching).then(|| face_region(state.face.shape(), width, height));
             if state.detection.request(&view, crop, time) {
                 state.last_request = Some(time);
                 if state.live == Some(false) {
@@ -1308,60 +1061,13 @@ fn process(
                 }
             }
         }
-        let st = engine.tracker.step(&view, time, boxes.as_deref());
-        if let Some(e) = state.enrolment.as_mut()
-            && let Some(event) = e.observe(&engine.tracker, &view, time)
-        {
-            // Acted on here, posted by the caller.
-            state.enrolment_news = Some(match event {
-                EnrolmentEvent::Enrolled(done) => {
-                    let (bundle, fitter) = (done.bundle.clone(), done.fitter.clone());
-                    match engine.adopt(&done.name, bundle, fitter, &state.tuning) {
-                        Ok(()) => EnrolmentEvent::Enrolled(done),
-                        Err(e) => EnrolmentEvent::Failed(e),
-                    }
-                }
-                EnrolmentEvent::NewPerson => {
-                    engine.forget_enrolled();
-                    EnrolmentEvent::NewPerson
-                }
-                other => other,
-            });
-        }
-        st
+        let step = state.face.step(&view, time, boxes.as_deref());
+        // Acted on already, posted by the caller.
+        state.enrolment_news = step.enrolment;
+        step.state
     };
     if st != TrackState::Tracking {
         return st;
-    }
-    let new_track = state.last_state != TrackState::Tracking;
-    let mut synthesized = std::mem::take(&mut state.synthesized);
-    let engine = &mut state.engine;
-    let tracked_len = engine.tracker.shape().len();
-    {
-        // Borrow the tracked shape while the retargeter writes the synthesized one.
-        let Engine {
-            tracker,
-            retargeters,
-            compositor,
-            ..
-        } = engine;
-        let name = tracker.identity();
-        if let Some((_, r)) = retargeters.iter_mut().find(|(n, _)| n == name) {
-            if new_track {
-                r.calibrate();
-            }
-            r.retarget(tracker.shape(), true, &mut synthesized);
-            state.kept = r.kept();
-        } else {
-            state.kept = 1.0;
-            synthesized.clear();
-            synthesized.extend_from_slice(tracker.shape());
-        }
-        state.pulled = if synthesized.len() == tracked_len {
-            compositor.prepare(tracker.shape(), &mut synthesized) as u32
-        } else {
-            0
-        };
     }
     // Every plane maps (the format has them), so that taking them all cannot fail.
     let mut strides = [0usize; 4];
@@ -1369,13 +1075,13 @@ fn process(
         *s = v.max(0) as usize;
     }
     if (0..frame.n_planes()).any(|p| frame.plane_data_mut(p).is_err()) {
-        state.synthesized = synthesized;
         return st;
     }
     let mut data = frame.planes_data_mut();
     let size = (width, height);
     let layouts = state.layouts;
     let overlay = state.tuning.overlay;
+    let face = &mut state.face;
     let mut i = 0;
     while i < layouts.len() {
         let a = layouts[i];
@@ -1385,19 +1091,18 @@ fn process(
             let mut pa = plane_of(&a, &mut *lo[a.plane as usize], size, &strides);
             let mut pb = plane_of(b, &mut *hi[0], size, &strides);
             if pa.same_geometry(&pb) {
-                engine.compositor.warp_pair(&mut pa, &mut pb);
-                draw_overlay(engine, &synthesized, overlay, &a, &mut pa);
-                draw_overlay(engine, &synthesized, overlay, b, &mut pb);
+                face.warp_pair(&mut pa, &mut pb);
+                draw_overlay(face, overlay, &a, &mut pa);
+                draw_overlay(face, overlay, b, &mut pb);
                 i += 2;
                 continue;
             }
         }
         let mut pa = plane_of(&a, &mut *data[a.plane as usize], size, &strides);
-        engine.compositor.warp(&mut pa);
-        draw_overlay(engine, &synthesized, overlay, &a, &mut pa);
+        face.warp(&mut pa);
+        draw_overlay(face, overlay, &a, &mut pa);
         i += 1;
     }
-    state.synthesized = synthesized;
     st
 }
 
@@ -1435,8 +1140,7 @@ fn plane_of<'a>(
 }
 
 fn draw_overlay(
-    engine: &Engine,
-    synthesized: &[Vec2],
+    face: &FaceTrack,
     overlay: Overlay,
     layout: &PlaneLayout,
     plane: &mut compose::Plane,
@@ -1445,20 +1149,20 @@ fn draw_overlay(
         Overlay::None => {}
         Overlay::Tracked => {
             let c = planes::colour(layout, [0, 255, 0]);
-            for &p in engine.tracker.shape() {
+            for &p in face.shape() {
                 compose::draw_dot(plane, p, 1.5, c);
             }
         }
         Overlay::Synthesized => {
             let c = planes::colour(layout, [255, 0, 255]);
-            for &p in synthesized {
+            for &p in face.synthesized() {
                 compose::draw_dot(plane, p, 1.5, c);
             }
         }
         Overlay::Mesh => {
             let c = planes::colour(layout, [0, 255, 255]);
-            let (_, target) = engine.compositor.shapes();
-            for tri in &engine.compositor.mesh().triangles {
+            let (_, target) = face.compositor().shapes();
+            for tri in &face.compositor().mesh().triangles {
                 for k in 0..3 {
                     let a = target[tri[k] as usize];
                     let b = target[tri[(k + 1) % 3] as usize];
@@ -1497,17 +1201,13 @@ impl VideoFilterImpl for FaceCompose {
         let old = lock(&self.state).take();
         let fitters = old
             .as_ref()
-            .filter(|st| Arc::ptr_eq(&st.engine.bundle, &bundle))
-            .map(|st| st.engine.fitters.clone());
+            .filter(|st| Arc::ptr_eq(st.face.bundle(), &bundle))
+            .map(|st| st.face.fitters().to_vec());
         let old_detection = old.map(|State { detection, .. }| {
             detection.clear();
             detection
         });
-        let engine = match fitters {
-            Some(f) => Engine::with_fitters(bundle, f, &names, &tuning),
-            None => Engine::new(bundle, &names, &tuning),
-        }
-        .map_err(|e| {
+        let face = FaceTrack::new(bundle, fitters, &names.face, &tuning.face).map_err(|e| {
             gst::element_imp_error!(self, gst::LibraryError::Settings, ("{}", e));
             gst::loggable_error!(CAT, "{}", e)
         })?;
@@ -1522,21 +1222,16 @@ impl VideoFilterImpl for FaceCompose {
                 );
                 gst::loggable_error!(CAT, "no detection thread: {}", e)
             })?;
-        let n = engine.bundle.scheme.n_points;
         *lock(&self.state) = Some(State {
             info: in_info.clone(),
             layouts,
             luma_source,
             luma: Vec::new(),
-            engine,
+            face,
             generation,
             tuning,
-            synthesized: Vec::with_capacity(n),
-            pulled: 0,
-            kept: 1.0,
             detection,
             live: None,
-            enrolment: None,
             enrolment_news: None,
             last_request: None,
             last_state: TrackState::Searching,

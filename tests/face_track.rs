@@ -1,0 +1,148 @@
+//! One face's track on plain grey images, without GStreamer: what the element runs for
+//! each face (track, retarget, compose).
+
+mod common;
+
+use std::sync::Arc;
+
+use facecompose::engine::compose::Plane;
+use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
+use facecompose::engine::face::{FaceNames, FaceTrack, FaceTuning};
+use facecompose::engine::image::OwnedImage;
+use facecompose::engine::scheme::Component;
+use facecompose::engine::track::TrackState;
+use facecompose::facecompose::DEFAULT_DONORS;
+
+fn tuning() -> FaceTuning {
+    FaceTuning {
+        strength: 1.0,
+        component_strength: [1.0; 5],
+        loss_threshold: 0.6,
+        smoothing: 3.0,
+        enrol: false,
+    }
+}
+
+fn names(identity: &str, donors: [&str; 5]) -> FaceNames {
+    FaceNames {
+        identity: identity.to_string(),
+        donors: donors.map(String::from),
+    }
+}
+
+/// Steps `face` over talking-face frames `0..n` (detecting on the first) and composes
+/// each; returns the inputs and the outputs.
+fn run(
+    face: &mut FaceTrack,
+    data: &std::path::Path,
+    n: usize,
+) -> (Vec<OwnedImage>, Vec<OwnedImage>) {
+    let frames: Vec<OwnedImage> = (0..n)
+        .map(|k| common::grey(&data.join(format!("talking-face/images/franck_{k:05}.jpg"))))
+        .collect();
+    let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&frames[0].view());
+    let mut outputs = Vec::new();
+    for (k, f) in frames.iter().enumerate() {
+        let step = face.step(&f.view(), k as f64 / 25.0, (k == 0).then_some(&boxes[..]));
+        assert_eq!(step.state, TrackState::Tracking, "frame {k}");
+        let mut out = f.clone();
+        let (w, h) = (out.width(), out.height());
+        face.warp(&mut Plane::grey(out.data_mut(), w, h));
+        outputs.push(out);
+    }
+    (frames, outputs)
+}
+
+/// With the default donors the eyes, nose and mouth take the donors' geometry and the
+/// bare face stays the person's own; the pixels change inside the warp's region only.
+#[test]
+fn a_face_track_composes_the_face_on_plain_images() {
+    let data = require_data!();
+    let bundle = Arc::new(common::default_bundle());
+    let mut face = FaceTrack::new(
+        bundle.clone(),
+        None,
+        &names("auto", DEFAULT_DONORS),
+        &tuning(),
+    )
+    .unwrap();
+    let (inputs, outputs) = run(&mut face, &data, 30);
+    // `auto` finds the bundle's own model of this person.
+    assert_eq!(face.identity(), "franck");
+    let (tracked, synthesized) = (face.shape(), face.synthesized());
+    let eyes = bundle.scheme.outer_eye_corners;
+    let iod = tracked[eyes.0].distance(tracked[eyes.1]);
+    for c in Component::ALL {
+        let idx = bundle.scheme.points(c);
+        let moved = idx
+            .iter()
+            .map(|&i| tracked[i].distance(synthesized[i]))
+            .sum::<f32>()
+            / idx.len() as f32
+            / iod;
+        if c == Component::BareFace {
+            assert!(moved < 1e-4, "the bare face is the person's own: {moved}");
+        } else {
+            assert!(moved > 0.01, "{} moved {moved}", c.name());
+        }
+    }
+    let (input, output) = (&inputs[29], &outputs[29]);
+    let (w, h) = (input.width(), input.height());
+    let (x0, y0, x1, y1) = face.compositor().region(w, h);
+    let mut changed_inside = 0;
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            if input.data()[i] != output.data()[i] {
+                assert!(
+                    (x0..x1).contains(&x) && (y0..y1).contains(&y),
+                    "pixel ({x}, {y}) changed outside the region {:?}",
+                    (x0, y0, x1, y1)
+                );
+                changed_inside += 1;
+            }
+        }
+    }
+    assert!(changed_inside > 500, "{changed_inside} pixels changed");
+}
+
+/// With every component the person's own the output is the input (PSNR ≥ 40 dB); new
+/// donors keep the track, a new identity starts it again.
+#[test]
+fn own_components_leave_the_face_and_names_change_as_said() {
+    let data = require_data!();
+    let bundle = Arc::new(common::default_bundle());
+    let own = names("generic", [""; 5]);
+    let mut face = FaceTrack::new(bundle.clone(), None, &own, &tuning()).unwrap();
+    let (inputs, outputs) = run(&mut face, &data, 10);
+    for (a, b) in inputs.iter().zip(&outputs) {
+        let mse = a
+            .data()
+            .iter()
+            .zip(b.data())
+            .map(|(&p, &q)| (p as f64 - q as f64).powi(2))
+            .sum::<f64>()
+            / a.data().len() as f64;
+        let psnr = 10.0 * (255.0f64 * 255.0 / mse.max(1e-12)).log10();
+        assert!(psnr >= 40.0, "PSNR {psnr:.1} dB");
+    }
+    assert!(
+        !face
+            .rename(bundle.clone(), &names("generic", DEFAULT_DONORS), &tuning())
+            .unwrap()
+    );
+    assert_eq!(face.state(), TrackState::Tracking);
+    assert_eq!(face.names().donors[2], DEFAULT_DONORS[2]);
+    assert!(
+        face.rename(bundle.clone(), &names("franck", DEFAULT_DONORS), &tuning())
+            .unwrap()
+    );
+    assert_eq!(face.state(), TrackState::Searching);
+    assert!(face.needs_detection());
+    // A name the bundle lacks is refused and the names in use stay.
+    let err = face
+        .rename(bundle, &names("franck", ["nobody"; 5]), &tuning())
+        .unwrap_err();
+    assert!(err.contains("unknown donor"), "{err}");
+    assert_eq!(face.names().donors[0], DEFAULT_DONORS[0]);
+}
