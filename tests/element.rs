@@ -1343,3 +1343,115 @@ fn offline_frames_wait_for_detection_and_live_ones_do_not() {
     assert_eq!(states.len(), 10);
     assert_eq!(states[0], "searching", "live: {states:?}");
 }
+
+/// The ROI metas of one output buffer: (id, rect) of each face.
+fn face_metas(b: &gst::BufferRef) -> Vec<(i32, (u32, u32, u32, u32))> {
+    b.iter_meta::<gst_video::VideoRegionOfInterestMeta>()
+        .filter(|m| m.roi_type() == "face")
+        .map(|m| {
+            let p = m
+                .param("facecompose")
+                .expect("the face meta has its parameter");
+            assert_eq!(p.get::<u32>("id").unwrap() as i32, m.id());
+            (m.id(), m.rect())
+        })
+        .collect()
+}
+
+/// Two people side by side (the talking face beside the webcam clip, as `compositor`
+/// makes it): with the default `max-faces` both are tracked and changed, each with its
+/// own ROI meta whose id stays the same over its track, and the messages list both;
+/// `max-faces=1` changes one.
+#[test]
+fn every_face_in_the_frame_is_tracked_and_composed() {
+    let data = require_data!();
+    common::init_gst();
+    let run = |props: &str| -> (Vec<gst::Buffer>, Vec<gst::Structure>) {
+        let pipeline = gst::parse::launch(&format!(
+            "compositor name=c sink_1::xpos=360 ! video/x-raw,width=760,height=300 ! \
+             videoconvert ! video/x-raw,format=I420 ! tee name=t \
+             t. ! queue ! appsink name=input sync=false \
+             t. ! queue ! facecompose post-messages=true {props} ! appsink name=output sync=false \
+             filesrc location=\"{}\" ! decodebin ! videoconvert ! c.sink_0 \
+             filesrc location=\"{}\" ! decodebin ! videoconvert ! c.sink_1",
+            common::talking_face(&data).display(),
+            data.join("clips/webcam-talking-head.webm").display()
+        ))
+        .unwrap()
+        .downcast::<gst::Pipeline>()
+        .unwrap();
+        let sink = |name: &str| {
+            pipeline
+                .by_name(name)
+                .unwrap()
+                .downcast::<gst_app::AppSink>()
+                .unwrap()
+        };
+        let (input, output) = (sink("input"), sink("output"));
+        pipeline.set_state(gst::State::Playing).unwrap();
+        let mut pairs = Vec::new();
+        for _ in 0..100 {
+            let i = input.pull_sample().unwrap().buffer_owned().unwrap();
+            let o = output.pull_sample().unwrap().buffer_owned().unwrap();
+            pairs.push((i, o));
+        }
+        let bus = pipeline.bus().unwrap();
+        let messages: Vec<gst::Structure> = std::iter::from_fn(|| bus.pop())
+            .filter_map(|m| match m.view() {
+                gst::MessageView::Element(e) => e
+                    .structure()
+                    .filter(|s| s.name() == "facecompose")
+                    .map(|s| s.to_owned()),
+                _ => None,
+            })
+            .collect();
+        pipeline.set_state(gst::State::Null).unwrap();
+        // The output's pixels changed on each side where its face is.
+        {
+            let (last_in, last_out) = pairs.last().unwrap();
+            let (a, b) = (
+                last_in.map_readable().unwrap(),
+                last_out.map_readable().unwrap(),
+            );
+            let changed = |x0: usize, x1: usize| {
+                (0..300)
+                    .flat_map(|y| (x0..x1).map(move |x| y * 760 + x))
+                    .filter(|&i| a[i] != b[i])
+                    .count()
+            };
+            let sides = (changed(0, 360), changed(360, 760));
+            eprintln!("{props}: luma changed left {} right {}", sides.0, sides.1);
+            assert!(sides.0 > 300, "the left face changed: {sides:?}");
+            if props.is_empty() {
+                assert!(sides.1 > 300, "the right face changed: {sides:?}");
+            }
+        }
+        (pairs.into_iter().map(|(_, o)| o).collect(), messages)
+    };
+
+    let (out, messages) = run("");
+    let metas: Vec<_> = out.iter().map(|b| face_metas(b)).collect();
+    // Both found from the first frame (a file: frames wait for their detection) and
+    // kept apart, one each side, each id the same over the whole run.
+    for (k, m) in metas.iter().enumerate() {
+        assert_eq!(m.len(), 2, "frame {k}: {m:?}");
+        let mut ids: Vec<i32> = m.iter().map(|(id, _)| *id).collect();
+        ids.sort();
+        let mut first: Vec<i32> = metas[0].iter().map(|(id, _)| *id).collect();
+        first.sort();
+        assert_eq!(ids, first, "frame {k}: ids stay");
+        let left = m.iter().filter(|(_, r)| r.0 + r.2 / 2 < 360).count();
+        assert_eq!(left, 1, "frame {k}: one face each side: {m:?}");
+    }
+    let last = messages.last().expect("messages posted");
+    let faces = last.get::<gst::Array>("faces").unwrap();
+    assert_eq!(faces.len(), 2, "{last:?}");
+    for f in faces.iter() {
+        let f = f.get::<gst::Structure>().unwrap();
+        assert_eq!(f.get::<&str>("state").unwrap(), "tracking");
+        assert_eq!(points(&f, "landmarks").len(), 136);
+    }
+
+    let (out, _) = run("max-faces=1");
+    assert!(out.iter().all(|b| face_metas(b).len() == 1));
+}

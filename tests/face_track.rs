@@ -8,6 +8,7 @@ use std::sync::Arc;
 use facecompose::engine::compose::Plane;
 use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
 use facecompose::engine::face::{FaceNames, FaceTrack, FaceTuning};
+use facecompose::engine::faces::Faces;
 use facecompose::engine::image::OwnedImage;
 use facecompose::engine::scheme::Component;
 use facecompose::engine::track::TrackState;
@@ -145,4 +146,55 @@ fn own_components_leave_the_face_and_names_change_as_said() {
         .unwrap_err();
     assert!(err.contains("unknown donor"), "{err}");
     assert_eq!(face.names().donors[0], DEFAULT_DONORS[0]);
+}
+
+/// Two people in one frame (two talking-face frames side by side, on plain images):
+/// `Faces` tracks both from one detection, each with its own id kept over the frames;
+/// with room for one, one.
+#[test]
+fn every_face_of_a_frame_gets_a_track_and_an_id() {
+    let data = require_data!();
+    let bundle = Arc::new(common::default_bundle());
+    let frame = |k: usize| {
+        let a = common::grey(&data.join(format!("talking-face/images/franck_{k:05}.jpg")));
+        let b = common::grey(&data.join(format!("talking-face/images/franck_{:05}.jpg", k + 500)));
+        let (w, h) = (a.width(), a.height());
+        let mut both = vec![0u8; 2 * w * h];
+        for y in 0..h {
+            both[y * 2 * w..y * 2 * w + w].copy_from_slice(&a.data()[y * w..(y + 1) * w]);
+            both[y * 2 * w + w..(y + 1) * 2 * w].copy_from_slice(&b.data()[y * w..(y + 1) * w]);
+        }
+        OwnedImage::from_raw(both, 2 * w, h, 1).unwrap()
+    };
+    for max in [4, 1] {
+        let primary = FaceTrack::new(
+            bundle.clone(),
+            None,
+            &names("auto", DEFAULT_DONORS),
+            &tuning(),
+        )
+        .unwrap();
+        let mut faces = Faces::new(primary, max);
+        let mut events = Vec::new();
+        let first = frame(0);
+        let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&first.view());
+        assert_eq!(boxes.len(), 2, "{boxes:?}");
+        faces.step(&first.view(), 0.0, Some(&boxes), &mut events);
+        let ids: Vec<u32> = faces.tracked().map(|f| f.id).collect();
+        assert_eq!(ids.len(), max.min(2), "{ids:?}");
+        for k in 1..10 {
+            faces.step(&frame(k).view(), k as f64 / 25.0, None, &mut events);
+            let now: Vec<u32> = faces.tracked().map(|f| f.id).collect();
+            assert_eq!(now, ids, "frame {k}");
+        }
+        if max > 1 {
+            let x: Vec<f32> = faces.tracked().map(|f| f.track.shape()[30].x).collect();
+            assert!(x[0].min(x[1]) < 720.0 && x[0].max(x[1]) > 720.0, "{x:?}");
+            // A detection of the faces already tracked starts no other track.
+            let again = frame(10);
+            let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&again.view());
+            faces.step(&again.view(), 0.4, Some(&boxes), &mut events);
+            assert_eq!(faces.tracked().map(|f| f.id).collect::<Vec<_>>(), ids);
+        }
+    }
 }

@@ -171,6 +171,10 @@ impl FaceTrack {
         &self.names
     }
 
+    pub fn tuning(&self) -> &FaceTuning {
+        &self.tuning
+    }
+
     pub fn fitters(&self) -> &[(String, Arc<Fitter>)] {
         &self.fitters
     }

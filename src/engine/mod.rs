@@ -11,6 +11,7 @@ pub mod detect;
 pub mod displacement;
 pub mod enrolment;
 pub mod face;
+pub mod faces;
 pub mod fit;
 pub mod frame;
 pub mod half;

@@ -20,6 +20,7 @@ use crate::engine::compose;
 use crate::engine::detect::FaceBox;
 use crate::engine::enrolment::{ENROL_BY_DEFAULT, EnrolmentEvent, Phase};
 use crate::engine::face::{FaceNames, FaceTrack, FaceTuning, check_names};
+use crate::engine::faces::{Face, Faces, MAX_FACES};
 use crate::engine::image::ImageView;
 use crate::engine::model::{AUTO, Bundle};
 use crate::engine::retarget::STRENGTH_RANGE;
@@ -61,6 +62,8 @@ const DEFAULT_DETECTION_INTERVAL_MS: u32 = 100;
 const DEFAULT_REDETECTION_INTERVAL_MS: u32 = (REDETECTION_INTERVAL * 1000.0) as u32;
 const DEFAULT_LOSS_THRESHOLD: f64 = 0.6;
 const DEFAULT_SMOOTHING: f64 = 3.0;
+/// Every face found, up to the cap.
+const DEFAULT_MAX_FACES: u32 = MAX_FACES as u32;
 
 /// The settings that name things (changing them rebuilds the tracker or retargeters).
 #[derive(Clone, Debug, PartialEq)]
@@ -77,6 +80,7 @@ struct Tuning {
     post_messages: bool,
     detection_interval_ms: u32,
     redetection_interval_ms: u32,
+    max_faces: u32,
 }
 
 #[derive(Clone, Debug)]
@@ -109,6 +113,7 @@ impl Default for Settings {
                 post_messages: false,
                 detection_interval_ms: DEFAULT_DETECTION_INTERVAL_MS,
                 redetection_interval_ms: DEFAULT_REDETECTION_INTERVAL_MS,
+                max_faces: DEFAULT_MAX_FACES,
             },
             generation: 0,
         }
@@ -131,7 +136,7 @@ struct State {
     luma_source: Luma,
     /// Luma computed from RGB (or copied out of UYVY), tightly packed.
     luma: Vec<u8>,
-    face: FaceTrack,
+    faces: Faces,
     generation: u64,
     tuning: Tuning,
     detection: DetectionWorker,
@@ -139,11 +144,19 @@ struct State {
     /// (a file transcode), a frame waits for its detection, so that the face is changed
     /// from the first frame it is seen, as in a live run; where it is, no frame waits.
     live: Option<bool>,
-    /// What self-enrolment did on this frame (already acted on), to post.
-    enrolment_news: Option<EnrolmentEvent>,
+    /// What self-enrolment did on this frame (already acted on), by face id, to post.
+    enrolment_news: Vec<(u32, EnrolmentEvent)>,
+    /// The ids of the faces tracked on the last frame, and on this one.
+    tracked_ids: Vec<u32>,
+    scratch_ids: Vec<u32>,
     last_request: Option<f64>,
-    last_state: TrackState,
     frames: u64,
+}
+
+/// The face the element's own properties and a message's top-level fields speak of: the
+/// first tracked face, else the primary track.
+fn lead(faces: &Faces) -> &Face {
+    faces.tracked().next().unwrap_or(&faces.all()[0])
 }
 
 #[derive(Default)]
@@ -267,9 +280,17 @@ impl ObjectImpl for FaceCompose {
                     .build(),
                 glib::ParamSpecUInt::builder("redetection-interval")
                     .nick("Redetection interval")
-                    .blurb("Milliseconds between the detections that check a tracked face for drift (0: never)")
+                    .blurb("Milliseconds between the detections that check the tracked faces for drift and look for new ones (0: never)")
                     .maximum(60_000)
                     .default_value(DEFAULT_REDETECTION_INTERVAL_MS)
+                    .mutable_playing()
+                    .build(),
+                glib::ParamSpecUInt::builder("max-faces")
+                    .nick("Maximum faces")
+                    .blurb("At most this many faces are tracked and changed at once, each with its own track, id and ROI meta")
+                    .minimum(1)
+                    .maximum(MAX_FACES as u32)
+                    .default_value(DEFAULT_MAX_FACES)
                     .mutable_playing()
                     .build(),
                 glib::ParamSpecDouble::builder("loss-threshold")
@@ -421,6 +442,7 @@ impl ObjectImpl for FaceCompose {
                             t.redetection_interval_ms =
                                 value.get().unwrap_or(DEFAULT_REDETECTION_INTERVAL_MS)
                         }
+                        "max-faces" => t.max_faces = value.get().unwrap_or(DEFAULT_MAX_FACES),
                         "loss-threshold" => {
                             t.face.loss_threshold = value.get().unwrap_or(DEFAULT_LOSS_THRESHOLD)
                         }
@@ -462,6 +484,7 @@ impl ObjectImpl for FaceCompose {
             "post-messages" => s.tuning.post_messages.to_value(),
             "detection-interval" => s.tuning.detection_interval_ms.to_value(),
             "redetection-interval" => s.tuning.redetection_interval_ms.to_value(),
+            "max-faces" => s.tuning.max_faces.to_value(),
             "loss-threshold" => s.tuning.face.loss_threshold.to_value(),
             "smoothing" => s.tuning.face.smoothing.to_value(),
             "enrol" => s.tuning.face.enrol.to_value(),
@@ -560,25 +583,33 @@ impl FaceCompose {
         warnings
     }
 
+    /// The `facecompose` message: the lead face's fields at the top level, and every
+    /// tracked face in `faces`.
     fn post(&self, state: &State, running_time: Option<gst::ClockTime>) {
-        let tracking = state.last_state == TrackState::Tracking;
-        let face = &state.face;
-        let (tracked, synth): (&[Vec2], &[Vec2]) = if tracking {
-            (face.shape(), face.synthesized())
-        } else {
-            (&[], &[])
+        let face = |f: &Face, name: &str| {
+            let t = &f.track;
+            let tracking = t.state() == TrackState::Tracking;
+            let (tracked, synth): (&[Vec2], &[Vec2]) = if tracking {
+                (t.shape(), t.synthesized())
+            } else {
+                (&[], &[])
+            };
+            gst::Structure::builder(name)
+                .field("id", if tracking { f.id } else { 0 })
+                .field("state", t.state().name())
+                .field("residual", t.fit().residual as f64)
+                .field("confidence", t.confidence() as f64)
+                .field("identity", t.identity())
+                .field(
+                    "enrolment",
+                    ENROLMENT_PHASES[phase_index(t.enrolment()) as usize],
+                )
+                .field("landmarks", points_array(tracked))
+                .field("synthesized", points_array(synth))
         };
-        let s = gst::Structure::builder("facecompose")
-            .field("state", state.last_state.name())
-            .field("residual", face.fit().residual as f64)
-            .field("confidence", face.confidence() as f64)
-            .field("identity", face.identity())
-            .field(
-                "enrolment",
-                ENROLMENT_PHASES[phase_index(face.enrolment()) as usize],
-            )
-            .field("landmarks", points_array(tracked))
-            .field("synthesized", points_array(synth))
+        let faces = gst::Array::new(state.faces.tracked().map(|f| face(f, "face").build()));
+        let s = face(lead(&state.faces), "facecompose")
+            .field("faces", faces)
             .field("running-time", running_time)
             .build();
         let _ = self
@@ -590,8 +621,8 @@ impl FaceCompose {
 impl FaceCompose {
     /// Posts what self-enrolment did: a `facecompose-enrolment` element message, and a
     /// warning when training failed.
-    fn post_enrolment(&self, news: EnrolmentEvent) {
-        let b = gst::Structure::builder("facecompose-enrolment");
+    fn post_enrolment(&self, id: u32, news: EnrolmentEvent) {
+        let b = gst::Structure::builder("facecompose-enrolment").field("id", id);
         let s = match news {
             EnrolmentEvent::Training { frames } => {
                 b.field("event", "training").field("frames", frames as u32)
@@ -766,7 +797,10 @@ impl BaseTransformImpl for FaceCompose {
         let new_stream = self.reset.swap(false, Ordering::SeqCst);
         let discontinuity = new_stream || buf.flags().contains(gst::BufferFlags::DISCONT);
         if discontinuity {
-            state.face.reset();
+            state.faces.keep_primary();
+            for f in state.faces.all_mut() {
+                f.track.reset();
+            }
             state.detection.clear();
             state.last_request = None;
         }
@@ -777,10 +811,12 @@ impl BaseTransformImpl for FaceCompose {
             state.live = Some(live);
         }
         if new_stream {
-            state.face.new_stream();
+            state.faces.all_mut()[0].track.new_stream();
         }
         if self.calibrate.swap(false, Ordering::SeqCst) {
-            state.face.calibrate();
+            for f in state.faces.all_mut() {
+                f.track.calibrate();
+            }
         }
         let running_time = buf.pts().and_then(|pts| {
             self.obj()
@@ -802,7 +838,6 @@ impl BaseTransformImpl for FaceCompose {
         };
         state.frames += 1;
 
-        let was = state.last_state;
         let now = {
             let mut frame = gst_video::VideoFrameRef::from_buffer_ref_writable(buf, &state.info)
                 .map_err(|_| {
@@ -827,20 +862,22 @@ impl BaseTransformImpl for FaceCompose {
             }
             process(state, &mut frame, time)
         };
-        state.last_state = now;
         let tracking = now == TrackState::Tracking;
         self.tracking.store(tracking, Ordering::SeqCst);
+        let lead_track = &lead(&state.faces).track;
         self.residual.store(
-            (state.face.fit().residual.max(0.0) as f64).to_bits(),
+            (lead_track.fit().residual.max(0.0) as f64).to_bits(),
             Ordering::SeqCst,
         );
         self.confidence
-            .store((state.face.confidence() as f64).to_bits(), Ordering::SeqCst);
+            .store((lead_track.confidence() as f64).to_bits(), Ordering::SeqCst);
         self.enrolment
-            .store(phase_index(state.face.enrolment()), Ordering::SeqCst);
-        if tracking {
-            let (w, h) = (state.info.width() as usize, state.info.height() as usize);
-            let (x0, y0, x1, y1) = state.face.compositor().region(w, h);
+            .store(phase_index(lead_track.enrolment()), Ordering::SeqCst);
+        let (w, h) = (state.info.width() as usize, state.info.height() as usize);
+        state.scratch_ids.clear();
+        for f in state.faces.tracked() {
+            state.scratch_ids.push(f.id);
+            let (x0, y0, x1, y1) = f.track.compositor().region(w, h);
             // Whole 2×2 blocks, so that the rectangle also bounds what the warp touched
             // on subsampled chroma planes.
             let (x0, y0) = (x0 & !1, y0 & !1);
@@ -857,23 +894,26 @@ impl BaseTransformImpl for FaceCompose {
                 "face",
                 (x0 as u32, y0 as u32, (x1 - x0) as u32, (y1 - y0) as u32),
             );
+            meta.set_id(f.id as i32);
             meta.add_param(
                 gst::Structure::builder("facecompose")
-                    .field("landmarks", points_array(state.face.shape()))
-                    .field("synthesized", points_array(state.face.synthesized()))
-                    .field("pulled", state.face.pulled())
-                    .field("kept", state.face.kept() as f64)
+                    .field("id", f.id)
+                    .field("landmarks", points_array(f.track.shape()))
+                    .field("synthesized", points_array(f.track.synthesized()))
+                    .field("pulled", f.track.pulled())
+                    .field("kept", f.track.kept() as f64)
                     .build(),
             );
         }
-        // After a discontinuity a face tracked at once (not live: found on this very
-        // frame) is found anew, and says so.
-        let changed = (was == TrackState::Tracking) != tracking || (discontinuity && tracking);
+        // Posted when the tracked faces change; after a discontinuity a face tracked at
+        // once (not live: found on this very frame) is found anew, and says so.
+        let changed = state.scratch_ids != state.tracked_ids || (discontinuity && tracking);
+        std::mem::swap(&mut state.scratch_ids, &mut state.tracked_ids);
         if changed || state.tuning.post_messages {
             self.post(state, running_time);
         }
-        if let Some(news) = state.enrolment_news.take() {
-            self.post_enrolment(news);
+        for (id, news) in state.enrolment_news.drain(..) {
+            self.post_enrolment(id, news);
         }
         if let Some(why) = state.detection.take_failure() {
             gst::element_imp_warning!(
@@ -901,12 +941,12 @@ impl FaceCompose {
             let names = lock(&self.settings).names.clone();
             let bundle = lock(&self.bundle).clone();
             if let Some(bundle) = bundle {
-                let face = &mut state.face;
-                if names.face != *face.names() || !Arc::ptr_eq(&bundle, face.bundle()) {
-                    match face.rename(bundle, &names.face, &tuning.face) {
+                let primary = state.faces.primary();
+                if names.face != *primary.names() || !Arc::ptr_eq(&bundle, primary.bundle()) {
+                    match state.faces.rename(&bundle, &names.face, &tuning.face) {
                         Ok(false) => {}
                         Ok(true) => {
-                            state.last_state = TrackState::Searching;
+                            state.tracked_ids.clear();
                             state.detection.clear();
                             state.last_request = None;
                         }
@@ -921,12 +961,15 @@ impl FaceCompose {
             state.generation = generation;
         }
         state.tuning = tuning;
-        if let Err(e) = state.face.set_tuning(&tuning.face) {
-            gst::element_imp_warning!(
-                self,
-                gst::CoreError::Thread,
-                ("Cannot start the enrolment thread: {}; not enrolling", e)
-            );
+        state.faces.set_max(tuning.max_faces as usize);
+        for f in state.faces.all_mut() {
+            if let Err(e) = f.track.set_tuning(&tuning.face) {
+                gst::element_imp_warning!(
+                    self,
+                    gst::CoreError::Thread,
+                    ("Cannot start the enrolment thread: {}; not enrolling", e)
+                );
+            }
         }
         Ok(())
     }
@@ -983,7 +1026,7 @@ fn process(
         };
         // While searching, detect every `detection-interval`; while tracking, every
         // `redetection-interval`, to catch a track that drifts off the face.
-        let searching = state.face.needs_detection();
+        let searching = state.faces.needs_detection();
         let interval_ms = if searching {
             state.tuning.detection_interval_ms
         } else {
@@ -1001,7 +1044,7 @@ fn process(
         let region = if searching || due || state.luma.len() != width * height {
             (0, 0, width, height)
         } else {
-            face_region(state.face.shape(), width, height)
+            tracked_region(&state.faces, width, height)
         };
         let view = match state.luma_source {
             Luma::Direct { pixel_stride } => {
@@ -1049,9 +1092,11 @@ fn process(
         };
         let mut boxes: Option<Vec<FaceBox>> = state.detection.take_result().map(|(b, _)| b);
         if due {
-            // While tracking, the drift check looks only around the face: it compares
-            // the track with detections that overlap it (`Tracker::step` compares them).
-            let crop = (!searching).then(|| face_region(state.face.shape(), width, height));
+            // While tracking, the drift check looks only around the faces (it compares
+            // each track with detections that overlap it) when no other face could be
+            // tracked; with room for more, it looks at the whole frame for new faces.
+            let crop = (!searching && !state.faces.has_room())
+                .then(|| tracked_region(&state.faces, width, height));
             if state.detection.request(&view, crop, time) {
                 state.last_request = Some(time);
                 if state.live == Some(false) {
@@ -1061,10 +1106,15 @@ fn process(
                 }
             }
         }
-        let step = state.face.step(&view, time, boxes.as_deref());
-        // Acted on already, posted by the caller.
-        state.enrolment_news = step.enrolment;
-        step.state
+        // What self-enrolment did is acted on already, posted by the caller.
+        state
+            .faces
+            .step(&view, time, boxes.as_deref(), &mut state.enrolment_news);
+        if state.faces.tracked().next().is_some() {
+            TrackState::Tracking
+        } else {
+            state.faces.primary().state()
+        }
     };
     if st != TrackState::Tracking {
         return st;
@@ -1081,29 +1131,40 @@ fn process(
     let size = (width, height);
     let layouts = state.layouts;
     let overlay = state.tuning.overlay;
-    let face = &mut state.face;
-    let mut i = 0;
-    while i < layouts.len() {
-        let a = layouts[i];
-        // Two planes of one geometry (I420's U and V) are warped together.
-        if let Some(b) = layouts.get(i + 1).filter(|b| a.plane < b.plane) {
-            let (lo, hi) = data.split_at_mut(b.plane as usize);
-            let mut pa = plane_of(&a, &mut *lo[a.plane as usize], size, &strides);
-            let mut pb = plane_of(b, &mut *hi[0], size, &strides);
-            if pa.same_geometry(&pb) {
-                face.warp_pair(&mut pa, &mut pb);
-                draw_overlay(face, overlay, &a, &mut pa);
-                draw_overlay(face, overlay, b, &mut pb);
-                i += 2;
-                continue;
+    for face in state.faces.tracked_mut() {
+        let face = &mut face.track;
+        let mut i = 0;
+        while i < layouts.len() {
+            let a = layouts[i];
+            // Two planes of one geometry (I420's U and V) are warped together.
+            if let Some(b) = layouts.get(i + 1).filter(|b| a.plane < b.plane) {
+                let (lo, hi) = data.split_at_mut(b.plane as usize);
+                let mut pa = plane_of(&a, &mut *lo[a.plane as usize], size, &strides);
+                let mut pb = plane_of(b, &mut *hi[0], size, &strides);
+                if pa.same_geometry(&pb) {
+                    face.warp_pair(&mut pa, &mut pb);
+                    draw_overlay(face, overlay, &a, &mut pa);
+                    draw_overlay(face, overlay, b, &mut pb);
+                    i += 2;
+                    continue;
+                }
             }
+            let mut pa = plane_of(&a, &mut *data[a.plane as usize], size, &strides);
+            face.warp(&mut pa);
+            draw_overlay(face, overlay, &a, &mut pa);
+            i += 1;
         }
-        let mut pa = plane_of(&a, &mut *data[a.plane as usize], size, &strides);
-        face.warp(&mut pa);
-        draw_overlay(face, overlay, &a, &mut pa);
-        i += 1;
     }
     st
+}
+
+/// The box around every tracked face (where the fitters sample), `(x0, y0, x1, y1)`.
+fn tracked_region(faces: &Faces, width: usize, height: usize) -> (usize, usize, usize, usize) {
+    faces
+        .tracked()
+        .map(|f| face_region(f.track.shape(), width, height))
+        .reduce(|a, b| (a.0.min(b.0), a.1.min(b.1), a.2.max(b.2), a.3.max(b.3)))
+        .unwrap_or((0, 0, width, height))
 }
 
 /// Fills `region` of the packed `width × height` luma buffer from the frame rows of
@@ -1201,8 +1262,8 @@ impl VideoFilterImpl for FaceCompose {
         let old = lock(&self.state).take();
         let fitters = old
             .as_ref()
-            .filter(|st| Arc::ptr_eq(st.face.bundle(), &bundle))
-            .map(|st| st.face.fitters().to_vec());
+            .filter(|st| Arc::ptr_eq(st.faces.primary().bundle(), &bundle))
+            .map(|st| st.faces.primary().fitters().to_vec());
         let old_detection = old.map(|State { detection, .. }| {
             detection.clear();
             detection
@@ -1227,14 +1288,15 @@ impl VideoFilterImpl for FaceCompose {
             layouts,
             luma_source,
             luma: Vec::new(),
-            face,
+            faces: Faces::new(face, tuning.max_faces as usize),
             generation,
             tuning,
             detection,
             live: None,
-            enrolment_news: None,
+            enrolment_news: Vec::with_capacity(MAX_FACES),
+            tracked_ids: Vec::with_capacity(MAX_FACES),
+            scratch_ids: Vec::with_capacity(MAX_FACES),
             last_request: None,
-            last_state: TrackState::Searching,
             frames: 0,
         });
         self.tracking.store(false, Ordering::SeqCst);

@@ -43,13 +43,18 @@
 //!   thread of its own; where upstream is not live (a file transcode) the frame that
 //!   asked waits for it, so that a transcode changes every frame a live run would, and in
 //!   a live pipeline no frame waits.
+//! - `max-faces` (1 to 16, default 16): every face found is tracked and changed, each
+//!   with its own track (tracker, retargeters, neutral estimate, self-enrolment) and id,
+//!   up to this many. While fewer are tracked, the detections every
+//!   `redetection-interval` look at the whole frame for new faces; two tracks that meet
+//!   on one face become one.
 //! - `enrol` (off by default; with `identity=auto`): self-enrolment. While the generic
 //!   model tracks a person confidently, up to 60 varied frames of them are kept; their
 //!   AAM and component models are then trained on a low-priority thread and the new
 //!   identity (`enrolled`) scores the track and gives the tracked `S^tr_0` of eq. 7. A
 //!   track lost for 2 s, a new stream or a seek is a new person: it starts again.
-//! - Read-only `tracking`, `residual`, `confidence` and `enrolment`: the tracker after the
-//!   last frame (`confidence`, 0 to 1: the residual against `loss-threshold`, times how
+//! - Read-only `tracking`, `residual`, `confidence` and `enrolment`: the tracker of the
+//!   lead face (the first of those tracked) after the last frame (`confidence`, 0 to 1: the residual against `loss-threshold`, times how
 //!   well the last drift check's independent estimate agreed with the track; `enrolment`:
 //!   `off`, `collecting`, `training`, `enrolled`).
 //!
@@ -60,15 +65,22 @@
 //!
 //! ## Messages and metas
 //!
-//! Every buffer with a tracked face carries a `GstVideoRegionOfInterestMeta` of type
-//! `face` whose `facecompose` parameter holds `landmarks` and `synthesized` (flat arrays
-//! of x, y in frame pixels). The element posts a `facecompose` element message with
-//! `state` (`searching`, `tracking`, `lost`), `residual`, `confidence`, `identity`,
-//! `enrolment`, `landmarks`, `synthesized` and `running-time` when a face is found or
-//! lost, and on every frame with `post-messages=true`. Self-enrolment posts a
-//! `facecompose-enrolment` message at each step: `event` `training` (`frames`),
-//! `enrolled` (`identity`, `frames`, `seconds`), `new-person`, or `failed` (`reason`;
-//! also a warning).
+//! Every buffer carries one `GstVideoRegionOfInterestMeta` of type `face` per tracked
+//! face, its `id` the face's (stable over its track; a face found anew gets a new one),
+//! its rectangle the region the warp may touch, and its `facecompose` parameter `id`,
+//! `landmarks` and `synthesized` (flat arrays of x, y in frame pixels), `pulled` (points
+//! fold prevention pulled back) and `kept` (the share of the composition the plausibility
+//! bound kept). The element posts a `facecompose` element message when the tracked
+//! faces change (one found or lost), and on every frame with `post-messages=true`; it
+//! holds the lead face's `id`, `state` (`searching`, `tracking`, `lost`), `residual`,
+//! `confidence`, `identity`, `enrolment`, `landmarks` and `synthesized`, then `faces`
+//! (an array of `face` structures with those fields, one per tracked face) and
+//! `running-time`. The message is posted from the streaming thread before the frame
+//! goes on, so a synchronous bus handler has a frame's face ids before the frame reaches
+//! a probe downstream (`pipelines/landmarks.py` reads both from Python). Self-enrolment
+//! posts a `facecompose-enrolment` message at each step, with the face's `id`: `event`
+//! `training` (`frames`), `enrolled` (`identity`, `frames`, `seconds`), `new-person`, or
+//! `failed` (`reason`; also a warning).
 
 use gst::glib;
 use gst::prelude::*;
