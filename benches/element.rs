@@ -1,18 +1,99 @@
 //! The element's per-frame cost while tracking (push one frame through a Harness and
-//! pull it, the face tracked, retargeted to the default donors and re-rendered), on
-//! talking-face frames scaled to 640×480, 1280×720 and 1920×1080, I420 and RGBx. Needs the face
-//! data at ../shared/data (or $FACECOMPOSE_DATA).
+//! pull it, the faces tracked, retargeted to the default donors and re-rendered): on
+//! talking-face frames scaled to 640×480, 1280×720 and 1920×1080, I420 and RGBx; and
+//! with 1, 2 and 4 people in one 640×480 I420 frame (the talking face and the webcam clip
+//! in a 2×2 grid), where the cost should grow with the faces, not the frame. Needs the
+//! face data at ../shared/data (or $FACECOMPOSE_DATA).
 //!
 //!     cargo bench --bench element
 
 use std::time::{Duration, Instant};
 
-use criterion::{Criterion, criterion_group, criterion_main};
+use criterion::measurement::WallTime;
+use criterion::{BenchmarkGroup, Criterion, criterion_group, criterion_main};
 use gst::prelude::*;
 use gst_check::Harness;
 
 #[path = "../tests/common/mod.rs"]
 mod common;
+
+/// Tracked faces of an output buffer (its face ROI metas).
+fn faces_of(b: &gst::BufferRef) -> usize {
+    b.iter_meta::<gst_video::VideoRegionOfInterestMeta>()
+        .filter(|m| m.roi_type() == "face")
+        .count()
+}
+
+/// Times `frames` (in ping-pong order, so that the motion stays continuous) through a
+/// facecompose with `identity`, counting only frames whose output and the one before
+/// have `faces` tracked faces; after a lost face, frames are pushed untimed until it is
+/// found again.
+fn bench_frames(
+    group: &mut BenchmarkGroup<WallTime>,
+    name: &str,
+    caps: &gst::Caps,
+    frames: &[gst::Buffer],
+    identity: &str,
+    faces: usize,
+) {
+    let mut harness = Harness::new("facecompose");
+    harness
+        .element()
+        .expect("element")
+        .set_property("identity", identity);
+    harness.play();
+    harness.set_src_caps(caps.clone());
+    let push = |h: &mut Harness, b: &gst::Buffer| {
+        h.push(b.copy_deep().expect("copy")).expect("push");
+        faces_of(&h.pull().expect("pull"))
+    };
+    // Acquire the faces first (detection runs on its own thread).
+    let mut found = 0;
+    for f in frames.iter().cycle().take(200) {
+        found = push(&mut harness, f);
+        if found == faces {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(
+        found, faces,
+        "{name}: the faces are tracked before measuring"
+    );
+    let order: Vec<usize> = (0..frames.len())
+        .chain((1..frames.len() - 1).rev())
+        .collect();
+    let mut next = 0usize;
+    let mut last = found;
+    group.bench_function(name, |b| {
+        b.iter_custom(|iterations| {
+            let mut total = Duration::ZERO;
+            let (mut timed, mut untimed) = (0, 0);
+            while timed < iterations {
+                // A face that stays lost would never give a timed frame.
+                assert!(untimed < 2000, "{name}: the faces are not kept tracked");
+                let buffer = frames[order[next]].copy_deep().expect("copy");
+                next = (next + 1) % order.len();
+                let start = Instant::now();
+                harness.push(buffer).expect("push");
+                let out = harness.pull().expect("pull");
+                let spent = start.elapsed();
+                let now = faces_of(&out);
+                drop(out);
+                if last == faces && now == faces {
+                    total += spent;
+                    timed += 1;
+                } else {
+                    untimed += 1;
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                last = now;
+            }
+            total
+        })
+    });
+    eprintln!("{name}: {last} faces tracked at the end");
+}
 
 fn bench(c: &mut Criterion) {
     common::init_gst();
@@ -31,82 +112,15 @@ fn bench(c: &mut Criterion) {
                 100,
             );
             for identity in ["franck", "generic"] {
-                let mut harness = Harness::new("facecompose");
-                harness
-                    .element()
-                    .expect("element")
-                    .set_property("identity", identity);
-                harness.play();
-                harness.set_src_caps(caps.clone());
-                // Acquire the face first (detection runs on its own thread).
-                for f in frames.iter().cycle().take(200) {
-                    harness.push(f.copy_deep().expect("copy")).expect("push");
-                    harness.pull().expect("pull");
-                    if harness
-                        .element()
-                        .expect("element")
-                        .property::<bool>("tracking")
-                    {
-                        break;
-                    }
-                    std::thread::sleep(Duration::from_millis(20));
-                }
-                assert!(
-                    harness
-                        .element()
-                        .expect("element")
-                        .property::<bool>("tracking"),
-                    "the face is tracked before measuring"
-                );
-                // Frames in ping-pong order, so that the motion stays continuous.
-                let order: Vec<usize> = (0..frames.len())
-                    .chain((1..frames.len() - 1).rev())
-                    .collect();
-                let mut next = 0usize;
-                let is_tracking =
-                    |h: &Harness| h.element().expect("element").property::<bool>("tracking");
-                group.bench_function(format!("{w}x{h} {format} {identity}"), |b| {
-                    // Only frames tracked before and after are timed; after a lost track,
-                    // frames are pushed untimed until the face is found again.
-                    b.iter_custom(|iterations| {
-                        let mut total = Duration::ZERO;
-                        let mut timed = 0;
-                        let mut untimed = 0;
-                        while timed < iterations {
-                            // A face that stays lost would never give a timed frame.
-                            assert!(
-                                untimed < 2000,
-                                "{w}x{h} {format} {identity}: the face is not kept tracked"
-                            );
-                            let buffer = frames[order[next]].copy_deep().expect("copy");
-                            next = (next + 1) % order.len();
-                            let was = is_tracking(&harness);
-                            let start = Instant::now();
-                            harness.push(buffer).expect("push");
-                            let out = harness.pull().expect("pull");
-                            let spent = start.elapsed();
-                            drop(out);
-                            let is = is_tracking(&harness);
-                            if was && is {
-                                total += spent;
-                                timed += 1;
-                            } else {
-                                untimed += 1;
-                            }
-                            if !is {
-                                std::thread::sleep(Duration::from_millis(20));
-                            }
-                        }
-                        total
-                    })
-                });
-                let tracked = harness
-                    .element()
-                    .expect("element")
-                    .property::<bool>("tracking");
-                eprintln!("{w}x{h} {format} {identity}: tracking at the end: {tracked}");
+                let name = format!("{w}x{h} {format} {identity}");
+                bench_frames(&mut group, &name, &caps, &frames, identity, 1);
             }
         }
+    }
+    for n in [1, 2, 4] {
+        let (caps, frames) = common::capture(&common::faces_grid(&data, n), 0, 100);
+        let name = format!("640x480 I420 {n} faces");
+        bench_frames(&mut group, &name, &caps, &frames, "auto", n);
     }
     group.finish();
 }

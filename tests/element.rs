@@ -1455,3 +1455,41 @@ fn every_face_in_the_frame_is_tracked_and_composed() {
     let (out, _) = run("max-faces=1");
     assert!(out.iter().all(|b| face_metas(b).len() == 1));
 }
+
+/// Four people in a 640×480 frame (a 2×2 grid of the two clips): all four tracked and
+/// changed, four ROI metas with four ids, the same ids frame after frame.
+#[test]
+fn four_faces_are_four_tracks() {
+    let data = require_data!();
+    let (caps, frames) = common::capture(&common::faces_grid(&data, 4), 0, 60);
+    let mut h = harness(&[]);
+    h.set_src_caps(caps);
+    let mut ids = Vec::new();
+    for (k, f) in frames.iter().enumerate() {
+        h.push(f.copy_deep().unwrap()).unwrap();
+        let out = h.pull().unwrap();
+        let metas = face_metas(&out);
+        if metas.len() < 4 {
+            assert!(k < 30, "frame {k}: {metas:?}");
+            std::thread::sleep(Duration::from_millis(40));
+            continue;
+        }
+        let mut now: Vec<i32> = metas.iter().map(|(id, _)| *id).collect();
+        now.sort();
+        now.dedup();
+        assert_eq!(now.len(), 4, "frame {k}: {metas:?}");
+        if ids.is_empty() {
+            ids = now;
+            // One face per cell.
+            let mut cells: Vec<u32> = metas
+                .iter()
+                .map(|(_, r)| (r.0 + r.2 / 2) / 320 + 2 * ((r.1 + r.3 / 2) / 240))
+                .collect();
+            cells.sort();
+            assert_eq!(cells, [0, 1, 2, 3], "{metas:?}");
+        } else {
+            assert_eq!(now, ids, "frame {k}");
+        }
+    }
+    assert!(!ids.is_empty(), "four faces were tracked");
+}

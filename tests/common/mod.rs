@@ -176,6 +176,33 @@ pub fn talking_face(data: &Path) -> PathBuf {
     data.join("talking-face/video/franck-0000-2999.webm")
 }
 
+/// A launch line (to end in an appsink) of `n` (1 to 4) people in one 640×480 I420 frame:
+/// the talking face and the webcam clip, each scaled to 320×240, in a 2×2 grid, the
+/// cells without a clip black.
+pub fn faces_grid(data: &Path, n: usize) -> String {
+    let clips = [
+        talking_face(data),
+        data.join("clips/webcam-talking-head.webm"),
+    ];
+    let mut launch = String::new();
+    for k in 0..n.min(4) {
+        launch += &format!(
+            "filesrc location=\"{}\" ! decodebin ! videoconvert ! videoscale ! \
+             video/x-raw,width=320,height=240 ! c.sink_{k} ",
+            clips[k % 2].display()
+        );
+    }
+    launch += "compositor name=c background=black";
+    for k in 0..n.min(4) {
+        launch += &format!(
+            " sink_{k}::xpos={} sink_{k}::ypos={}",
+            320 * (k % 2),
+            240 * (k / 2)
+        );
+    }
+    launch + " ! video/x-raw,width=640,height=480 ! videoconvert ! video/x-raw,format=I420"
+}
+
 /// Decodes frames `skip..skip + count` of `video` as `format` (a raw caps string tail,
 /// e.g. `format=I420` or `format=RGBx,width=180,height=144`): the caps and the buffers.
 pub fn decode(
