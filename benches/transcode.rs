@@ -1,6 +1,6 @@
-//! A 1280×720 transcode (decode, scale, [facecompose], H.264 encode, MP4 mux) of 300
-//! talking-face frames, with and without facecompose, in the same run: wall times
-//! (median of 3 runs each) and their ratio. Needs the face data at ../shared/data (or
+//! 1280×720 and 1920×1080 transcodes (decode, scale, [facecompose], H.264 encode, MP4
+//! mux) of 300 talking-face frames, with and without facecompose, in alternating pairs
+//! in the same run: wall times (median of 5 runs each) and their ratio. Needs the face data at ../shared/data (or
 //! $FACECOMPOSE_DATA).
 //!
 //!     cargo bench --bench transcode
@@ -12,11 +12,11 @@ use std::time::Instant;
 
 use gst::prelude::*;
 
-fn run(video: &std::path::Path, with_element: bool) -> f64 {
+fn run(video: &std::path::Path, with_element: bool, (width, height): (u32, u32)) -> f64 {
     let element = if with_element { "facecompose ! " } else { "" };
     let pipeline = gst::parse::launch(&format!(
         "filesrc location=\"{}\" ! decodebin ! videoconvert ! videoscale ! \
-         video/x-raw,format=I420,width=1280,height=720 ! identity eos-after=300 ! {element}\
+         video/x-raw,format=I420,width={width},height={height} ! identity eos-after=300 ! {element}\
          x264enc speed-preset=veryfast ! mp4mux ! fakesink",
         video.display()
     ))
@@ -46,18 +46,22 @@ fn main() {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let (mut without, mut with) = (Vec::new(), Vec::new());
-    for _ in 0..3 {
-        without.push(run(&video, false));
-        with.push(run(&video, true));
+    for size in [(1280, 720), (1920, 1080)] {
+        let (mut without, mut with) = (Vec::new(), Vec::new());
+        for _ in 0..5 {
+            without.push(run(&video, false, size));
+            with.push(run(&video, true, size));
+        }
+        let (a, b) = (median(without), median(with));
+        println!(
+            "{}x{} transcode of 300 frames: without facecompose {:.2} s ({:.1} frames/s), with {:.2} s ({:.1} frames/s), ratio {:.2}",
+            size.0,
+            size.1,
+            a,
+            300.0 / a,
+            b,
+            300.0 / b,
+            b / a
+        );
     }
-    let (a, b) = (median(without), median(with));
-    println!(
-        "1280x720 transcode of 300 frames: without facecompose {:.2} s ({:.1} frames/s), with {:.2} s ({:.1} frames/s), ratio {:.2}",
-        a,
-        300.0 / a,
-        b,
-        300.0 / b,
-        b / a
-    );
 }

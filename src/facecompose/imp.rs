@@ -62,6 +62,9 @@ const DEFAULT_DETECTION_INTERVAL_MS: u32 = 100;
 const DEFAULT_REDETECTION_INTERVAL_MS: u32 = (REDETECTION_INTERVAL * 1000.0) as u32;
 const DEFAULT_LOSS_THRESHOLD: f64 = 0.6;
 const DEFAULT_SMOOTHING: f64 = 3.0;
+/// Not live, the frames a detection that checks tracked faces runs beside before its
+/// result is taken (live, it is taken when it is done).
+const DEFERRED_CHECK_FRAMES: u64 = 3;
 /// Every face found, up to the cap.
 const DEFAULT_MAX_FACES: u32 = MAX_FACES as u32;
 
@@ -150,6 +153,8 @@ struct State {
     tracked_ids: Vec<u32>,
     scratch_ids: Vec<u32>,
     last_request: Option<f64>,
+    /// Not live: the frame (of `frames`) that takes the running detection's result.
+    collect_at: Option<u64>,
     frames: u64,
 }
 
@@ -802,6 +807,7 @@ impl BaseTransformImpl for FaceCompose {
                 f.track.reset();
             }
             state.detection.clear();
+            state.collect_at = None;
             state.last_request = None;
         }
         if new_stream || state.live.is_none() {
@@ -948,6 +954,7 @@ impl FaceCompose {
                         Ok(true) => {
                             state.tracked_ids.clear();
                             state.detection.clear();
+                            state.collect_at = None;
                             state.last_request = None;
                         }
                         Err(e) => gst::element_imp_warning!(
@@ -1090,7 +1097,18 @@ fn process(
         let Ok(view) = view else {
             return TrackState::Searching;
         };
-        let mut boxes: Option<Vec<FaceBox>> = state.detection.take_result().map(|(b, _)| b);
+        // Not live, a detection's result is taken on a frame fixed when it was asked
+        // for, so that a transcode gives the same output on every run.
+        let live = state.live != Some(false);
+        let mut boxes: Option<Vec<FaceBox>> = if live {
+            state.detection.take_result().map(|(b, _)| b)
+        } else if state.collect_at == Some(state.frames) {
+            state.collect_at = None;
+            state.detection.wait();
+            state.detection.take_result().map(|(b, _)| b)
+        } else {
+            None
+        };
         if due {
             // While tracking, the drift check looks only around the faces (it compares
             // each track with detections that overlap it) when no other face could be
@@ -1099,10 +1117,15 @@ fn process(
                 .then(|| tracked_region(&state.faces, width, height));
             if state.detection.request(&view, crop, time) {
                 state.last_request = Some(time);
-                if state.live == Some(false) {
-                    // Not live: this frame waits for its own detection.
+                if !live && searching {
+                    // Not live and no face: this frame waits for its own detection, so
+                    // that the face is changed from the first frame it is in.
                     state.detection.wait();
                     boxes = state.detection.take_result().map(|(b, _)| b).or(boxes);
+                } else if !live {
+                    // A check of faces tracked runs beside the next frames, as it does
+                    // live, and is taken a few frames on.
+                    state.collect_at = Some(state.frames + DEFERRED_CHECK_FRAMES);
                 }
             }
         }
@@ -1297,6 +1320,7 @@ impl VideoFilterImpl for FaceCompose {
             tracked_ids: Vec::with_capacity(MAX_FACES),
             scratch_ids: Vec::with_capacity(MAX_FACES),
             last_request: None,
+            collect_at: None,
             frames: 0,
         });
         self.tracking.store(false, Ordering::SeqCst);
