@@ -195,6 +195,25 @@ fn every_face_of_a_frame_gets_a_track_and_an_id() {
             let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&again.view());
             faces.step(&again.view(), 0.4, Some(&boxes), &mut events);
             assert_eq!(faces.tracked().map(|f| f.id).collect::<Vec<_>>(), ids);
+            // A face that comes later gets a track beside the one tracked.
+            let primary = FaceTrack::new(
+                bundle.clone(),
+                None,
+                &names("auto", DEFAULT_DONORS),
+                &tuning(),
+            )
+            .unwrap();
+            let mut later = Faces::new(primary, max);
+            let first_box = boxes.iter().copied().take(1).collect::<Vec<_>>();
+            later.step(&again.view(), 0.0, Some(&first_box), &mut events);
+            assert_eq!(later.tracked().count(), 1);
+            let id = later.tracked().next().unwrap().id;
+            let next = frame(11);
+            let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&next.view());
+            later.step(&next.view(), 0.04, Some(&boxes), &mut events);
+            let now: Vec<u32> = later.tracked().map(|f| f.id).collect();
+            assert_eq!(now.len(), 2, "{now:?}");
+            assert_eq!(now[0], id, "the face tracked keeps its id");
         }
     }
 }

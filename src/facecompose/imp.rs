@@ -65,6 +65,10 @@ const DEFAULT_SMOOTHING: f64 = 3.0;
 /// Not live, the frames a detection that checks tracked faces runs beside before its
 /// result is taken (live, it is taken when it is done).
 const DEFERRED_CHECK_FRAMES: u64 = 3;
+/// While faces are tracked and there is room for more, one detection in this many looks
+/// at the whole frame for new faces; the others only around the faces tracked (a
+/// fraction of the cost).
+const NEW_FACE_SEARCH_EVERY: u64 = 4;
 /// Every face found, up to the cap.
 const DEFAULT_MAX_FACES: u32 = MAX_FACES as u32;
 
@@ -155,6 +159,8 @@ struct State {
     last_request: Option<f64>,
     /// Not live: the frame (of `frames`) that takes the running detection's result.
     collect_at: Option<u64>,
+    /// Detections asked for while faces were tracked.
+    checks: u64,
     frames: u64,
 }
 
@@ -285,7 +291,7 @@ impl ObjectImpl for FaceCompose {
                     .build(),
                 glib::ParamSpecUInt::builder("redetection-interval")
                     .nick("Redetection interval")
-                    .blurb("Milliseconds between the detections that check the tracked faces for drift and look for new ones (0: never)")
+                    .blurb("Milliseconds between the detections that check the tracked faces for drift (every fourth also looks for new faces; 0: never)")
                     .maximum(60_000)
                     .default_value(DEFAULT_REDETECTION_INTERVAL_MS)
                     .mutable_playing()
@@ -1111,12 +1117,16 @@ fn process(
         };
         if due {
             // While tracking, the drift check looks only around the faces (it compares
-            // each track with detections that overlap it) when no other face could be
-            // tracked; with room for more, it looks at the whole frame for new faces.
-            let crop = (!searching && !state.faces.has_room())
-                .then(|| tracked_region(&state.faces, width, height));
+            // each track with detections that overlap it); with room for more faces,
+            // every few checks look at the whole frame for new ones.
+            let look_for_new = state.faces.has_room() && state.checks % NEW_FACE_SEARCH_EVERY == 0;
+            let crop =
+                (!searching && !look_for_new).then(|| tracked_region(&state.faces, width, height));
             if state.detection.request(&view, crop, time) {
                 state.last_request = Some(time);
+                if !searching {
+                    state.checks += 1;
+                }
                 if !live && searching {
                     // Not live and no face: this frame waits for its own detection, so
                     // that the face is changed from the first frame it is in.
@@ -1321,6 +1331,7 @@ impl VideoFilterImpl for FaceCompose {
             scratch_ids: Vec::with_capacity(MAX_FACES),
             last_request: None,
             collect_at: None,
+            checks: 0,
             frames: 0,
         });
         self.tracking.store(false, Ordering::SeqCst);

@@ -45,9 +45,9 @@
 //!   a live pipeline no frame waits.
 //! - `max-faces` (1 to 16, default 16): every face found is tracked and changed, each
 //!   with its own track (tracker, retargeters, neutral estimate, self-enrolment) and id,
-//!   up to this many. While fewer are tracked, the detections every
-//!   `redetection-interval` look at the whole frame for new faces; two tracks that meet
-//!   on one face become one.
+//!   up to this many. While fewer are tracked, every fourth of the detections
+//!   that check the tracked faces (one each `redetection-interval`) looks at the whole
+//!   frame for new faces; two tracks that meet on one face become one.
 //! - `enrol` (off by default; with `identity=auto`): self-enrolment. While the generic
 //!   model tracks a person confidently, up to 60 varied frames of them are kept; their
 //!   AAM and component models are then trained on a low-priority thread and the new
