@@ -166,15 +166,15 @@ fn every_face_of_a_frame_gets_a_track_and_an_id() {
         }
         OwnedImage::from_raw(both, 2 * w, h, 1).unwrap()
     };
-    for max in [4, 1] {
-        let primary = FaceTrack::new(
-            bundle.clone(),
-            None,
-            &names("auto", DEFAULT_DONORS),
-            &tuning(),
+    let faces_of = |max: usize| {
+        let names = names("auto", DEFAULT_DONORS);
+        Faces::new(
+            FaceTrack::new(bundle.clone(), None, &names, &tuning()).unwrap(),
+            max,
         )
-        .unwrap();
-        let mut faces = Faces::new(primary, max);
+    };
+    for max in [4, 1] {
+        let mut faces = faces_of(max);
         let mut events = Vec::new();
         let first = frame(0);
         let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&first.view());
@@ -196,14 +196,7 @@ fn every_face_of_a_frame_gets_a_track_and_an_id() {
             faces.step(&again.view(), 0.4, Some(&boxes), &mut events);
             assert_eq!(faces.tracked().map(|f| f.id).collect::<Vec<_>>(), ids);
             // A face that comes later gets a track beside the one tracked.
-            let primary = FaceTrack::new(
-                bundle.clone(),
-                None,
-                &names("auto", DEFAULT_DONORS),
-                &tuning(),
-            )
-            .unwrap();
-            let mut later = Faces::new(primary, max);
+            let mut later = faces_of(max);
             let first_box = boxes.iter().copied().take(1).collect::<Vec<_>>();
             later.step(&again.view(), 0.0, Some(&first_box), &mut events);
             assert_eq!(later.tracked().count(), 1);

@@ -36,6 +36,7 @@ use super::half;
 use super::mesh::{Mesh, signed_area2};
 use super::model::{
     Aam, AppearanceLevel, Bundle, ComponentAsm, GENERIC, Identity, ShapeModel, check_identity_name,
+    level_scale,
 };
 use super::pca::{LinearModel, orthonormality_error};
 use super::regress::{ShapeRegressor, Split, Stage};
@@ -736,7 +737,7 @@ impl<'a> Reader<'a> {
             let mut levels = Vec::new();
             for level in 0..self.header.levels {
                 let ap = format!("{p}.appearance.{level}");
-                let scale = self.header.frame_scale / (1u32 << level) as f32;
+                let scale = level_scale(self.header.frame_scale, level);
                 let frame = self.frame(&ap, &mean_shape, mesh, scale)?;
                 let (_, m) = self.f32s(&format!("{ap}.mean"), &[Some(frame.len())])?;
                 let (b, e) = self.basis(&ap, frame.len(), frame.len())?;

@@ -16,7 +16,7 @@ use nalgebra::{DMatrix, DVector};
 use super::frame::ReferenceFrame;
 use super::image::{ImageView, octave_for_ratio};
 use super::mesh::Mesh;
-use super::model::{Aam, AppearanceLevel};
+use super::model::{Aam, AppearanceLevel, level_scale};
 use super::pca::orthonormalize;
 use super::sampling::TriangleRuns;
 use super::shape::Similarity;
@@ -394,7 +394,7 @@ impl Fitter {
                     mesh,
                     &joint,
                     &pdm.eigenvalues,
-                    frame_scale / (1u32 << l) as f32,
+                    level_scale(frame_scale, l),
                 )
             })
             .collect();

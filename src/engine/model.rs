@@ -44,6 +44,13 @@ pub struct ComponentAsm {
     pub basis: Option<(DMatrix<f32>, Vec<f32>)>,
 }
 
+/// Pixels per normalized unit of pyramid level `level` (each level halves the one
+/// before) for level-0 pixels per unit `frame_scale`: the reference frames' and the
+/// fitter's, one definition.
+pub fn level_scale(frame_scale: f32, level: usize) -> f32 {
+    frame_scale / (1u32 << level) as f32
+}
+
 /// One person of a bundle.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Identity {
@@ -183,7 +190,7 @@ impl Bundle {
     }
 
     pub fn level_scale(&self, level: usize) -> f32 {
-        self.frame_scale / (1u32 << level) as f32
+        level_scale(self.frame_scale, level)
     }
 
     /// Names of the identities, generic first.

@@ -12,7 +12,9 @@ use super::detect::{BoxToPose, DETECTOR_MAX_SIDE, FaceBox, FaceDetector};
 use super::frame::{FrameError, ReferenceFrame};
 use super::image::{OwnedImage, Pyramid};
 use super::mesh::{Mesh, MeshError};
-use super::model::{Aam, AppearanceLevel, Bundle, ComponentAsm, GENERIC, Identity, ShapeModel};
+use super::model::{
+    Aam, AppearanceLevel, Bundle, ComponentAsm, GENERIC, Identity, ShapeModel, level_scale,
+};
 use super::pca::{LinearModel, orthonormalize, pca};
 use super::regress::{RegressionOptions, RegressionReport, RegressionSample, ShapeRegressor};
 use super::scheme::{Component, Scheme};
@@ -430,7 +432,7 @@ fn train_identity(
         Some(shape) => {
             let mut levels = Vec::new();
             for level in 0..o.levels {
-                let frame = ReferenceFrame::new(&mean, mesh, frame_scale / (1 << level) as f32)?;
+                let frame = ReferenceFrame::new(&mean, mesh, level_scale(frame_scale, level))?;
                 progress.stage(&format!("appearance level {level}: {name}"), n as u64);
                 let textures: Vec<Vec<f64>> = samples
                     .par_iter()
