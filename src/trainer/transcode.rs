@@ -297,13 +297,8 @@ pub fn transcode(
 }
 
 /// One frame of a figure: its index, the input, the output, and the output's face meta
-/// parameter (when a face was tracked).
-type FramePair = (
-    u64,
-    image::RgbImage,
-    image::RgbImage,
-    Option<gst::Structure>,
-);
+/// parameters (one per tracked face).
+type FramePair = (u64, image::RgbImage, image::RgbImage, Vec<gst::Structure>);
 
 /// Runs `input` through `facecompose` with `properties` as raw video of `format` (`RGB`,
 /// `GRAY8`, …), handing each frame's index and its input and output samples to `f` until
@@ -361,13 +356,20 @@ pub fn for_each_pair(
     result
 }
 
-/// The face meta parameter of an output buffer, when a face was tracked.
-pub fn face_meta(sample: &gst::Sample) -> Option<gst::Structure> {
-    sample.buffer().and_then(|buf| {
+/// The face meta parameters of an output buffer, one per tracked face, in the order
+/// the element added them (the lead face first).
+pub fn face_metas(sample: &gst::Sample) -> Vec<gst::Structure> {
+    sample.buffer().map_or_else(Vec::new, |buf| {
         buf.iter_meta::<gst_video::VideoRegionOfInterestMeta>()
-            .find(|m| m.roi_type() == "face")
-            .and_then(|m| m.param("facecompose").map(|p| p.to_owned()))
+            .filter(|m| m.roi_type() == "face")
+            .filter_map(|m| m.param("facecompose").map(|p| p.to_owned()))
+            .collect()
     })
+}
+
+/// The lead face's meta parameter of an output buffer, when a face was tracked.
+pub fn face_meta(sample: &gst::Sample) -> Option<gst::Structure> {
+    face_metas(sample).into_iter().next()
 }
 
 /// Frame pairs (input, output) of `input` run through `facecompose` with `properties`,
@@ -394,7 +396,7 @@ fn collect_pairs(
         if frames.contains(&index)
             && let (Some(ia), Some(ib)) = (to_image(a), to_image(b))
         {
-            out.push((index, ia, ib, face_meta(b)));
+            out.push((index, ia, ib, face_metas(b)));
         }
         index < last
     })?;
@@ -430,8 +432,8 @@ pub fn meta_points(meta: &gst::StructureRef, field: &str) -> Vec<glam::Vec2> {
 }
 
 /// For each frame index in `frames`, a PNG in `dir` of four panels like the paper's
-/// Figs. 4–9: the input, the tracked shape on it, the synthesized shape on the output,
-/// and the output. Returns the files written.
+/// Figs. 4–9: the input, the tracked shapes on it, the synthesized shapes on the output
+/// (of every face tracked), and the output. Returns the files written.
 pub fn figures(
     input: &Path,
     dir: &Path,
@@ -446,12 +448,12 @@ pub fn figures(
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "video".into());
     let mut written = Vec::new();
-    for (index, a, b, meta) in collect_pairs(input, frames, properties)? {
+    for (index, a, b, metas) in collect_pairs(input, frames, properties)? {
         let (w, h) = a.dimensions();
         let mut panel = image::RgbImage::new(4 * w, h);
         let mut tracked = a.clone();
         let mut synthesized = b.clone();
-        if let Some(m) = &meta {
+        for m in &metas {
             let t = meta_points(m, "landmarks");
             let s = meta_points(m, "synthesized");
             if t.len() == s.len() && !t.is_empty() {
