@@ -7,22 +7,12 @@ use std::sync::Arc;
 
 use facecompose::engine::compose::Plane;
 use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
-use facecompose::engine::face::{FaceNames, FaceTrack, FaceTuning};
+use facecompose::engine::face::{FaceNames, FaceTrack};
 use facecompose::engine::faces::Faces;
 use facecompose::engine::image::OwnedImage;
 use facecompose::engine::scheme::Component;
 use facecompose::engine::track::TrackState;
 use facecompose::facecompose::DEFAULT_DONORS;
-
-fn tuning() -> FaceTuning {
-    FaceTuning {
-        strength: 1.0,
-        component_strength: [1.0; 5],
-        loss_threshold: 0.6,
-        smoothing: 3.0,
-        enrol: false,
-    }
-}
 
 fn names(identity: &str, donors: [&str; 5]) -> FaceNames {
     FaceNames {
@@ -64,7 +54,7 @@ fn a_face_track_composes_the_face_on_plain_images() {
         bundle.clone(),
         None,
         &names("auto", DEFAULT_DONORS),
-        &tuning(),
+        &common::face_tuning(),
     )
     .unwrap();
     let (inputs, outputs) = run(&mut face, &data, 30);
@@ -114,7 +104,7 @@ fn own_components_leave_the_face_and_names_change_as_said() {
     let data = require_data!();
     let bundle = Arc::new(common::default_bundle());
     let own = names("generic", [""; 5]);
-    let mut face = FaceTrack::new(bundle.clone(), None, &own, &tuning()).unwrap();
+    let mut face = FaceTrack::new(bundle.clone(), None, &own, &common::face_tuning()).unwrap();
     let (inputs, outputs) = run(&mut face, &data, 10);
     for (a, b) in inputs.iter().zip(&outputs) {
         let mse = a
@@ -129,20 +119,32 @@ fn own_components_leave_the_face_and_names_change_as_said() {
     }
     assert!(
         !face
-            .rename(bundle.clone(), &names("generic", DEFAULT_DONORS), &tuning())
+            .rename(
+                bundle.clone(),
+                &names("generic", DEFAULT_DONORS),
+                &common::face_tuning()
+            )
             .unwrap()
     );
     assert_eq!(face.state(), TrackState::Tracking);
     assert_eq!(face.names().donors[2], DEFAULT_DONORS[2]);
     assert!(
-        face.rename(bundle.clone(), &names("franck", DEFAULT_DONORS), &tuning())
-            .unwrap()
+        face.rename(
+            bundle.clone(),
+            &names("franck", DEFAULT_DONORS),
+            &common::face_tuning()
+        )
+        .unwrap()
     );
     assert_eq!(face.state(), TrackState::Searching);
     assert!(face.needs_detection());
     // A name the bundle lacks is refused and the names in use stay.
     let err = face
-        .rename(bundle, &names("franck", ["nobody"; 5]), &tuning())
+        .rename(
+            bundle,
+            &names("franck", ["nobody"; 5]),
+            &common::face_tuning(),
+        )
         .unwrap_err();
     assert!(err.contains("unknown donor"), "{err}");
     assert_eq!(face.names().donors[0], DEFAULT_DONORS[0]);
@@ -155,24 +157,9 @@ fn own_components_leave_the_face_and_names_change_as_said() {
 fn every_face_of_a_frame_gets_a_track_and_an_id() {
     let data = require_data!();
     let bundle = Arc::new(common::default_bundle());
-    let frame = |k: usize| {
-        let a = common::grey(&data.join(format!("talking-face/images/franck_{k:05}.jpg")));
-        let b = common::grey(&data.join(format!("talking-face/images/franck_{:05}.jpg", k + 500)));
-        let (w, h) = (a.width(), a.height());
-        let mut both = vec![0u8; 2 * w * h];
-        for y in 0..h {
-            both[y * 2 * w..y * 2 * w + w].copy_from_slice(&a.data()[y * w..(y + 1) * w]);
-            both[y * 2 * w + w..(y + 1) * 2 * w].copy_from_slice(&b.data()[y * w..(y + 1) * w]);
-        }
-        OwnedImage::from_raw(both, 2 * w, h, 1).unwrap()
-    };
-    let faces_of = |max: usize| {
-        let names = names("auto", DEFAULT_DONORS);
-        Faces::new(
-            FaceTrack::new(bundle.clone(), None, &names, &tuning()).unwrap(),
-            max,
-        )
-    };
+    let frame = |k: usize| common::two_people(&data, k);
+    let faces_of =
+        |max: usize| Faces::new(common::face_track(&bundle, "auto", DEFAULT_DONORS), max);
     for max in [4, 1] {
         let mut faces = faces_of(max);
         let mut events = Vec::new();

@@ -12,7 +12,8 @@ use std::sync::Arc;
 
 use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
 use facecompose::engine::enrolment::{Enrolment, EnrolmentOptions};
-use facecompose::engine::face::{FaceNames, FaceTrack, FaceTuning};
+use facecompose::engine::face::FaceTrack;
+use facecompose::engine::faces::Faces;
 use facecompose::engine::image::OwnedImage;
 use facecompose::engine::retarget::{Donors, Retargeter};
 use facecompose::engine::scheme::Component;
@@ -137,18 +138,7 @@ fn face_track_steps_allocate_nothing() {
         .collect();
     let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&frames[0].view());
     for identity in ["franck", "generic"] {
-        let names = FaceNames {
-            identity: identity.to_string(),
-            donors: DEFAULT_DONORS.map(String::from),
-        };
-        let tuning = FaceTuning {
-            strength: 1.0,
-            component_strength: [1.0; 5],
-            loss_threshold: 0.6,
-            smoothing: 3.0,
-            enrol: false,
-        };
-        let mut face = FaceTrack::new(b.clone(), None, &names, &tuning).unwrap();
+        let mut face = common::face_track(&b, identity, DEFAULT_DONORS);
         let mut rendered: Vec<OwnedImage> = frames.clone();
         let frame = |k: usize, face: &mut FaceTrack, out: &mut OwnedImage| {
             let first = (k == 0).then_some(&boxes[..]);
@@ -169,4 +159,33 @@ fn face_track_steps_allocate_nothing() {
         let n = ALLOCATIONS.with(Cell::get);
         assert_eq!(n, 0, "{identity}: {n} allocations over 24 face-track steps");
     }
+}
+
+/// Every face of a frame stepped together (`Faces`, two people side by side) allocates
+/// nothing between detections either.
+#[test]
+fn faces_steps_allocate_nothing() {
+    let data = require_data!();
+    let b = Arc::new(common::default_bundle());
+    let frames: Vec<OwnedImage> = (0..20).map(|k| common::two_people(&data, k)).collect();
+    let mut faces = Faces::new(common::face_track(&b, "auto", DEFAULT_DONORS), 4);
+    let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&frames[0].view());
+    let mut events = Vec::new();
+    let mut rendered = frames.clone();
+    for (k, out) in rendered.iter_mut().enumerate() {
+        if k == 6 {
+            ALLOCATIONS.with(|n| n.set(0));
+            ON.with(|c| c.set(true));
+        }
+        let first = (k == 0).then_some(&boxes[..]);
+        faces.step(&frames[k].view(), k as f64 / 25.0, first, &mut events);
+        let (w, h) = (out.width(), out.height());
+        for face in faces.tracked_mut() {
+            face.track.warp(&mut Plane::grey(out.data_mut(), w, h));
+        }
+    }
+    ON.with(|c| c.set(false));
+    assert_eq!(faces.tracked().count(), 2);
+    let n = ALLOCATIONS.with(Cell::get);
+    assert_eq!(n, 0, "{n} allocations over 14 frames of two faces");
 }

@@ -151,6 +151,46 @@ pub fn grey(path: &Path) -> OwnedImage {
     OwnedImage::from_raw(g.into_raw(), w, h, 1).unwrap()
 }
 
+/// A face track of `bundle` for `identity` with the donors `donors` (empty: the person's
+/// own), at the element's default numbers, without self-enrolment.
+pub fn face_track(
+    bundle: &std::sync::Arc<Bundle>,
+    identity: &str,
+    donors: [&str; 5],
+) -> facecompose::engine::face::FaceTrack {
+    use facecompose::engine::face::{FaceNames, FaceTrack};
+    let names = FaceNames {
+        identity: identity.to_string(),
+        donors: donors.map(String::from),
+    };
+    FaceTrack::new(bundle.clone(), None, &names, &face_tuning()).unwrap()
+}
+
+/// The element's default numbers for a face track, without self-enrolment.
+pub fn face_tuning() -> facecompose::engine::face::FaceTuning {
+    facecompose::engine::face::FaceTuning {
+        strength: 1.0,
+        component_strength: [1.0; 5],
+        loss_threshold: 0.6,
+        smoothing: 3.0,
+        enrol: false,
+    }
+}
+
+/// Two people side by side in one grey frame: talking-face frames `k` and `k + 500` (at
+/// 720×576 each), left and right.
+pub fn two_people(data: &Path, k: usize) -> OwnedImage {
+    let a = grey(&data.join(format!("talking-face/images/franck_{k:05}.jpg")));
+    let b = grey(&data.join(format!("talking-face/images/franck_{:05}.jpg", k + 500)));
+    let (w, h) = (a.width(), a.height());
+    let mut both = vec![0u8; 2 * w * h];
+    for y in 0..h {
+        both[y * 2 * w..y * 2 * w + w].copy_from_slice(&a.data()[y * w..(y + 1) * w]);
+        both[y * 2 * w + w..(y + 1) * 2 * w].copy_from_slice(&b.data()[y * w..(y + 1) * w]);
+    }
+    OwnedImage::from_raw(both, 2 * w, h, 1).unwrap()
+}
+
 /// The files of `dir` with extension `ext`, sorted.
 pub fn files(dir: &Path, ext: &str) -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
