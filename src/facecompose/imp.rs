@@ -1,6 +1,6 @@
 //! The facecompose element: a BaseTransform (video filter) working in place. Thin glue
-//! over the face engine's face track (`engine::face`): caps, properties, buffer mapping, metas,
-//! messages, errors, and when to detect.
+//! over the face engine's face tracks (`engine::face`, one per face in `engine::faces`):
+//! caps, properties, buffer mapping, metas, messages, errors, and when to detect.
 
 use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
 use std::sync::{Arc, LazyLock, Mutex, MutexGuard, OnceLock};

@@ -54,9 +54,10 @@
 //!   identity (`enrolled`) scores the track and gives the tracked `S^tr_0` of eq. 7. A
 //!   track lost for 2 s, a new stream or a seek is a new person: it starts again.
 //! - Read-only `tracking`, `residual`, `confidence` and `enrolment`: the tracker of the
-//!   lead face (the first of those tracked) after the last frame (`confidence`, 0 to 1: the residual against `loss-threshold`, times how
-//!   well the last drift check's independent estimate agreed with the track; `enrolment`:
-//!   `off`, `collecting`, `training`, `enrolled`).
+//!   lead face (the first of those tracked) after the last frame (`confidence`, 0 to 1:
+//!   the residual against `loss-threshold`, times how well the last drift check's
+//!   independent estimate agreed with the track; `enrolment`: `off`, `collecting`,
+//!   `training`, `enrolled`).
 //!
 //! ## Signals
 //!
