@@ -8,7 +8,7 @@
 //! ([`super::displacement`]), so the warp meets the untouched background with no seam
 //! and no bend at the outline; only the ring's bounding box is read or written.
 //! Triangles that the synthesized shape would fold over are pulled back toward the
-//! tracked shape first ([`Compositor::prevent_folds`]).
+//! tracked shape first (in [`Compositor::prepare`]).
 //! Every plane of a frame is warped at its own subsampling.
 
 use glam::Vec2;

@@ -275,7 +275,7 @@ impl ShapeRegressor {
     }
 
     /// From a detector's box (its pose `pose`): [`ShapeRegressor::predict_symmetric_into`]
-    /// averaged over the box and six boxes near it ([`BOX_STARTS`]), whose errors differ
+    /// averaged over the box and six boxes near it (`BOX_STARTS`), whose errors differ
     /// where the box is off: on faces68/test, median NME 0.0337 against 0.0347 from the
     /// box alone (failures 1.6 % both). Seven cascades: for a face found, not every frame.
     pub fn predict_from_box_into(

@@ -138,8 +138,8 @@ pub struct IdentityReport {
     pub appearance_variance: Vec<f64>,
     /// Eigen-shapes per component (0: uses the generic basis).
     pub component_eigen_shapes: Vec<(String, usize)>,
-    /// [`shape::asymmetry`] of the identity's mean shape: beyond
-    /// [`shape::TURNED_ASYMMETRY`] its photos' head is turned too far to take its
+    /// [`super::shape::asymmetry`] of the identity's mean shape: beyond
+    /// [`super::shape::TURNED_ASYMMETRY`] its photos' head is turned too far to take its
     /// geometry free of pose.
     pub asymmetry: Option<f64>,
 }
