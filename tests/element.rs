@@ -908,13 +908,15 @@ fn a_flushing_seek_resets_the_track() {
     ))
     .unwrap();
     let bus = p.bus().unwrap();
-    let states = |bus: &gst::Bus, until: &str, secs: u64| -> Vec<String> {
-        let mut seen = Vec::new();
+    // The states the messages say until `until`, and the lead face's id in the last.
+    let states = |bus: &gst::Bus, until: &str, secs: u64| -> (Vec<String>, u32) {
+        let (mut seen, mut id) = (Vec::new(), 0);
         for m in bus.iter_timed(gst::ClockTime::from_seconds(secs)) {
             match m.view() {
                 gst::MessageView::Element(e) => {
                     if let Some(s) = e.structure().filter(|s| s.name() == "facecompose") {
                         let st = s.get::<String>("state").unwrap();
+                        id = s.get::<u32>("id").unwrap();
                         let done = st == until;
                         seen.push(st);
                         if done {
@@ -926,13 +928,11 @@ fn a_flushing_seek_resets_the_track() {
                 _ => {}
             }
         }
-        seen
+        (seen, id)
     };
     p.set_state(gst::State::Playing).unwrap();
-    assert_eq!(
-        states(&bus, "tracking", 10).last().map(String::as_str),
-        Some("tracking")
-    );
+    let (before, first_id) = states(&bus, "tracking", 10);
+    assert_eq!(before.last().map(String::as_str), Some("tracking"));
     p.seek_simple(
         gst::SeekFlags::FLUSH | gst::SeekFlags::KEY_UNIT,
         gst::ClockTime::from_seconds(60),
@@ -941,7 +941,11 @@ fn a_flushing_seek_resets_the_track() {
     // Not live (a file): the first frame after the seek waits for its own detection and
     // is found anew at once, which the element says; a live pipeline says `searching`
     // first.
-    let after = states(&bus, "tracking", 10);
+    let (after, id) = states(&bus, "tracking", 10);
+    assert_ne!(
+        id, first_id,
+        "a face found anew after the seek has a new id"
+    );
     assert_eq!(
         after.first().map(String::as_str),
         Some("tracking"),

@@ -50,13 +50,7 @@ fn run(
 fn a_face_track_composes_the_face_on_plain_images() {
     let data = require_data!();
     let bundle = Arc::new(common::default_bundle());
-    let mut face = FaceTrack::new(
-        bundle.clone(),
-        None,
-        &names("auto", DEFAULT_DONORS),
-        &common::face_tuning(),
-    )
-    .unwrap();
+    let mut face = common::face_track(&bundle, "auto", DEFAULT_DONORS);
     let (inputs, outputs) = run(&mut face, &data, 30);
     // `auto` finds the bundle's own model of this person.
     assert_eq!(face.identity(), "franck");
@@ -103,8 +97,7 @@ fn a_face_track_composes_the_face_on_plain_images() {
 fn own_components_leave_the_face_and_names_change_as_said() {
     let data = require_data!();
     let bundle = Arc::new(common::default_bundle());
-    let own = names("generic", [""; 5]);
-    let mut face = FaceTrack::new(bundle.clone(), None, &own, &common::face_tuning()).unwrap();
+    let mut face = common::face_track(&bundle, "generic", [""; 5]);
     let (inputs, outputs) = run(&mut face, &data, 10);
     for (a, b) in inputs.iter().zip(&outputs) {
         let mse = a

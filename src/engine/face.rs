@@ -111,8 +111,9 @@ pub struct FaceTrack {
     enrolled: Option<(String, Arc<Bundle>)>,
     /// Self-enrolment, while `enrol` is on with identity `auto`.
     enrolment: Option<Enrolment>,
-    /// The tracker's state after the last step.
-    state: TrackState,
+    /// Whether the last step tracked the face: the next step that tracks it after one that
+    /// did not starts a new track (and a new neutral estimate).
+    tracked_last_step: bool,
     synthesized: Vec<Vec2>,
     /// Synthesized points that fold prevention pulled back on the last step.
     pulled: u32,
@@ -156,7 +157,7 @@ impl FaceTrack {
             compositor,
             enrolled: None,
             enrolment: None,
-            state: TrackState::Searching,
+            tracked_last_step: false,
             synthesized: Vec::with_capacity(n),
             pulled: 0,
             kept: 1.0,
@@ -190,10 +191,8 @@ impl FaceTrack {
         tuning: &FaceTuning,
     ) -> Result<bool, String> {
         if !Arc::ptr_eq(&bundle, &self.bundle) {
-            let mut fresh = FaceTrack::new(bundle, None, names, tuning)?;
             // Enrolment is made for its bundle: the next `set_tuning` starts it anew.
-            std::mem::swap(self, &mut fresh);
-            drop(fresh);
+            *self = FaceTrack::new(bundle, None, names, tuning)?;
             return Ok(true);
         }
         check_names(&bundle, names)?;
@@ -211,7 +210,7 @@ impl FaceTrack {
                 tuning.tracker_options(),
             )?;
             self.enrolled = None;
-            self.state = TrackState::Searching;
+            self.tracked_last_step = false;
             if let Some(e) = self.enrolment.as_mut() {
                 e.restart();
             }
@@ -299,10 +298,9 @@ impl FaceTrack {
             });
         }
         if state == TrackState::Tracking {
-            let new_track = self.state != TrackState::Tracking;
-            self.synthesize(new_track);
+            self.synthesize(!self.tracked_last_step);
         }
-        self.state = state;
+        self.tracked_last_step = state == TrackState::Tracking;
         FaceStep {
             state,
             enrolment: news,
@@ -341,8 +339,9 @@ impl FaceTrack {
         self.compositor.warp_pair(a, b);
     }
 
+    /// The tracker's state: as the last step left it, `Searching` after a reset.
     pub fn state(&self) -> TrackState {
-        self.state
+        self.tracker.state()
     }
 
     pub fn needs_detection(&self) -> bool {

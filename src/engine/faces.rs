@@ -20,6 +20,13 @@ const SAME_FACE_IOU: f32 = 0.3;
 /// ends.
 const DUPLICATE_IOU: f32 = 0.5;
 
+/// The next id from `next`: ids count from 1 (0 is a track that has no face yet).
+fn fresh_id(next: &mut u32) -> u32 {
+    let id = *next;
+    *next = next.wrapping_add(1).max(1);
+    id
+}
+
 /// One face of the frame.
 pub struct Face {
     /// Stable over the track; a face found anew gets a new id.
@@ -54,10 +61,6 @@ impl Faces {
     pub fn set_max(&mut self, max: usize) {
         self.max = max.clamp(1, MAX_FACES);
         self.faces.truncate(self.max);
-    }
-
-    pub fn max(&self) -> usize {
-        self.max
     }
 
     pub fn primary(&self) -> &FaceTrack {
@@ -136,8 +139,7 @@ impl Faces {
             };
             let step = face.track.step(view, time, given);
             if was != TrackState::Tracking && step.state == TrackState::Tracking {
-                face.id = self.next_id;
-                self.next_id = self.next_id.wrapping_add(1).max(1);
+                face.id = fresh_id(&mut self.next_id);
                 // It started on the best free box.
                 if !self.free.is_empty() {
                     self.free.remove(0);
@@ -161,11 +163,8 @@ impl Faces {
                 break;
             };
             if track.step(view, time, Some(&[b])).state == TrackState::Tracking {
-                self.faces.push(Face {
-                    id: self.next_id,
-                    track,
-                });
-                self.next_id = self.next_id.wrapping_add(1).max(1);
+                let id = fresh_id(&mut self.next_id);
+                self.faces.push(Face { id, track });
             }
         }
         self.end_duplicates();
@@ -202,9 +201,11 @@ impl Faces {
         }
     }
 
-    /// Takes on new names for every track ([`FaceTrack::rename`]): a track that has to
-    /// start again (a new identity or bundle) ends, but the primary, which searches.
-    /// Returns whether the primary's track was reset.
+    /// Takes on new names for every track ([`FaceTrack::rename`]). The tracks share
+    /// their names and bundle, so a change that starts the primary's track again (a new
+    /// identity or bundle) would start every track again: the others end instead (they
+    /// are found again), and new donors reach them all. Returns whether the primary's
+    /// track was reset.
     pub fn rename(
         &mut self,
         bundle: &std::sync::Arc<super::model::Bundle>,
@@ -212,6 +213,10 @@ impl Faces {
         tuning: &FaceTuning,
     ) -> Result<bool, String> {
         let reset = self.faces[0].track.rename(bundle.clone(), names, tuning)?;
+        if reset {
+            self.keep_primary();
+            return Ok(true);
+        }
         let mut k = 1;
         while k < self.faces.len() {
             match self.faces[k].track.rename(bundle.clone(), names, tuning) {
@@ -221,6 +226,6 @@ impl Faces {
                 }
             }
         }
-        Ok(reset)
+        Ok(false)
     }
 }
