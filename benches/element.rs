@@ -34,23 +34,35 @@ fn bench_frames(
     caps: &gst::Caps,
     frames: &[gst::Buffer],
     identity: &str,
+    threads: u32,
     faces: usize,
 ) {
     let mut harness = Harness::new("facecompose");
-    harness
-        .element()
-        .expect("element")
-        .set_property("identity", identity);
+    let element = harness.element().expect("element");
+    element.set_property("identity", identity);
+    element.set_property("threads", threads);
     harness.play();
     harness.set_src_caps(caps.clone());
-    let push = |h: &mut Harness, b: &gst::Buffer| {
-        h.push(b.copy_deep().expect("copy")).expect("push");
+    // Each frame pushed gets the next frame time, as in a stream (the ping-pong order
+    // below would otherwise send time backwards, which the element takes as a jump and
+    // answers with a detection).
+    let mut pushed = 0u64;
+    let mut stamped = |b: &gst::Buffer| {
+        let mut b = b.copy_deep().expect("copy");
+        let buffer = b.get_mut().expect("a fresh copy is writable");
+        buffer.set_pts(gst::ClockTime::from_mseconds(40 * pushed));
+        buffer.set_dts(gst::ClockTime::NONE);
+        pushed += 1;
+        b
+    };
+    let push = |h: &mut Harness, b: gst::Buffer| {
+        h.push(b).expect("push");
         faces_of(&h.pull().expect("pull"))
     };
     // Acquire the faces first (detection runs on its own thread).
     let mut found = 0;
     for f in frames.iter().cycle().take(200) {
-        found = push(&mut harness, f);
+        found = push(&mut harness, stamped(f));
         if found == faces {
             break;
         }
@@ -72,7 +84,7 @@ fn bench_frames(
             while timed < iterations {
                 // A face that stays lost would never give a timed frame.
                 assert!(untimed < 2000, "{name}: the faces are not kept tracked");
-                let buffer = frames[order[next]].copy_deep().expect("copy");
+                let buffer = stamped(&frames[order[next]]);
                 next = (next + 1) % order.len();
                 let start = Instant::now();
                 harness.push(buffer).expect("push");
@@ -113,14 +125,19 @@ fn bench(c: &mut Criterion) {
             );
             for identity in ["franck", "generic"] {
                 let name = format!("{w}x{h} {format} {identity}");
-                bench_frames(&mut group, &name, &caps, &frames, identity, 1);
+                bench_frames(&mut group, &name, &caps, &frames, identity, 2, 1);
+                if w == 1920 {
+                    // The same on the streaming thread alone: the helper's gain.
+                    let name = format!("{name} threads=1");
+                    bench_frames(&mut group, &name, &caps, &frames, identity, 1, 1);
+                }
             }
         }
     }
     for n in [1, 2, 4] {
         let (caps, frames) = common::capture(&common::faces_grid(&data, n), 0, 100);
         let name = format!("640x480 I420 {n} faces");
-        bench_frames(&mut group, &name, &caps, &frames, "auto", n);
+        bench_frames(&mut group, &name, &caps, &frames, "auto", 2, n);
     }
     group.finish();
 }

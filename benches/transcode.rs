@@ -1,5 +1,6 @@
 //! 1280×720 and 1920×1080 transcodes (decode, scale, [facecompose], H.264 encode, MP4
-//! mux) of 300 talking-face frames, with and without facecompose, in alternating pairs
+//! mux) of 300 talking-face frames, without facecompose, with it and with it at
+//! `threads=1`, alternating
 //! in the same run: wall times (median of 5 runs each) and their ratio. Needs the face data at ../shared/data (or
 //! $FACECOMPOSE_DATA).
 //!
@@ -12,8 +13,13 @@ use std::time::Instant;
 
 use gst::prelude::*;
 
-fn run(video: &std::path::Path, with_element: bool, (width, height): (u32, u32)) -> f64 {
-    let element = if with_element { "facecompose ! " } else { "" };
+/// One transcode's wall time; `element`: the element and its properties, or empty.
+fn run(video: &std::path::Path, element: &str, (width, height): (u32, u32)) -> f64 {
+    let element = if element.is_empty() {
+        String::new()
+    } else {
+        format!("{element} ! ")
+    };
     let pipeline = gst::parse::launch(&format!(
         "filesrc location=\"{}\" ! decodebin ! videoconvert ! videoscale ! \
          video/x-raw,format=I420,width={width},height={height} ! identity eos-after=300 ! {element}\
@@ -47,21 +53,24 @@ fn main() {
         v[v.len() / 2]
     };
     for size in [(1280, 720), (1920, 1080)] {
-        let (mut without, mut with) = (Vec::new(), Vec::new());
+        let (mut without, mut with, mut one) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..5 {
-            without.push(run(&video, false, size));
-            with.push(run(&video, true, size));
+            without.push(run(&video, "", size));
+            with.push(run(&video, "facecompose", size));
+            one.push(run(&video, "facecompose threads=1", size));
         }
-        let (a, b) = (median(without), median(with));
+        let (a, b, c) = (median(without), median(with), median(one));
         println!(
-            "{}x{} transcode of 300 frames: without facecompose {:.2} s ({:.1} frames/s), with {:.2} s ({:.1} frames/s), ratio {:.2}",
+            "{}x{} transcode of 300 frames: without facecompose {:.2} s ({:.1} frames/s), with {:.2} s ({:.1} frames/s), ratio {:.2}; with threads=1 {:.2} s, ratio {:.2}",
             size.0,
             size.1,
             a,
             300.0 / a,
             b,
             300.0 / b,
-            b / a
+            b / a,
+            c,
+            c / a
         );
     }
 }

@@ -190,3 +190,63 @@ fn every_face_of_a_frame_gets_a_track_and_an_id() {
         }
     }
 }
+
+/// The helper thread's half of a warp (`threads=2`) writes the bytes the streaming
+/// thread alone writes: a grey plane, a four-byte RGBx-like one and a pair of planes, on
+/// talking-face frames with the default donors.
+#[test]
+fn a_warp_shared_with_the_helper_writes_the_same_bytes() {
+    let data = require_data!();
+    let bundle = Arc::new(common::default_bundle());
+    let mut face = common::face_track(&bundle, "franck", DEFAULT_DONORS);
+    let frames: Vec<OwnedImage> = (0..12)
+        .map(|k| common::grey(&data.join(format!("talking-face/images/franck_{k:05}.jpg"))))
+        .collect();
+    let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&frames[0].view());
+    let mut tuning = common::face_tuning();
+    let mut changed = 0;
+    for (k, f) in frames.iter().enumerate() {
+        let step = face.step(&f.view(), k as f64 / 25.0, (k == 0).then_some(&boxes[..]));
+        assert_eq!(step.state, TrackState::Tracking, "frame {k}");
+        let (w, h) = (f.width(), f.height());
+        let rgbx: Vec<u8> = f
+            .data()
+            .iter()
+            .flat_map(|&v| [v, v / 2, 255 - v, 7])
+            .collect();
+        let mut outputs = Vec::new();
+        for parallel in [false, true] {
+            tuning.parallel = parallel;
+            face.set_tuning(&tuning).unwrap();
+            let mut grey = f.data().to_vec();
+            face.warp(&mut Plane::grey(&mut grey, w, h));
+            let mut packed = rgbx.clone();
+            face.warp(&mut Plane {
+                data: &mut packed,
+                width: w,
+                height: h,
+                stride: 4 * w,
+                pixel_stride: 4,
+                offsets: [0, 1, 2, 3],
+                channels: 3,
+                log2_sub: (0, 0),
+            });
+            let (mut a, mut b): (Vec<u8>, Vec<u8>) =
+                (f.data().to_vec(), f.data().iter().map(|v| !v).collect());
+            face.warp_pair(
+                &mut Plane::grey(&mut a, w, h),
+                &mut Plane::grey(&mut b, w, h),
+            );
+            outputs.push((grey, packed, a, b));
+        }
+        changed += (outputs[0].0 != f.data()) as usize;
+        assert!(
+            outputs[0] == outputs[1],
+            "frame {k}: the shared warp differs"
+        );
+    }
+    assert!(
+        changed >= 10,
+        "the warps change the frames ({changed} of 12)"
+    );
+}

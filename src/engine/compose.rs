@@ -16,6 +16,7 @@ use glam::Vec2;
 use super::bilinear::{PADDING, Region, Span, blend, blend_span_with, vector_usable};
 use super::displacement::{Lattice, anchor_ring};
 use super::mesh::{Mesh, MeshError, signed_area2};
+use super::parallel;
 use super::shape::Similarity;
 
 /// One plane of a frame, borrowed mutably: `channels` samples at byte offsets
@@ -110,6 +111,8 @@ pub struct Compositor {
     pull: Vec<f32>,
     /// The region copies a warp reads, one per plane warped together.
     scratch: [Vec<u8>; 2],
+    /// Whether a warp's rows are shared with the helper thread ([`parallel::join`]).
+    parallel: bool,
 }
 
 impl Compositor {
@@ -132,7 +135,14 @@ impl Compositor {
             plane_target: Vec::with_capacity(all.len()),
             pull: Vec::with_capacity(all.len()),
             scratch: [Vec::new(), Vec::new()],
+            parallel: false,
         })
+    }
+
+    /// Whether a warp's lower rows go to the helper thread while the caller does the
+    /// upper ones (the same bytes either way).
+    pub fn set_parallel(&mut self, parallel: bool) {
+        self.parallel = parallel;
     }
 
     /// The render mesh (face points, then the ring's, then the lattice's).
@@ -317,28 +327,49 @@ impl Compositor {
         self.plane_target.clear();
         self.plane_target
             .extend(self.target.iter().map(|&p| plane.to_plane(p) - origin));
-        let out = PlaneRows {
-            stride: plane.stride,
-            pixel_stride: ps,
-            x0: px0,
-            y0: py0,
-        };
         let (channels, o) = (plane.channels, plane.offsets);
         // The sources: a copy of each plane's region, with its last column and row
         // repeated once (the bilinear neighbours of the edge pixels), and the sampler's
         // padding.
         let row = (bw + 1) * ps;
-        for (plane, scratch) in planes.iter().zip(&mut self.scratch) {
-            scratch.clear();
-            for y in py0..=py1 {
-                let y = y.min(py1 - 1);
-                let s = y * plane.stride + px0 * ps;
-                scratch.extend_from_slice(&plane.data[s..s + bw * ps]);
-                let last = scratch.len() - ps;
-                scratch.extend_from_within(last..last + ps);
+        // The region's rows in two bands, the lower one from region row `split` on,
+        // copied and then warped by the helper thread.
+        let split = if self.parallel && bh >= 2 * MIN_BAND_ROWS {
+            bh / 2
+        } else {
+            bh + 1
+        };
+        let mut upper: [&mut [u8]; 2] = [&mut [], &mut []];
+        let mut lower: [&mut [u8]; 2] = [&mut [], &mut []];
+        let n = planes.len();
+        for ((u, l), scratch) in upper.iter_mut().zip(&mut lower).zip(&mut self.scratch[..n]) {
+            // (Of the same length as on the last frame, no byte is written here; grown,
+            // with room for the face to come nearer.)
+            let len = (bh + 1) * row + PADDING;
+            if scratch.capacity() < len {
+                scratch.reserve_exact(len + len / 2 - scratch.len());
             }
-            scratch.extend_from_slice(&[0; PADDING]);
+            scratch.resize(len, 0);
+            let (rows, padding) = scratch.split_at_mut((bh + 1) * row);
+            padding.fill(0);
+            (*u, *l) = rows.split_at_mut(split * row);
         }
+        let copy = |dst: &mut [&mut [u8]], first: usize| {
+            for (plane, dst) in planes.iter().zip(dst.iter_mut()) {
+                for (k, d) in dst.chunks_exact_mut(row).enumerate() {
+                    let y = (py0 + first + k).min(py1 - 1);
+                    let s = y * plane.stride + px0 * ps;
+                    let (pixels, last) = d.split_at_mut(bw * ps);
+                    pixels.copy_from_slice(&plane.data[s..s + bw * ps]);
+                    last.copy_from_slice(&plane.data[s + (bw - 1) * ps..s + bw * ps]);
+                }
+            }
+        };
+        parallel::join(
+            split <= bh,
+            || copy(&mut upper[..n], 0),
+            || copy(&mut lower[..n], split),
+        );
         let region = |data| Region {
             data,
             width: bw,
@@ -353,51 +384,79 @@ impl Compositor {
             source: &self.plane_source,
             target: &self.plane_target,
             regions: &regions[..planes.len()],
-            out,
         };
-        let mut outs: [&mut [u8]; 2] = [&mut [], &mut []];
-        for (slot, plane) in outs.iter_mut().zip(planes.iter_mut()) {
-            *slot = &mut *plane.data;
+        let split = split.min(bh);
+        let stride = plane.stride;
+        let mut upper: [&mut [u8]; 2] = [&mut [], &mut []];
+        let mut lower: [&mut [u8]; 2] = [&mut [], &mut []];
+        for ((u, l), plane) in upper.iter_mut().zip(&mut lower).zip(planes.iter_mut()) {
+            let at = ((py0 + split) * stride).min(plane.data.len());
+            let (top, bottom) = plane.data[py0 * stride..].split_at_mut(at - py0 * stride);
+            (*u, *l) = (top, bottom);
         }
-        let outs = &mut outs[..job.regions.len()];
-        match channels {
-            1 => warp_plane::<1>(&job, outs, [o[0]]),
-            2 => warp_plane::<2>(&job, outs, [o[0], o[1]]),
-            3 => warp_plane::<3>(&job, outs, [o[0], o[1], o[2]]),
-            _ => warp_plane::<4>(&job, outs, o),
-        }
+        let band = |rows: (usize, usize), outs: &mut [&mut [u8]]| {
+            let out = PlaneRows {
+                stride,
+                pixel_stride: ps,
+                x0: px0,
+                rows,
+            };
+            match channels {
+                1 => warp_plane::<1>(&job, &out, outs, [o[0]]),
+                2 => warp_plane::<2>(&job, &out, outs, [o[0], o[1]]),
+                3 => warp_plane::<3>(&job, &out, outs, [o[0], o[1], o[2]]),
+                _ => warp_plane::<4>(&job, &out, outs, o),
+            }
+        };
+        parallel::join(
+            split < bh,
+            || band((0, split), &mut upper[..n]),
+            || band((split, bh), &mut lower[..n]),
+        );
     }
 }
 
+/// A warp shares its rows with the helper thread only from twice this many rows up: a
+/// smaller one costs less than the hand-over.
+const MIN_BAND_ROWS: usize = 48;
+
 /// One geometry's warp: the render mesh's triangles with their corners in region
-/// coordinates, the region copies it reads (one per plane, laid out alike), and where
-/// it writes.
+/// coordinates and the region copies it reads (one per plane, laid out alike).
 struct Job<'a> {
     triangles: &'a [[u32; 3]],
     source: &'a [Vec2],
     target: &'a [Vec2],
     regions: &'a [Region<'a>],
-    out: PlaneRows,
 }
 
 /// Every triangle that moves: compiled for AVX2 with the vector spans where the machine
 /// and the region allow, else portable.
-fn warp_plane<const N: usize>(job: &Job, outs: &mut [&mut [u8]], offsets: [usize; N]) {
+fn warp_plane<const N: usize>(
+    job: &Job,
+    out: &PlaneRows,
+    outs: &mut [&mut [u8]],
+    offsets: [usize; N],
+) {
     #[cfg(target_arch = "x86_64")]
     if job.regions.iter().all(vector_usable) {
         // SAFETY: AVX2 is present and the regions suit the vector loop.
-        unsafe { warp_plane_avx2::<N>(job, outs, offsets) };
+        unsafe { warp_plane_avx2::<N>(job, out, outs, offsets) };
         return;
     }
     // SAFETY: the portable loop has no precondition.
-    unsafe { warp_triangles::<N, false>(job, outs, offsets) };
+    unsafe { warp_triangles::<N, false>(job, out, outs, offsets) };
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn warp_plane_avx2<const N: usize>(job: &Job, outs: &mut [&mut [u8]], offsets: [usize; N]) {
+unsafe fn warp_plane_avx2<const N: usize>(
+    job: &Job,
+    out: &PlaneRows,
+    outs: &mut [&mut [u8]],
+    offsets: [usize; N],
+) {
     // SAFETY: compiled for AVX2; the caller checked the regions.
-    unsafe { warp_triangles::<N, true>(job, outs, offsets) };
+    unsafe { warp_triangles::<N, true>(job, out, outs, offsets) };
 }
 
 /// # Safety
@@ -405,6 +464,7 @@ unsafe fn warp_plane_avx2<const N: usize>(job: &Job, outs: &mut [&mut [u8]], off
 #[inline(always)]
 unsafe fn warp_triangles<const N: usize, const VECTOR: bool>(
     job: &Job,
+    out: &PlaneRows,
     outs: &mut [&mut [u8]],
     offsets: [usize; N],
 ) {
@@ -415,16 +475,17 @@ unsafe fn warp_triangles<const N: usize, const VECTOR: bool>(
             continue;
         }
         // SAFETY: passed on.
-        unsafe { warp_triangle::<N, VECTOR>(job.regions, &job.out, outs, offsets, s, d) };
+        unsafe { warp_triangle::<N, VECTOR>(job.regions, out, outs, offsets, s, d) };
     }
 }
 
-/// Where region pixel (x, y) is in the plane being written.
+/// The rows of the region a warp writes, `rows.0..rows.1`, and where region pixel
+/// (x, y) of them is in the planes' bytes it is given (which start at row `rows.0`).
 struct PlaneRows {
     stride: usize,
     pixel_stride: usize,
     x0: usize,
-    y0: usize,
+    rows: (usize, usize),
 }
 
 /// Writes every pixel whose center lies in the destination triangle `d` (region
@@ -470,8 +531,8 @@ unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
     v.sort_unstable_by(|a, b| a.y.total_cmp(&b.y));
     let [v0, v1, v2] = v;
     // (The corners are finite: the area check above returned otherwise.)
-    let lo_y = ceil(v0.y).max(0.0);
-    let hi_y = floor(v2.y).min(maxy);
+    let lo_y = ceil(v0.y).max(out.rows.0 as f32);
+    let hi_y = floor(v2.y).min(maxy).min(out.rows.1 as f32 - 1.0);
     if lo_y > hi_y {
         return;
     }
@@ -519,7 +580,7 @@ unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
             }
             let (xa, xb) = (xa as usize, xb as usize);
             let (sx, sy) = (start_point[0][k] as i64, start_point[1][k] as i64);
-            let base = (out.y0 + y) * out.stride + out.x0 * out.pixel_stride;
+            let base = (y - out.rows.0) * out.stride + out.x0 * out.pixel_stride;
             // This row's destination pixels, whole (the plane holds every byte of each).
             let (start, end) = (
                 base + xa * out.pixel_stride,

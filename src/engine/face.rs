@@ -42,6 +42,8 @@ pub struct FaceTuning {
     pub smoothing: f64,
     /// Self-enrolment of an unknown person (with identity `auto` only).
     pub enrol: bool,
+    /// Whether the helper thread takes half of the warp ([`super::parallel`]).
+    pub parallel: bool,
 }
 
 impl FaceTuning {
@@ -144,8 +146,9 @@ impl FaceTrack {
         let tracker =
             Tracker::with_fitters(&bundle, &fitters, &names.identity, tuning.tracker_options())?;
         let retargeters = retargeters(&bundle, names, tuning)?;
-        let compositor = Compositor::new(&bundle.reference)
+        let mut compositor = Compositor::new(&bundle.reference)
             .map_err(|e| format!("the bundle's reference shape cannot be meshed: {e}"))?;
+        compositor.set_parallel(tuning.parallel);
         let n = bundle.scheme.n_points;
         Ok(FaceTrack {
             bundle,
@@ -232,6 +235,7 @@ impl FaceTrack {
             for (_, r) in &mut self.retargeters {
                 r.set_strength(tuning.strength());
             }
+            self.compositor.set_parallel(tuning.parallel);
             self.tuning = *tuning;
         }
         let wants = self.tuning.enrol && TrackedIdentity::parse(&self.names.identity).is_auto();

@@ -18,6 +18,7 @@ pub mod half;
 pub mod image;
 pub mod mesh;
 pub mod model;
+pub mod parallel;
 pub mod pca;
 pub mod plausibility;
 pub mod regress;

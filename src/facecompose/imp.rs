@@ -23,6 +23,7 @@ use crate::engine::face::{FaceNames, FaceTrack, FaceTuning, check_names};
 use crate::engine::faces::{Face, Faces, MAX_FACES};
 use crate::engine::image::ImageView;
 use crate::engine::model::{AUTO, Bundle};
+use crate::engine::parallel;
 use crate::engine::retarget::STRENGTH_RANGE;
 use crate::engine::scheme::Component;
 use crate::engine::track::{REDETECTION_INTERVAL, TrackState, face_region};
@@ -71,6 +72,8 @@ const DEFERRED_CHECK_FRAMES: u64 = 3;
 const NEW_FACE_SEARCH_EVERY: u64 = 4;
 /// Every face found, up to the cap.
 const DEFAULT_MAX_FACES: u32 = MAX_FACES as u32;
+/// Automatic: the helper thread where the pipeline is live, none where it is not.
+const DEFAULT_THREADS: u32 = 0;
 
 /// The settings that name things (changing them rebuilds the tracker or retargeters).
 #[derive(Clone, Debug, PartialEq)]
@@ -88,6 +91,8 @@ struct Tuning {
     detection_interval_ms: u32,
     redetection_interval_ms: u32,
     max_faces: u32,
+    /// The `threads` property: 0 automatic, 1 or 2.
+    threads: u32,
 }
 
 #[derive(Clone, Debug)]
@@ -115,7 +120,9 @@ impl Default for Settings {
                     loss_threshold: DEFAULT_LOSS_THRESHOLD,
                     smoothing: DEFAULT_SMOOTHING,
                     enrol: ENROL_BY_DEFAULT,
+                    parallel: false,
                 },
+                threads: DEFAULT_THREADS,
                 overlay: Overlay::None,
                 post_messages: false,
                 detection_interval_ms: DEFAULT_DETECTION_INTERVAL_MS,
@@ -304,6 +311,14 @@ impl ObjectImpl for FaceCompose {
                     .default_value(DEFAULT_MAX_FACES)
                     .mutable_playing()
                     .build(),
+                glib::ParamSpecUInt::builder("threads")
+                    .nick("Threads")
+                    .blurb("Threads for each frame's warp: 1, the streaming thread alone; 2, a helper thread (one per process) takes half of the rows whenever it is free; 0, automatic: 2 in a live pipeline (a frame's latency counts), 1 otherwise (the pipeline's other threads use the cores)")
+                    .minimum(0)
+                    .maximum(2)
+                    .default_value(DEFAULT_THREADS)
+                    .mutable_playing()
+                    .build(),
                 glib::ParamSpecDouble::builder("loss-threshold")
                     .nick("Loss threshold")
                     .blurb("A fit with a larger normalized residual loses the track")
@@ -454,6 +469,7 @@ impl ObjectImpl for FaceCompose {
                                 value.get().unwrap_or(DEFAULT_REDETECTION_INTERVAL_MS)
                         }
                         "max-faces" => t.max_faces = value.get().unwrap_or(DEFAULT_MAX_FACES),
+                        "threads" => t.threads = value.get().unwrap_or(DEFAULT_THREADS),
                         "loss-threshold" => {
                             t.face.loss_threshold = value.get().unwrap_or(DEFAULT_LOSS_THRESHOLD)
                         }
@@ -496,6 +512,7 @@ impl ObjectImpl for FaceCompose {
             "detection-interval" => s.tuning.detection_interval_ms.to_value(),
             "redetection-interval" => s.tuning.redetection_interval_ms.to_value(),
             "max-faces" => s.tuning.max_faces.to_value(),
+            "threads" => s.tuning.threads.to_value(),
             "loss-threshold" => s.tuning.face.loss_threshold.to_value(),
             "smoothing" => s.tuning.face.smoothing.to_value(),
             "enrol" => s.tuning.face.enrol.to_value(),
@@ -945,9 +962,14 @@ impl FaceCompose {
     /// Applies the settings at a frame boundary: the numbers every frame, the names
     /// (rebuilding the engine) only when they changed.
     fn update(&self, state: &mut State) -> Result<(), gst::FlowError> {
-        let (tuning, generation) = {
+        let (mut tuning, generation) = {
             let s = lock(&self.settings);
             (s.tuning, s.generation)
+        };
+        // (Until the first frame asks, the pipeline is taken to be live.)
+        tuning.face.parallel = match tuning.threads {
+            0 => state.live != Some(false),
+            n => n > 1,
         };
         if generation != state.generation {
             let names = lock(&self.settings).names.clone();
@@ -1059,6 +1081,7 @@ fn process(
         } else {
             tracked_region(&state.faces, width, height)
         };
+        let parallel = state.tuning.face.parallel;
         let view = match state.luma_source {
             Luma::Direct { pixel_stride } => {
                 ImageView::new(data, width, height, stride0, pixel_stride)
@@ -1073,6 +1096,7 @@ fn process(
                     width,
                     height,
                     region,
+                    parallel,
                     grey_row,
                 );
                 ImageView::new(&state.luma, width, height, width, 1)
@@ -1088,6 +1112,7 @@ fn process(
                     width,
                     height,
                     region,
+                    parallel,
                     |src, out| {
                         for (o, p) in out
                             .iter_mut()
@@ -1202,7 +1227,9 @@ fn tracked_region(faces: &Faces, width: usize, height: usize) -> (usize, usize, 
 
 /// Fills `region` of the packed `width × height` luma buffer from the frame rows of
 /// `data` (`stride` apart, pixels `pixel_stride` bytes apart) with `row(src, out)`,
-/// `src` starting at the region's first pixel; sizes the buffer first.
+/// `src` starting at the region's first pixel; sizes the buffer first. `parallel`: the
+/// lower half of a large region's rows on the helper thread.
+#[allow(clippy::too_many_arguments)]
 fn fill_luma(
     luma: &mut Vec<u8>,
     data: &[u8],
@@ -1210,18 +1237,37 @@ fn fill_luma(
     width: usize,
     height: usize,
     (x0, y0, x1, y1): (usize, usize, usize, usize),
-    row: impl Fn(&[u8], &mut [u8]),
+    parallel: bool,
+    row: impl Fn(&[u8], &mut [u8]) + Sync,
 ) {
     luma.resize(width * height, 0);
-    let x1 = x1.min(width);
-    if x0 >= x1 {
+    let (x1, y1) = (x1.min(width), y1.min(height));
+    if x0 >= x1 || y0 >= y1 {
         return;
     }
-    for y in y0..y1.min(height) {
-        let src = &data[y * stride + x0 * pixel_stride..y * stride + x1 * pixel_stride];
-        row(src, &mut luma[y * width + x0..y * width + x1]);
-    }
+    // Rows `first..` of the region into `out`, whose row 0 is frame row `first`.
+    let rows = |out: &mut [u8], first: usize, last: usize| {
+        for y in first..last {
+            let src = &data[y * stride + x0 * pixel_stride..y * stride + x1 * pixel_stride];
+            let at = (y - first) * width;
+            row(src, &mut out[at + x0..at + x1]);
+        }
+    };
+    let split = if parallel && (x1 - x0) * (y1 - y0) >= MIN_PARALLEL_LUMA {
+        (y0 + y1) / 2
+    } else {
+        y1
+    };
+    let (upper, lower) = luma[y0 * width..].split_at_mut((split - y0) * width);
+    parallel::join(
+        split < y1,
+        || rows(upper, y0, split),
+        || rows(lower, split, y1),
+    );
 }
+
+/// A region of this many pixels or more is converted to luma on two threads.
+const MIN_PARALLEL_LUMA: usize = 100_000;
 
 /// The compositor's view of the frame plane a layout names.
 fn plane_of<'a>(

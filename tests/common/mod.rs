@@ -174,6 +174,7 @@ pub fn face_tuning() -> facecompose::engine::face::FaceTuning {
         loss_threshold: 0.6,
         smoothing: 3.0,
         enrol: false,
+        parallel: true,
     }
 }
 
