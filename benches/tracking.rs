@@ -11,10 +11,10 @@ use std::path::{Path, PathBuf};
 use criterion::{Criterion, criterion_group, criterion_main};
 use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
 use facecompose::engine::image::OwnedImage;
-use facecompose::engine::mesh::warp_piecewise_affine;
 use facecompose::engine::model::Bundle;
 use facecompose::engine::shape::Similarity;
 use facecompose::engine::track::{TrackState, Tracker, TrackerOptions};
+use facecompose::engine::warp::warp_piecewise_affine;
 
 fn data_dir() -> Option<PathBuf> {
     let dir = std::env::var_os("FACECOMPOSE_DATA")
@@ -117,8 +117,9 @@ fn bench(c: &mut Criterion) {
     // The composition of that tracked face with the element's default donors: the
     // retargeting (eqs. 7–8), the fold check, and the warp of a 640×480 luma plane.
     {
-        use facecompose::engine::compose::{Compositor, Plane};
+        use facecompose::engine::compose::Compositor;
         use facecompose::engine::retarget::{Donors, Retargeter};
+        use facecompose::engine::warp::Plane;
         let donors: Donors = facecompose::facecompose::DEFAULT_DONORS.map(|d| Some(d.to_string()));
         let mut retargeter = Retargeter::new(&bundle, "franck", &donors).expect("retargeter");
         let mut compositor = Compositor::new(&bundle.reference).expect("compositor");

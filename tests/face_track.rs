@@ -5,13 +5,13 @@ mod common;
 
 use std::sync::Arc;
 
-use facecompose::engine::compose::Plane;
 use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};
 use facecompose::engine::face::{FaceNames, FaceTrack};
 use facecompose::engine::faces::Faces;
 use facecompose::engine::image::OwnedImage;
 use facecompose::engine::scheme::Component;
 use facecompose::engine::track::TrackState;
+use facecompose::engine::warp::Plane;
 use facecompose::facecompose::DEFAULT_DONORS;
 
 fn names(identity: &str, donors: [&str; 5]) -> FaceNames {

@@ -10,9 +10,9 @@ use glam::Vec2;
 
 use facecompose::engine::fit::{FitOptions, FitWorkspace, Fitter};
 use facecompose::engine::image::{ImageView, OwnedImage};
-use facecompose::engine::mesh::warp_piecewise_affine;
 use facecompose::engine::model::Bundle;
 use facecompose::engine::shape::Similarity;
+use facecompose::engine::warp::warp_piecewise_affine;
 
 fn bundle() -> &'static Bundle {
     static B: OnceLock<Bundle> = OnceLock::new();

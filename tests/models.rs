@@ -10,13 +10,14 @@ use nalgebra::{DMatrix, DVector};
 
 use facecompose::engine::annotation::read_pts;
 use facecompose::engine::component::centered_component;
-use facecompose::engine::frame::ReferenceFrame;
 use facecompose::engine::image::OwnedImage;
-use facecompose::engine::mesh::{Mesh, warp_piecewise_affine};
+use facecompose::engine::mesh::Mesh;
 use facecompose::engine::pca::pca;
 use facecompose::engine::scheme::{Component, Scheme};
 use facecompose::engine::shape::{Similarity, procrustes, to_vector};
 use facecompose::engine::train::{IdentitySamples, Quiet, TrainOptions, train};
+use facecompose::engine::warp::frame::ReferenceFrame;
+use facecompose::engine::warp::warp_piecewise_affine;
 use facecompose::trainer::manifest::read_sample;
 
 fn faces68_shapes(data: &Path, n: usize) -> Vec<Vec<Vec2>> {
@@ -148,7 +149,7 @@ fn warp_into_the_reference_frame_and_back_reproduces_a_real_photo() {
     );
     let mut mask = vec![false; image.width() * image.height()];
     for t in 0..mesh.triangles.len() {
-        facecompose::engine::mesh::rasterize(
+        facecompose::engine::warp::rasterize(
             mesh.corners(t, &sample.shape),
             image.width(),
             image.height(),
@@ -159,7 +160,7 @@ fn warp_into_the_reference_frame_and_back_reproduces_a_real_photo() {
         let [a, b, c] = mesh.corners(t, &sample.shape);
         // Degenerate or flipped: clear its pixels whichever way round it lies.
         for corners in [[a, b, c], [a, c, b]] {
-            facecompose::engine::mesh::rasterize(
+            facecompose::engine::warp::rasterize(
                 corners,
                 image.width(),
                 image.height(),

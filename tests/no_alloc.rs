@@ -7,7 +7,8 @@ mod common;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use facecompose::engine::compose::{Compositor, Plane};
+use facecompose::engine::compose::Compositor;
+use facecompose::engine::warp::Plane;
 use std::sync::Arc;
 
 use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceDetector};

@@ -31,7 +31,6 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
 use super::detect::BoxToPose;
-use super::frame::ReferenceFrame;
 use super::half;
 use super::mesh::{Mesh, signed_area2};
 use super::model::{
@@ -41,6 +40,7 @@ use super::model::{
 use super::pca::{LinearModel, orthonormality_error};
 use super::regress::{ShapeRegressor, Split, Stage};
 use super::scheme::{Component, Scheme};
+use super::warp::frame::ReferenceFrame;
 
 /// The file format this build writes and reads.
 pub const FORMAT: &str = "facecompose-bundle";

@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use glam::Vec2;
 
-use super::compose::{Compositor, Plane};
+use super::compose::Compositor;
 use super::detect::FaceBox;
 use super::enrolment::{Enrolment, EnrolmentEvent, EnrolmentOptions, Phase};
 use super::fit::{Fit, Fitter};
@@ -19,6 +19,7 @@ use super::model::{Bundle, TrackedIdentity, quoted};
 use super::retarget::{Donors, Retargeter, Strength};
 use super::scheme::Component;
 use super::track::{Smoothing, TrackState, Tracker, TrackerOptions};
+use super::warp::Plane;
 
 /// What a face track is made for: the tracked identity and the donors.
 #[derive(Clone, Debug, PartialEq)]

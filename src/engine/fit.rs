@@ -13,13 +13,13 @@
 use glam::Vec2;
 use nalgebra::{DMatrix, DVector};
 
-use super::frame::ReferenceFrame;
 use super::image::{ImageView, octave_for_ratio};
 use super::mesh::Mesh;
 use super::model::{Aam, AppearanceLevel, level_scale};
 use super::pca::orthonormalize;
-use super::sampling::TriangleRuns;
 use super::shape::Similarity;
+use super::warp::frame::ReferenceFrame;
+use super::warp::sampling::TriangleRuns;
 
 /// Precomputed fitting data of one pyramid level.
 #[derive(Clone, Debug)]

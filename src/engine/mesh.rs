@@ -1,11 +1,9 @@
-//! The triangle mesh of the reference shape (Delaunay, by spade), triangle
-//! rasterization, and the piecewise affine warp between two shapes of one mesh.
+//! The triangle mesh of the reference shape (Delaunay, by spade): its triangles, their
+//! corners on a shape and which of them fold over (the warps over it: [`super::warp`]).
 
 use glam::Vec2;
 use spade::{DelaunayTriangulation, Point2, Triangulation};
 use thiserror::Error;
-
-use super::image::{ImageView, ImageViewMut};
 
 #[derive(Debug, Error, PartialEq)]
 pub enum MeshError {
@@ -128,68 +126,6 @@ impl Mesh {
     }
 }
 
-/// Calls `f(x, y, [w0, w1, w2])` for every pixel whose center (integer coordinates) lies
-/// in triangle (a, b, c) and in `[0, width) × [0, height)`, with its barycentric weights.
-pub fn rasterize(
-    [a, b, c]: [Vec2; 3],
-    width: usize,
-    height: usize,
-    mut f: impl FnMut(usize, usize, [f32; 3]),
-) {
-    let area = signed_area2(a, b, c);
-    if area.abs() < 1e-9 || !area.is_finite() || width == 0 || height == 0 {
-        return;
-    }
-    let lo = a.min(b).min(c).ceil().max(Vec2::ZERO);
-    let hi = a
-        .max(b)
-        .max(c)
-        .floor()
-        .min(Vec2::new((width - 1) as f32, (height - 1) as f32));
-    if lo.x > hi.x || lo.y > hi.y {
-        return;
-    }
-    let inv = 1.0 / area;
-    const EPS: f32 = -1e-5;
-    for y in lo.y as usize..=hi.y as usize {
-        for x in lo.x as usize..=hi.x as usize {
-            let p = Vec2::new(x as f32, y as f32);
-            let w0 = signed_area2(p, b, c) * inv;
-            let w1 = signed_area2(a, p, c) * inv;
-            let w2 = 1.0 - w0 - w1;
-            if w0 >= EPS && w1 >= EPS && w2 >= EPS {
-                f(x, y, [w0, w1, w2]);
-            }
-        }
-    }
-}
-
-/// Piecewise affine warp: every pixel of `dst` inside the mesh laid on `dst_shape` takes
-/// the bilinear sample of `src` at the corresponding point of the mesh laid on
-/// `src_shape`. Pixels outside the mesh are left as they are.
-pub fn warp_piecewise_affine(
-    src: &ImageView,
-    src_shape: &[Vec2],
-    dst: &mut ImageViewMut,
-    dst_shape: &[Vec2],
-    mesh: &Mesh,
-) {
-    let ch = src.channels().min(dst.channels()).min(4);
-    let mut value = [0.0f32; 4];
-    for t in 0..mesh.triangles.len() {
-        let [sa, sb, sc] = mesh.corners(t, src_shape);
-        let corners = mesh.corners(t, dst_shape);
-        let (w, h) = (dst.width(), dst.height());
-        rasterize(corners, w, h, |x, y, [w0, w1, w2]| {
-            let s = sa * w0 + sb * w1 + sc * w2;
-            src.sample(s.x, s.y, &mut value[..ch]);
-            for (o, v) in dst.pixel_mut(x, y).iter_mut().zip(&value[..ch]) {
-                *o = v.round().clamp(0.0, 255.0) as u8;
-            }
-        });
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -211,21 +147,5 @@ mod tests {
         flipped[4] = Vec2::new(15.0, 5.0);
         assert!(m.folded(&flipped).count() > 0);
         assert!(Mesh::delaunay(&pts[..2]).is_err());
-    }
-
-    #[test]
-    fn rasterized_triangles_tile_without_gaps() {
-        let pts = [
-            Vec2::new(0.0, 0.0),
-            Vec2::new(20.0, 0.0),
-            Vec2::new(20.0, 20.0),
-            Vec2::new(0.0, 20.0),
-        ];
-        let m = Mesh::delaunay(&pts).unwrap();
-        let mut hits = vec![0u8; 21 * 21];
-        for t in 0..m.triangles.len() {
-            rasterize(m.corners(t, &pts), 21, 21, |x, y, _| hits[y * 21 + x] = 1);
-        }
-        assert!(hits.iter().all(|&h| h == 1));
     }
 }

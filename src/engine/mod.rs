@@ -2,7 +2,6 @@
 //! image warps, shared by the trainer, the benches and the element.
 
 pub mod annotation;
-pub mod bilinear;
 pub mod bundle;
 pub mod component;
 pub mod compose;
@@ -13,7 +12,6 @@ pub mod enrolment;
 pub mod face;
 pub mod faces;
 pub mod fit;
-pub mod frame;
 pub mod half;
 pub mod image;
 pub mod mesh;
@@ -23,8 +21,8 @@ pub mod pca;
 pub mod plausibility;
 pub mod regress;
 pub mod retarget;
-pub mod sampling;
 pub mod scheme;
 pub mod shape;
 pub mod track;
 pub mod train;
+pub mod warp;

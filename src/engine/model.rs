@@ -5,10 +5,10 @@ use glam::Vec2;
 use nalgebra::{DMatrix, DVector};
 
 use super::detect::BoxToPose;
-use super::frame::ReferenceFrame;
 use super::mesh::Mesh;
 use super::pca::LinearModel;
 use super::scheme::{Component, Scheme};
+use super::warp::frame::ReferenceFrame;
 
 /// The shape model of an AAM: the PDM `S0, S1..Sm` (eq. 3) in the normalized frame and
 /// Matthews & Baker's four similarity eigen-shapes, orthonormal together with it.

@@ -9,7 +9,6 @@ use thiserror::Error;
 
 use super::component::centered_component;
 use super::detect::{BoxToPose, DETECTOR_MAX_SIDE, FaceBox, FaceDetector};
-use super::frame::{FrameError, ReferenceFrame};
 use super::image::{OwnedImage, Pyramid};
 use super::mesh::{Mesh, MeshError};
 use super::model::{
@@ -19,6 +18,7 @@ use super::pca::{LinearModel, orthonormalize, pca};
 use super::regress::{RegressionOptions, RegressionReport, RegressionSample, ShapeRegressor};
 use super::scheme::{Component, Scheme};
 use super::shape::{Similarity, procrustes, to_vector};
+use super::warp::frame::{FrameError, ReferenceFrame};
 
 /// Training options; the defaults suit faces of 100–300 px.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]

@@ -27,6 +27,7 @@ use crate::engine::parallel;
 use crate::engine::retarget::STRENGTH_RANGE;
 use crate::engine::scheme::Component;
 use crate::engine::track::{REDETECTION_INTERVAL, TrackState, face_region};
+use crate::engine::warp::Plane;
 
 static CAT: LazyLock<gst::DebugCategory> = LazyLock::new(|| {
     gst::DebugCategory::new(
@@ -1275,16 +1276,11 @@ fn plane_of<'a>(
     data: &'a mut [u8],
     (width, height): (usize, usize),
     strides: &[usize; 4],
-) -> compose::Plane<'a> {
+) -> Plane<'a> {
     planes::plane(l, data, width, height, strides[l.plane as usize])
 }
 
-fn draw_overlay(
-    face: &FaceTrack,
-    overlay: Overlay,
-    layout: &PlaneLayout,
-    plane: &mut compose::Plane,
-) {
+fn draw_overlay(face: &FaceTrack, overlay: Overlay, layout: &PlaneLayout, plane: &mut Plane) {
     match overlay {
         Overlay::None => {}
         Overlay::Tracked => {

@@ -3,7 +3,7 @@
 
 use gst_video::VideoFormat;
 
-use crate::engine::compose::Plane;
+use crate::engine::warp::Plane;
 
 /// What a sample holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

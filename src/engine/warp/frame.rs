@@ -6,9 +6,10 @@
 use glam::Vec2;
 use thiserror::Error;
 
-use super::image::{ImageView, OwnedImage, Pyramid};
-use super::mesh::{Mesh, rasterize};
-use super::shape::centroid_size;
+use super::rasterize;
+use crate::engine::image::{ImageView, OwnedImage, Pyramid};
+use crate::engine::mesh::Mesh;
+use crate::engine::shape::centroid_size;
 
 #[derive(Debug, Error, PartialEq)]
 pub enum FrameError {

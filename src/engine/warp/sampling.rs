@@ -8,7 +8,7 @@
 use glam::Vec2;
 
 use super::frame::ReferenceFrame;
-use super::image::ImageView;
+use crate::engine::image::ImageView;
 
 /// A reference frame's pixels in triangle order.
 #[derive(Clone, Debug)]

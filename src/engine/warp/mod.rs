@@ -1,0 +1,168 @@
+//! The piecewise affine warp between two shapes of one mesh (eqs. 4–6's `W(x; p)`), in
+//! one place, in its uses:
+//!
+//! - [`warp_piecewise_affine`]: an image into another, float samples; the reference, used
+//!   to render models and test images. [`rasterize`] gives every pixel of a triangle with
+//!   its barycentric weights.
+//! - [`frame`]: the AAM's reference frame, the pixels of the mean shape's mesh with their
+//!   triangles and weights, and [`sampling`]: an image warped into that frame each fit
+//!   iteration (`I(W(x; p))`), portable and AVX2 with the same values.
+//! - [`region`]: a frame region warped onto itself in place (the composition), in row
+//!   spans whose fixed-point bilinear samples are [`bilinear`]'s, portable and AVX2 with
+//!   the same bytes, optionally on two threads; onto [`Plane`]s of any layout and
+//!   subsampling.
+
+pub mod bilinear;
+pub mod frame;
+pub mod region;
+pub mod sampling;
+
+use glam::Vec2;
+
+use super::image::{ImageView, ImageViewMut};
+use super::mesh::{Mesh, signed_area2};
+
+/// One plane of a frame, borrowed mutably: `channels` samples at byte offsets
+/// `offsets[..channels]` inside each pixel, pixels `pixel_stride` bytes apart, rows
+/// `stride` bytes apart. A plane subsampled by `2^log2_sub.0 × 2^log2_sub.1` holds one
+/// pixel per that many frame pixels.
+#[derive(Debug)]
+pub struct Plane<'a> {
+    pub data: &'a mut [u8],
+    pub width: usize,
+    pub height: usize,
+    pub stride: usize,
+    pub pixel_stride: usize,
+    pub offsets: [usize; 4],
+    pub channels: usize,
+    pub log2_sub: (u32, u32),
+}
+
+impl<'a> Plane<'a> {
+    /// A packed one-channel `width × height` plane (a grey image, or a luma plane).
+    pub fn grey(data: &'a mut [u8], width: usize, height: usize) -> Plane<'a> {
+        Plane {
+            data,
+            width,
+            height,
+            stride: width,
+            pixel_stride: 1,
+            offsets: [0; 4],
+            channels: 1,
+            log2_sub: (0, 0),
+        }
+    }
+
+    /// Whether `other` has this plane's size, layout and subsampling.
+    pub fn same_geometry(&self, other: &Plane) -> bool {
+        (self.width, self.height, self.stride, self.pixel_stride)
+            == (other.width, other.height, other.stride, other.pixel_stride)
+            && (self.offsets, self.channels, self.log2_sub)
+                == (other.offsets, other.channels, other.log2_sub)
+    }
+
+    /// Whether the plane's layout fits its data.
+    pub fn is_valid(&self) -> bool {
+        self.width > 0
+            && self.height > 0
+            && self.channels > 0
+            && self.channels <= 4
+            && self.offsets[..self.channels]
+                .iter()
+                .all(|&o| o < self.pixel_stride)
+            && self.stride >= self.width * self.pixel_stride
+            && self.data.len() >= self.stride * (self.height - 1) + self.width * self.pixel_stride
+    }
+
+    /// Frame pixel coordinates to this plane's (pixel centers at integers; chroma sited
+    /// at the center of the pixels it covers).
+    #[inline]
+    pub fn to_plane(&self, p: Vec2) -> Vec2 {
+        let sx = 1.0 / (1u32 << self.log2_sub.0) as f32;
+        let sy = 1.0 / (1u32 << self.log2_sub.1) as f32;
+        Vec2::new((p.x + 0.5) * sx - 0.5, (p.y + 0.5) * sy - 0.5)
+    }
+}
+
+/// Calls `f(x, y, [w0, w1, w2])` for every pixel whose center (integer coordinates) lies
+/// in triangle (a, b, c) and in `[0, width) × [0, height)`, with its barycentric weights.
+pub fn rasterize(
+    [a, b, c]: [Vec2; 3],
+    width: usize,
+    height: usize,
+    mut f: impl FnMut(usize, usize, [f32; 3]),
+) {
+    let area = signed_area2(a, b, c);
+    if area.abs() < 1e-9 || !area.is_finite() || width == 0 || height == 0 {
+        return;
+    }
+    let lo = a.min(b).min(c).ceil().max(Vec2::ZERO);
+    let hi = a
+        .max(b)
+        .max(c)
+        .floor()
+        .min(Vec2::new((width - 1) as f32, (height - 1) as f32));
+    if lo.x > hi.x || lo.y > hi.y {
+        return;
+    }
+    let inv = 1.0 / area;
+    const EPS: f32 = -1e-5;
+    for y in lo.y as usize..=hi.y as usize {
+        for x in lo.x as usize..=hi.x as usize {
+            let p = Vec2::new(x as f32, y as f32);
+            let w0 = signed_area2(p, b, c) * inv;
+            let w1 = signed_area2(a, p, c) * inv;
+            let w2 = 1.0 - w0 - w1;
+            if w0 >= EPS && w1 >= EPS && w2 >= EPS {
+                f(x, y, [w0, w1, w2]);
+            }
+        }
+    }
+}
+
+/// Piecewise affine warp: every pixel of `dst` inside the mesh laid on `dst_shape` takes
+/// the bilinear sample of `src` at the corresponding point of the mesh laid on
+/// `src_shape`. Pixels outside the mesh are left as they are.
+pub fn warp_piecewise_affine(
+    src: &ImageView,
+    src_shape: &[Vec2],
+    dst: &mut ImageViewMut,
+    dst_shape: &[Vec2],
+    mesh: &Mesh,
+) {
+    let ch = src.channels().min(dst.channels()).min(4);
+    let mut value = [0.0f32; 4];
+    for t in 0..mesh.triangles.len() {
+        let [sa, sb, sc] = mesh.corners(t, src_shape);
+        let corners = mesh.corners(t, dst_shape);
+        let (w, h) = (dst.width(), dst.height());
+        rasterize(corners, w, h, |x, y, [w0, w1, w2]| {
+            let s = sa * w0 + sb * w1 + sc * w2;
+            src.sample(s.x, s.y, &mut value[..ch]);
+            for (o, v) in dst.pixel_mut(x, y).iter_mut().zip(&value[..ch]) {
+                *o = v.round().clamp(0.0, 255.0) as u8;
+            }
+        });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rasterized_triangles_tile_without_gaps() {
+        let pts = [
+            Vec2::new(0.0, 0.0),
+            Vec2::new(20.0, 0.0),
+            Vec2::new(20.0, 20.0),
+            Vec2::new(0.0, 20.0),
+        ];
+        let m = Mesh::delaunay(&pts).unwrap();
+        let mut hits = vec![0u8; 21 * 21];
+        for t in 0..m.triangles.len() {
+            rasterize(m.corners(t, &pts), 21, 21, |x, y, _| hits[y * 21 + x] = 1);
+        }
+        assert!(hits.iter().all(|&h| h == 1));
+    }
+}

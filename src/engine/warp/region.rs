@@ -1,0 +1,382 @@
+//! A frame region warped onto itself between two shapes of one mesh, in place: the
+//! composition's warp (paper Sec. III-C). Each plane's region is copied once (the
+//! source), then every triangle that moves is drawn in row spans of fixed-point bilinear
+//! samples ([`super::bilinear`]); with `parallel`, the lower half of the rows is copied
+//! and drawn by the helper thread ([`crate::engine::parallel`]), the same bytes either
+//! way.
+
+use glam::Vec2;
+
+use super::Plane;
+use super::bilinear::{PADDING, Region, Span, blend, blend_span_with, vector_usable};
+use crate::engine::mesh::signed_area2;
+use crate::engine::parallel;
+
+/// A triangle whose corners all move less than this (px) is left untouched.
+pub const STILL: f32 = 1.0 / 32.0;
+
+/// The buffers of a region warp, kept between frames so that a warp allocates nothing.
+#[derive(Clone, Debug, Default)]
+pub struct RegionWarp {
+    /// The two shapes in the coordinates of the region of the plane being warped.
+    plane_source: Vec<Vec2>,
+    plane_target: Vec<Vec2>,
+    /// The region copies a warp reads, one per plane warped together.
+    scratch: [Vec<u8>; 2],
+}
+
+impl RegionWarp {
+    /// Warps `planes` (one or two, of one geometry, each valid) in place from `source`
+    /// to `target` (frame pixels, corners of `triangles`): every pixel inside a
+    /// triangle that moves takes the bilinear sample at its point in the source
+    /// triangle. `moving(frame width, frame height)` is the frame box (exclusive ends)
+    /// that those triangles read and write.
+    pub fn warp(
+        &mut self,
+        triangles: &[[u32; 3]],
+        source: &[Vec2],
+        target: &[Vec2],
+        moving: impl Fn(usize, usize) -> (usize, usize, usize, usize),
+        planes: &mut [&mut Plane],
+        parallel: bool,
+    ) {
+        let Some(plane) = planes.first() else {
+            return;
+        };
+        if planes.len() > 2 || planes.iter().any(|p| !p.is_valid()) || source.is_empty() {
+            return;
+        }
+        let (sx, sy) = (plane.log2_sub.0, plane.log2_sub.1);
+        let fw = plane.width << sx;
+        let fh = plane.height << sy;
+        let (x0, y0, x1, y1) = moving(fw, fh);
+        let (px0, py0) = (x0 >> sx, y0 >> sy);
+        let px1 = (x1.div_ceil(1 << sx)).min(plane.width);
+        let py1 = (y1.div_ceil(1 << sy)).min(plane.height);
+        if px1 <= px0 || py1 <= py0 {
+            return;
+        }
+        let (bw, bh) = (px1 - px0, py1 - py0);
+        let ps = plane.pixel_stride;
+        let origin = Vec2::new(px0 as f32, py0 as f32);
+        self.plane_source.clear();
+        self.plane_source
+            .extend(source.iter().map(|&p| plane.to_plane(p) - origin));
+        self.plane_target.clear();
+        self.plane_target
+            .extend(target.iter().map(|&p| plane.to_plane(p) - origin));
+        let (channels, o) = (plane.channels, plane.offsets);
+        // The sources: a copy of each plane's region, with its last column and row
+        // repeated once (the bilinear neighbours of the edge pixels), and the sampler's
+        // padding.
+        let row = (bw + 1) * ps;
+        // The region's rows in two bands, the lower one from region row `split` on,
+        // copied and then warped by the helper thread.
+        let split = if parallel && bh >= 2 * MIN_BAND_ROWS {
+            bh / 2
+        } else {
+            bh + 1
+        };
+        let mut upper: [&mut [u8]; 2] = [&mut [], &mut []];
+        let mut lower: [&mut [u8]; 2] = [&mut [], &mut []];
+        let n = planes.len();
+        for ((u, l), scratch) in upper.iter_mut().zip(&mut lower).zip(&mut self.scratch[..n]) {
+            // (Of the same length as on the last frame, no byte is written here; grown,
+            // with room for the face to come nearer.)
+            let len = (bh + 1) * row + PADDING;
+            if scratch.capacity() < len {
+                scratch.reserve_exact(len + len / 2 - scratch.len());
+            }
+            scratch.resize(len, 0);
+            let (rows, padding) = scratch.split_at_mut((bh + 1) * row);
+            padding.fill(0);
+            (*u, *l) = rows.split_at_mut(split * row);
+        }
+        let copy = |dst: &mut [&mut [u8]], first: usize| {
+            for (plane, dst) in planes.iter().zip(dst.iter_mut()) {
+                for (k, d) in dst.chunks_exact_mut(row).enumerate() {
+                    let y = (py0 + first + k).min(py1 - 1);
+                    let s = y * plane.stride + px0 * ps;
+                    let (pixels, last) = d.split_at_mut(bw * ps);
+                    pixels.copy_from_slice(&plane.data[s..s + bw * ps]);
+                    last.copy_from_slice(&plane.data[s + (bw - 1) * ps..s + bw * ps]);
+                }
+            }
+        };
+        parallel::join(
+            split <= bh,
+            || copy(&mut upper[..n], 0),
+            || copy(&mut lower[..n], split),
+        );
+        let region = |data| Region {
+            data,
+            width: bw,
+            height: bh,
+            stride: row,
+            pixel_stride: ps,
+        };
+        let [first, second] = &self.scratch;
+        let regions = [region(first), region(second)];
+        let job = Job {
+            triangles,
+            source: &self.plane_source,
+            target: &self.plane_target,
+            regions: &regions[..planes.len()],
+        };
+        let split = split.min(bh);
+        let stride = plane.stride;
+        let mut upper: [&mut [u8]; 2] = [&mut [], &mut []];
+        let mut lower: [&mut [u8]; 2] = [&mut [], &mut []];
+        for ((u, l), plane) in upper.iter_mut().zip(&mut lower).zip(planes.iter_mut()) {
+            let at = ((py0 + split) * stride).min(plane.data.len());
+            let (top, bottom) = plane.data[py0 * stride..].split_at_mut(at - py0 * stride);
+            (*u, *l) = (top, bottom);
+        }
+        let band = |rows: (usize, usize), outs: &mut [&mut [u8]]| {
+            let out = PlaneRows {
+                stride,
+                pixel_stride: ps,
+                x0: px0,
+                rows,
+            };
+            match channels {
+                1 => warp_plane::<1>(&job, &out, outs, [o[0]]),
+                2 => warp_plane::<2>(&job, &out, outs, [o[0], o[1]]),
+                3 => warp_plane::<3>(&job, &out, outs, [o[0], o[1], o[2]]),
+                _ => warp_plane::<4>(&job, &out, outs, o),
+            }
+        };
+        parallel::join(
+            split < bh,
+            || band((0, split), &mut upper[..n]),
+            || band((split, bh), &mut lower[..n]),
+        );
+    }
+}
+
+/// A warp shares its rows with the helper thread only from twice this many rows up: a
+/// smaller one costs less than the hand-over.
+const MIN_BAND_ROWS: usize = 48;
+
+/// One geometry's warp: the render mesh's triangles with their corners in region
+/// coordinates and the region copies it reads (one per plane, laid out alike).
+struct Job<'a> {
+    triangles: &'a [[u32; 3]],
+    source: &'a [Vec2],
+    target: &'a [Vec2],
+    regions: &'a [Region<'a>],
+}
+
+/// Every triangle that moves: compiled for AVX2 with the vector spans where the machine
+/// and the region allow, else portable.
+fn warp_plane<const N: usize>(
+    job: &Job,
+    out: &PlaneRows,
+    outs: &mut [&mut [u8]],
+    offsets: [usize; N],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if job.regions.iter().all(vector_usable) {
+        // SAFETY: AVX2 is present and the regions suit the vector loop.
+        unsafe { warp_plane_avx2::<N>(job, out, outs, offsets) };
+        return;
+    }
+    // SAFETY: the portable loop has no precondition.
+    unsafe { warp_triangles::<N, false>(job, out, outs, offsets) };
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn warp_plane_avx2<const N: usize>(
+    job: &Job,
+    out: &PlaneRows,
+    outs: &mut [&mut [u8]],
+    offsets: [usize; N],
+) {
+    // SAFETY: compiled for AVX2; the caller checked the regions.
+    unsafe { warp_triangles::<N, true>(job, out, outs, offsets) };
+}
+
+/// # Safety
+/// As [`blend_span_with`] for `VECTOR`.
+#[inline(always)]
+unsafe fn warp_triangles<const N: usize, const VECTOR: bool>(
+    job: &Job,
+    out: &PlaneRows,
+    outs: &mut [&mut [u8]],
+    offsets: [usize; N],
+) {
+    for tri in job.triangles {
+        let s = tri.map(|i| job.source[i as usize]);
+        let d = tri.map(|i| job.target[i as usize]);
+        if (0..3).all(|k| (s[k] - d[k]).abs().max_element() < STILL) {
+            continue;
+        }
+        // SAFETY: passed on.
+        unsafe { warp_triangle::<N, VECTOR>(job.regions, out, outs, offsets, s, d) };
+    }
+}
+
+/// The rows of the region a warp writes, `rows.0..rows.1`, and where region pixel
+/// (x, y) of them is in the planes' bytes it is given (which start at row `rows.0`).
+struct PlaneRows {
+    stride: usize,
+    pixel_stride: usize,
+    x0: usize,
+    rows: (usize, usize),
+}
+
+/// Writes every pixel whose center lies in the destination triangle `d` (region
+/// coordinates) with the bilinear sample of `region` at the corresponding point of the
+/// source triangle `s`: row spans, the source point stepped incrementally along a row
+/// (the map is affine on a triangle), fixed-point weights.
+///
+/// # Safety
+/// As [`blend_span_with`] for `VECTOR`.
+#[inline(always)]
+unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
+    regions: &[Region],
+    out: &PlaneRows,
+    outs: &mut [&mut [u8]],
+    offsets: [usize; N],
+    s: [Vec2; 3],
+    d: [Vec2; 3],
+) {
+    let Some(region) = regions.first() else {
+        return;
+    };
+    let area = signed_area2(d[0], d[1], d[2]);
+    if area.abs() < 1e-6 || !area.is_finite() {
+        return;
+    }
+    // The affine map destination → source: src = s0 + M · (p − d0), with M = S · D⁻¹
+    // for the edge matrices D = [d1 − d0, d2 − d0], S = [s1 − s0, s2 − s0].
+    let (e1, e2) = (d[1] - d[0], d[2] - d[0]);
+    let (f1, f2) = (s[1] - s[0], s[2] - s[0]);
+    let inv = 1.0 / area;
+    // D⁻¹ = [e2.y −e2.x; −e1.y e1.x] / det
+    let col_x = (f1 * e2.y - f2 * e1.y) * inv; // ∂src/∂x
+    let col_y = (f2 * e1.x - f1 * e2.x) * inv; // ∂src/∂y
+    let maxx = (region.width - 1) as f32;
+    let maxy = (region.height - 1) as f32;
+    // Rounding: one instruction where compiled for AVX2 (SSE4.1), else without libm.
+    let ceil = |v: f32| if VECTOR { v.ceil() } else { ceil(v) };
+    let floor = |v: f32| if VECTOR { v.floor() } else { floor(v) };
+    // The corners from top to bottom; the long edge v0 → v2 bounds every row on one
+    // side, v0 → v1 and then v1 → v2 on the other. Each edge's x(y) is taken from its
+    // upper end, so that neighbouring triangles agree on their shared edge.
+    let mut v = d;
+    v.sort_unstable_by(|a, b| a.y.total_cmp(&b.y));
+    let [v0, v1, v2] = v;
+    // (The corners are finite: the area check above returned otherwise.)
+    let lo_y = ceil(v0.y).max(out.rows.0 as f32);
+    let hi_y = floor(v2.y).min(maxy).min(out.rows.1 as f32 - 1.0);
+    if lo_y > hi_y {
+        return;
+    }
+    let slope = |a: Vec2, b: Vec2| (b.x - a.x) / (b.y - a.y);
+    let (s02, s01, s12) = (slope(v0, v2), slope(v0, v1), slope(v1, v2));
+    const EPS: f32 = 1e-4;
+    let fix = |v: f32| (v * 65536.0) as i64;
+    let (dsx, dsy) = (fix(col_x.x), fix(col_x.y));
+    let (mx, my) = (fix(maxx), fix(maxy));
+    let (ps, stride) = (region.pixel_stride, region.stride);
+    // A horizontal lower edge ends at its upper corner: its x is v1.x on its row.
+    let s12 = if v2.y > v1.y { s12 } else { 0.0 };
+    let (first, last) = (lo_y as usize, hi_y as usize);
+    // Rows are set up eight at a time with no branch (the compiler vectorizes the
+    // batch), then drawn one by one.
+    const BATCH: usize = 8;
+    let mut bounds = [[0i32; BATCH]; 2];
+    let mut start_point = [[0i32; BATCH]; 2];
+    for batch in (first..=last).step_by(BATCH) {
+        for k in 0..BATCH {
+            let yf = (batch + k) as f32;
+            // The span of this row inside the triangle: the long edge and the short
+            // one at this height.
+            let long = v0.x + (yf - v0.y) * s02;
+            let upper = v0.x + (yf - v0.y) * s01;
+            let lower = v1.x + (yf - v1.y) * s12;
+            let short = if yf < v1.y { upper } else { lower };
+            // (Neither bound is NaN: `max` and `min` drop a NaN operand; both lie in
+            // 0..=maxx where the row is not empty.)
+            let xl = ceil(long.min(short) - EPS).max(0.0);
+            let xr = floor(long.max(short) + EPS).min(maxx);
+            let p = s[0] + col_x * (xl - d[0].x) + col_y * (yf - d[0].y);
+            bounds[0][k] = xl as i32;
+            bounds[1][k] = if xl > xr { -1 } else { xr as i32 };
+            // The source point in 16.16 fixed point, stepped along the row (one 2^15
+            // pixels away saturates; its row then takes the clamped path).
+            start_point[0][k] = (p.x * 65536.0) as i32;
+            start_point[1][k] = (p.y * 65536.0) as i32;
+        }
+        for k in 0..BATCH.min(last + 1 - batch) {
+            let y = batch + k;
+            let (xa, xb) = (bounds[0][k], bounds[1][k]);
+            if xb < xa {
+                continue;
+            }
+            let (xa, xb) = (xa as usize, xb as usize);
+            let (sx, sy) = (start_point[0][k] as i64, start_point[1][k] as i64);
+            let base = (y - out.rows.0) * out.stride + out.x0 * out.pixel_stride;
+            // This row's destination pixels, whole (the plane holds every byte of each).
+            let (start, end) = (
+                base + xa * out.pixel_stride,
+                base + (xb + 1) * out.pixel_stride,
+            );
+            let n = (xb - xa) as i64;
+            // Where the whole span reads inside the region (the usual case), no clamping.
+            let inside = |v: i64, m: i64| (0..=m).contains(&v);
+            let (ex, ey) = (sx + n * dsx, sy + n * dsy);
+            let ops = out.pixel_stride;
+            if inside(sx, mx) && inside(ex, mx) && inside(sy, my) && inside(ey, my) {
+                let span = Span {
+                    x: sx,
+                    y: sy,
+                    dx: dsx,
+                    dy: dsy,
+                    count: xb - xa + 1,
+                    out_stride: ops,
+                };
+                for (region, data) in regions.iter().zip(outs.iter_mut()) {
+                    // SAFETY: passed on; both ends, so every point, lie inside the region.
+                    unsafe {
+                        blend_span_with::<N, VECTOR>(region, &mut data[start..end], offsets, &span)
+                    };
+                }
+            } else {
+                for (region, data) in regions.iter().zip(outs.iter_mut()) {
+                    let row = &mut data[start..end];
+                    let (mut sx, mut sy) = (sx, sy);
+                    for k in 0..=xb - xa {
+                        let (cx, cy) = (sx.clamp(0, mx), sy.clamp(0, my));
+                        sx += dsx;
+                        sy += dsy;
+                        blend::<N>(region, row, k * ops, offsets, cx, cy, ps, stride);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `v.ceil()` for the finite values the warp's bounds take (NaN stays NaN), without a
+/// call into libm where the target has no rounding instruction.
+#[inline]
+fn ceil(v: f32) -> f32 {
+    if v.is_nan() || v.abs() >= 8_388_608.0 {
+        return v;
+    }
+    let t = v as i32 as f32;
+    if t < v { t + 1.0 } else { t }
+}
+
+/// `v.floor()` as [`ceil`].
+#[inline]
+fn floor(v: f32) -> f32 {
+    if v.is_nan() || v.abs() >= 8_388_608.0 {
+        return v;
+    }
+    let t = v as i32 as f32;
+    if t > v { t - 1.0 } else { t }
+}
