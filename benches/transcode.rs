@@ -1,8 +1,8 @@
 //! 1280×720 and 1920×1080 transcodes (decode, scale, [facecompose], H.264 encode, MP4
-//! mux) of 300 talking-face frames, without facecompose, with it and with it at
-//! `threads=1`, alternating
-//! in the same run: wall times (median of 5 runs each) and their ratio. Needs the face data at ../shared/data (or
-//! $FACECOMPOSE_DATA).
+//! mux) of 300 talking-face frames, without facecompose, with it (a transcode is not
+//! live: `threads` 0 runs it on the streaming thread alone) and with it at `threads=2`,
+//! alternating in the same run: wall times (median of 5 runs each) and their ratios.
+//! Needs the face data at ../shared/data (or $FACECOMPOSE_DATA).
 //!
 //!     cargo bench --bench transcode
 
@@ -53,15 +53,15 @@ fn main() {
         v[v.len() / 2]
     };
     for size in [(1280, 720), (1920, 1080)] {
-        let (mut without, mut with, mut one) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut without, mut with, mut two) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..5 {
             without.push(run(&video, "", size));
             with.push(run(&video, "facecompose", size));
-            one.push(run(&video, "facecompose threads=1", size));
+            two.push(run(&video, "facecompose threads=2", size));
         }
-        let (a, b, c) = (median(without), median(with), median(one));
+        let (a, b, c) = (median(without), median(with), median(two));
         println!(
-            "{}x{} transcode of 300 frames: without facecompose {:.2} s ({:.1} frames/s), with {:.2} s ({:.1} frames/s), ratio {:.2}; with threads=1 {:.2} s, ratio {:.2}",
+            "{}x{} transcode of 300 frames: without facecompose {:.2} s ({:.1} frames/s), with {:.2} s ({:.1} frames/s), ratio {:.2}; with threads=2 {:.2} s, ratio {:.2}",
             size.0,
             size.1,
             a,

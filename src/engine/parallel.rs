@@ -36,9 +36,11 @@ struct Slot {
     /// The ticket of the last half handed over, and of the half the helper runs.
     ticket: u64,
     running: Option<u64>,
-    /// The ticket of the last half the helper finished, and its panic if it panicked.
+    /// The ticket of the last half the helper finished, and the ticket and panic of a
+    /// half that panicked, kept until its caller takes it (no half is handed over
+    /// meanwhile, so that it reaches the caller whose half it was).
     finished: u64,
-    panic: Option<Box<dyn Any + Send>>,
+    panic: Option<(u64, Box<dyn Any + Send>)>,
 }
 
 struct Helper {
@@ -77,7 +79,7 @@ impl Helper {
             slot.running = None;
             slot.finished = ticket;
             if let Some(Err(panic)) = result {
-                slot.panic = Some(panic);
+                slot.panic = Some((ticket, panic));
             }
             drop(slot);
             self.done.notify_all();
@@ -125,7 +127,7 @@ pub fn join<A: FnOnce(), B: FnOnce() + Send>(parallel: bool, a: A, b: B) {
     };
     let ticket = {
         let mut slot = helper.lock();
-        if slot.task.is_some() || slot.running.is_some() {
+        if slot.task.is_some() || slot.running.is_some() || slot.panic.is_some() {
             // Busy with another caller's half: this frame does both.
             drop(slot);
             a();
@@ -158,7 +160,9 @@ pub fn join<A: FnOnce(), B: FnOnce() + Send>(parallel: bool, a: A, b: B) {
                 .wait(slot)
                 .unwrap_or_else(PoisonError::into_inner);
         }
-        other = slot.panic.take();
+        if slot.panic.as_ref().is_some_and(|(t, _)| *t == ticket) {
+            other = slot.panic.take().map(|(_, panic)| panic);
+        }
     }
     drop(slot);
     if let Err(panic) = own {
@@ -193,7 +197,8 @@ mod tests {
     }
 
     /// Callers on several threads at once, their halves of every length from none to a
-    /// few microseconds: each join returns with both its halves run, once.
+    /// few microseconds: each join returns with both its halves run, once, and a half
+    /// that panics (now and then, on thread 0) panics its own caller's join only.
     #[test]
     fn joins_from_several_threads_each_run_their_halves() {
         let count = AtomicUsize::new(0);
@@ -204,22 +209,27 @@ mod tests {
                     for k in 0..2000usize {
                         let spin = |n: usize| (0..n).fold(0u64, |a, i| a ^ i as u64);
                         let (mut a, mut b) = (0, 0);
-                        join(
-                            true,
-                            || {
-                                // Often longer than the other half: the helper is
-                                // free again, for another caller, before this returns.
-                                if (k + t) % 3 == 0 {
-                                    std::thread::sleep(std::time::Duration::from_micros(80));
-                                }
-                                std::hint::black_box(spin((k * 7 + t) % 300));
-                                a += 1;
-                            },
-                            || {
-                                std::hint::black_box(spin((k * 13) % 300));
-                                b += 1;
-                            },
-                        );
+                        let planned = t == 0 && k % 400 == 0;
+                        let result = catch_unwind(AssertUnwindSafe(|| {
+                            join(
+                                true,
+                                || {
+                                    // Often longer than the other half: the helper is
+                                    // free again, for another caller, before this returns.
+                                    if (k + t) % 3 == 0 {
+                                        std::thread::sleep(std::time::Duration::from_micros(80));
+                                    }
+                                    std::hint::black_box(spin((k * 7 + t) % 300));
+                                    a += 1;
+                                },
+                                || {
+                                    std::hint::black_box(spin((k * 13) % 300));
+                                    b += 1;
+                                    assert!(!planned, "a planned panic");
+                                },
+                            )
+                        }));
+                        assert_eq!(result.is_err(), planned, "thread {t}, join {k}");
                         assert_eq!((a, b), (1, 1), "thread {t}, join {k}");
                         // Now and then a pause, so that the helper sleeps and the next
                         // hand-over waits for it to wake.
