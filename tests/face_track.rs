@@ -250,3 +250,39 @@ fn a_warp_shared_with_the_helper_writes_the_same_bytes() {
         "the warps change the frames ({changed} of 12)"
     );
 }
+
+/// With the helper thread (`threads=2`) a track follows the face exactly as without it:
+/// on talking-face frames scaled 2× (so that the pyramid's first reduction of the face
+/// is large enough to be shared), the tracked and synthesized shapes are the same.
+#[test]
+fn a_track_with_the_helper_is_the_track_without_it() {
+    let data = require_data!();
+    let bundle = Arc::new(common::default_bundle());
+    let frames: Vec<OwnedImage> = (0..12)
+        .map(|k| {
+            let g = common::grey(&data.join(format!("talking-face/images/franck_{k:05}.jpg")));
+            let (w, h) = (g.width(), g.height());
+            let big: Vec<u8> = (0..4 * w * h)
+                .map(|i| g.data()[(i / (2 * w) / 2) * w + (i % (2 * w)) / 2])
+                .collect();
+            OwnedImage::from_raw(big, 2 * w, 2 * h, 1).unwrap()
+        })
+        .collect();
+    let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&frames[0].view());
+    let mut tracks = [false, true].map(|parallel| {
+        let mut face = common::face_track(&bundle, "generic", DEFAULT_DONORS);
+        let mut tuning = common::face_tuning();
+        tuning.parallel = parallel;
+        face.set_tuning(&tuning).unwrap();
+        face
+    });
+    for (k, f) in frames.iter().enumerate() {
+        for face in &mut tracks {
+            let step = face.step(&f.view(), k as f64 / 25.0, (k == 0).then_some(&boxes[..]));
+            assert_eq!(step.state, TrackState::Tracking, "frame {k}");
+        }
+        let [serial, shared] = &tracks;
+        assert_eq!(serial.shape(), shared.shape(), "frame {k}: tracked");
+        assert_eq!(serial.synthesized(), shared.synthesized(), "frame {k}");
+    }
+}

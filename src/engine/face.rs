@@ -43,7 +43,8 @@ pub struct FaceTuning {
     pub smoothing: f64,
     /// Self-enrolment of an unknown person (with identity `auto` only).
     pub enrol: bool,
-    /// Whether the helper thread takes half of the warp ([`super::parallel`]).
+    /// Whether the helper thread takes half of the warp and of the pyramid's reductions
+    /// ([`super::parallel`]).
     pub parallel: bool,
 }
 
@@ -55,6 +56,7 @@ impl FaceTuning {
                 min_cutoff: self.smoothing as f32,
                 ..Smoothing::default()
             },
+            parallel: self.parallel,
             ..TrackerOptions::default()
         }
     }

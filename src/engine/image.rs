@@ -341,7 +341,7 @@ impl OwnedImage {
 /// `src` at half size by 2×2 box averaging, into `out` (reusing its buffer: no
 /// allocation once it has held an image of this size).
 pub fn half_into(src: &ImageView, out: &mut OwnedImage) {
-    half_region_into(src, out, (0, 0, src.width, src.height));
+    half_region_into(src, out, (0, 0, src.width, src.height), false);
 }
 
 /// One row of a one-channel 2× reduction: `dst[x]` the rounded mean of `a[2x..2x + 2]`
@@ -371,11 +371,13 @@ fn half_row_lanes(dst: &mut [u8], a: &[u8], b: &[u8]) {
 
 /// As [`half_into`], but only the output pixels over `(x0, y0, x1, y1)` of `src` are
 /// written (the rest of `out` keeps what it had): a tracked face needs only its
-/// surroundings.
+/// surroundings. `parallel`: the lower half of a large region's rows on the helper
+/// thread ([`super::parallel`]), the same bytes.
 pub fn half_region_into(
     src: &ImageView,
     out: &mut OwnedImage,
     (x0, y0, x1, y1): (usize, usize, usize, usize),
+    parallel: bool,
 ) {
     let w = (src.width / 2).max(1);
     let h = (src.height / 2).max(1);
@@ -389,24 +391,52 @@ pub fn half_region_into(
     if ox0 >= ox1 || oy0 >= oy1 {
         return;
     }
-    for y in oy0..oy1 {
-        let dst = &mut out.data[(y * w + ox0) * ch..(y * w + ox1) * ch];
-        let (r0, r1) = (2 * y, (2 * y + 1).min(src.height - 1));
-        let r0 = &src.data[r0 * src.stride..r0 * src.stride + src.width * ch];
-        let r1 = &src.data[r1 * src.stride..r1 * src.stride + src.width * ch];
-        if ch == 1 && src.width >= 2 * ox1 {
-            half_row(dst, &r0[2 * ox0..2 * ox1], &r1[2 * ox0..2 * ox1]);
-            continue;
+    // Output rows `first..last` into `rows`, whose row 0 is output row `first`.
+    let reduce = |rows: &mut [u8], first: usize, last: usize| {
+        for y in first..last {
+            let at = (y - first) * w;
+            reduce_row(
+                src,
+                &mut rows[(at + ox0) * ch..(at + ox1) * ch],
+                y,
+                (ox0, ox1),
+            );
         }
-        for x in ox0..ox1 {
-            let (c0, c1) = (2 * x, (2 * x + 1).min(src.width - 1));
-            for c in 0..ch {
-                let s = r0[c0 * ch + c] as u32
-                    + r0[c1 * ch + c] as u32
-                    + r1[c0 * ch + c] as u32
-                    + r1[c1 * ch + c] as u32;
-                dst[(x - ox0) * ch + c] = ((s + 2) / 4) as u8;
-            }
+    };
+    let split = if parallel && (ox1 - ox0) * (oy1 - oy0) >= MIN_PARALLEL_PIXELS {
+        (oy0 + oy1) / 2
+    } else {
+        oy1
+    };
+    let (upper, lower) = out.data[oy0 * w * ch..].split_at_mut((split - oy0) * w * ch);
+    super::parallel::join(
+        split < oy1,
+        || reduce(upper, oy0, split),
+        || reduce(lower, split, oy1),
+    );
+}
+
+/// An output region of this many pixels or more is reduced on two threads.
+const MIN_PARALLEL_PIXELS: usize = 60_000;
+
+/// Output row `y` of a 2× reduction of `src`, pixels `ox0..ox1`, into `dst`.
+fn reduce_row(src: &ImageView, dst: &mut [u8], y: usize, (ox0, ox1): (usize, usize)) {
+    let ch = src.channels;
+    let (r0, r1) = (2 * y, (2 * y + 1).min(src.height - 1));
+    let r0 = &src.data[r0 * src.stride..r0 * src.stride + src.width * ch];
+    let r1 = &src.data[r1 * src.stride..r1 * src.stride + src.width * ch];
+    if ch == 1 && src.width >= 2 * ox1 {
+        half_row(dst, &r0[2 * ox0..2 * ox1], &r1[2 * ox0..2 * ox1]);
+        return;
+    }
+    for x in ox0..ox1 {
+        let (c0, c1) = (2 * x, (2 * x + 1).min(src.width - 1));
+        for c in 0..ch {
+            let s = r0[c0 * ch + c] as u32
+                + r0[c1 * ch + c] as u32
+                + r1[c0 * ch + c] as u32
+                + r1[c1 * ch + c] as u32;
+            dst[(x - ox0) * ch + c] = ((s + 2) / 4) as u8;
         }
     }
 }

@@ -94,6 +94,9 @@ pub struct TrackerOptions {
     /// Largest in-plane rotation of a face as acquired from a detection (radians).
     pub max_acquired_roll: f32,
     pub smoothing: Smoothing,
+    /// Whether the pyramid's reductions of a large face share their rows with the
+    /// helper thread ([`super::parallel`]; the same bytes).
+    pub parallel: bool,
 }
 
 impl Default for TrackerOptions {
@@ -123,6 +126,7 @@ impl Default for TrackerOptions {
             max_roll_change: 10f32.to_radians(),
             max_acquired_roll: 30f32.to_radians(),
             smoothing: Smoothing::default(),
+            parallel: false,
         }
     }
 }
@@ -468,7 +472,7 @@ impl Tracker {
             }
             let (done, rest) = self.octaves.split_at_mut(n);
             let src = if n == 0 { *frame } else { done[n - 1].view() };
-            half_region_into(&src, &mut rest[0], (x0, y0, x1, y1));
+            half_region_into(&src, &mut rest[0], (x0, y0, x1, y1), self.options.parallel);
             (x0, y0, x1, y1) = (x0 / 2, y0 / 2, x1.div_ceil(2), y1.div_ceil(2));
             w /= 2;
             h /= 2;

@@ -314,7 +314,7 @@ impl ObjectImpl for FaceCompose {
                     .build(),
                 glib::ParamSpecUInt::builder("threads")
                     .nick("Threads")
-                    .blurb("Threads for each frame's warp: 1, the streaming thread alone; 2, a helper thread (one per process) takes half of the rows whenever it is free; 0, automatic: 2 in a live pipeline (a frame's latency counts), 1 otherwise (the pipeline's other threads use the cores)")
+                    .blurb("Threads for each frame's warp: 1, the streaming thread alone; 2, a helper thread (one per process) takes half of the rows (warp, luma, the tracker's pyramid) whenever it is free; 0, automatic: 2 in a live pipeline (a frame's latency counts), 1 otherwise (the pipeline's other threads use the cores)")
                     .minimum(0)
                     .maximum(2)
                     .default_value(DEFAULT_THREADS)

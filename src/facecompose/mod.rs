@@ -50,7 +50,8 @@
 //!   frame for new faces; two tracks that meet on one face become one.
 //! - `threads` (0 to 2, default 0): with 2, a helper thread (one per process) copies and
 //!   warps the lower half of each face's rows while the streaming thread does the upper
-//!   half; the output is the same bytes. When the helper is busy (another element's
+//!   half, and so for a large face's luma and the tracker's first pyramid reductions;
+//!   the output is the same bytes. When the helper is busy (another element's
 //!   frame) or not yet running when the streaming thread's half is done, the streaming
 //!   thread does that half too, so a frame never waits on it. 1: the streaming thread
 //!   alone. 0: 2 in a live pipeline, where a frame's latency counts, and 1 in one that is
