@@ -125,11 +125,11 @@ fn bench(c: &mut Criterion) {
             );
             for identity in ["franck", "generic"] {
                 let name = format!("{w}x{h} {format} {identity}");
-                bench_frames(&mut group, &name, &caps, &frames, identity, 2, 1);
+                bench_frames(&mut group, &name, &caps, &frames, identity, 1, 1);
                 if w == 1920 {
-                    // The same on the streaming thread alone: the helper's gain.
-                    let name = format!("{name} threads=1");
-                    bench_frames(&mut group, &name, &caps, &frames, identity, 1, 1);
+                    // The same with the helper thread: its gain, or its cost.
+                    let name = format!("{name} threads=2");
+                    bench_frames(&mut group, &name, &caps, &frames, identity, 2, 1);
                 }
             }
         }
@@ -137,7 +137,7 @@ fn bench(c: &mut Criterion) {
     for n in [1, 2, 4] {
         let (caps, frames) = common::capture(&common::faces_grid(&data, n), 0, 100);
         let name = format!("640x480 I420 {n} faces");
-        bench_frames(&mut group, &name, &caps, &frames, "auto", 2, n);
+        bench_frames(&mut group, &name, &caps, &frames, "auto", 1, n);
     }
     group.finish();
 }

@@ -1,6 +1,6 @@
 //! 1280×720 and 1920×1080 transcodes (decode, scale, [facecompose], H.264 encode, MP4
-//! mux) of 300 talking-face frames, without facecompose, with it (a transcode is not
-//! live: `threads` 0 runs it on the streaming thread alone) and with it at `threads=2`,
+//! mux) of 300 talking-face frames, without facecompose, with it (by default on the
+//! streaming thread alone) and with it at `threads=2`,
 //! alternating in the same run: wall times (median of 5 runs each) and their ratios.
 //! Needs the face data at ../shared/data (or $FACECOMPOSE_DATA).
 //!

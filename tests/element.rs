@@ -1021,7 +1021,8 @@ fn overlay_draws_the_landmarks() {
 /// region of the output changes hardly more than the input's does (a synthesized shape
 /// that jittered, or a warp that jumped, would add temporal change of its own), and the
 /// synthesized landmarks move with the tracked ones, on the talking face and on the
-/// webcam clip.
+/// webcam clip. With the helper thread (`threads=2`), the path with more to get wrong
+/// (the other element tests, run beside this one, take the default).
 #[test]
 fn the_composition_does_not_flicker() {
     let data = require_data!();
@@ -1032,7 +1033,7 @@ fn the_composition_does_not_flicker() {
         let (caps, buffers) = common::decode(&clip, "format=GRAY8", first, 200);
         let info = gst_video::VideoInfo::from_caps(&caps).unwrap();
         let stride = info.stride()[0] as usize;
-        let mut h = harness(&[]);
+        let mut h = harness(&[("threads", "2")]);
         h.set_src_caps(caps);
         let frames = pump(&mut h, &buffers);
         let (mut din, mut dout, mut pairs, mut pixels) = (0u64, 0u64, 0usize, 0f64);

@@ -5,8 +5,9 @@
 //! handed over by pointer, the hand-over a mutex and two condition variables) and never
 //! waits on a thread that is not working for it: where the helper is busy (another
 //! element's frame) or has not yet picked the half up when the caller's own half is done,
-//! the caller runs it too. So under load a frame costs what it costs on one core, and on
-//! an idle second core about half of the work's time.
+//! the caller runs it too. A half the helper has started is waited for, though: where the
+//! helper's core is shared with other busy threads it may be preempted in the middle,
+//! and the join then costs more than one core would.
 
 use std::any::Any;
 use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};

@@ -48,14 +48,18 @@
 //!   up to this many. While fewer are tracked, every fourth of the detections
 //!   that check the tracked faces (one each `redetection-interval`) looks at the whole
 //!   frame for new faces; two tracks that meet on one face become one.
-//! - `threads` (0 to 2, default 0): with 2, a helper thread (one per process) copies and
+//! - `threads` (0 to 2, default 1): with 2, a helper thread (one per process) copies and
 //!   warps the lower half of each face's rows while the streaming thread does the upper
 //!   half, and so for a large face's luma and the tracker's first pyramid reductions;
-//!   the output is the same bytes. When the helper is busy (another element's
-//!   frame) or not yet running when the streaming thread's half is done, the streaming
-//!   thread does that half too, so a frame never waits on it. 1: the streaming thread
-//!   alone. 0: 2 in a live pipeline, where a frame's latency counts, and 1 in one that is
-//!   not (a transcode), where the pipeline's other threads use the cores.
+//!   the output is the same bytes. When the helper is busy (another element's frame) or
+//!   has not started the half when the streaming thread's own half is done, the
+//!   streaming thread does that half too: a frame waits only for a half the helper has
+//!   started. 1: the streaming thread alone. 0: 2 in a live pipeline, where a frame's
+//!   latency counts, and 1 in one that is not (a transcode, whose other threads use the
+//!   cores). On a machine with two shared cores, 2 measured from 27 % faster a 1080p
+//!   frame (RGBx) to 40 % slower (I420, generic model: a started half then waits for a
+//!   core the detection thread and others share), so it is not the default; where cores
+//!   are free it is the lower latency.
 //! - `enrol` (off by default; with `identity=auto`): self-enrolment. While the generic
 //!   model tracks a person confidently, up to 60 varied frames of them are kept; their
 //!   AAM and component models are then trained on a low-priority thread and the new
