@@ -403,21 +403,10 @@ pub fn half_region_into(
             );
         }
     };
-    let split = if parallel && (ox1 - ox0) * (oy1 - oy0) >= MIN_PARALLEL_PIXELS {
-        (oy0 + oy1) / 2
-    } else {
-        oy1
-    };
-    let (upper, lower) = out.data[oy0 * w * ch..].split_at_mut((split - oy0) * w * ch);
-    super::parallel::join(
-        split < oy1,
-        || reduce(upper, oy0, split),
-        || reduce(lower, split, oy1),
-    );
+    let pixels = (ox1 - ox0) * (oy1 - oy0);
+    let rows = &mut out.data[oy0 * w * ch..];
+    super::parallel::rows(parallel, rows, w * ch, (oy0, oy1), pixels, reduce);
 }
-
-/// An output region of this many pixels or more is reduced on two threads.
-const MIN_PARALLEL_PIXELS: usize = 60_000;
 
 /// Output row `y` of a 2× reduction of `src`, pixels `ox0..ox1`, into `dst`.
 fn reduce_row(src: &ImageView, dst: &mut [u8], y: usize, (ox0, ox1): (usize, usize)) {

@@ -34,9 +34,9 @@ unsafe impl Send for Task {}
 struct Slot {
     /// The half waiting for the helper (at most one).
     task: Option<Task>,
-    /// The ticket of the last half handed over, and of the half the helper runs.
+    /// The ticket of the last half handed over; whether the helper runs a half.
     ticket: u64,
-    running: Option<u64>,
+    running: bool,
     /// The ticket of the last half the helper finished, and the ticket and panic of a
     /// half that panicked, kept until its caller takes it (no half is handed over
     /// meanwhile, so that it reaches the caller whose half it was).
@@ -72,12 +72,12 @@ impl Helper {
             }
             self.pending.store(false, Ordering::Relaxed);
             let (task, ticket) = (slot.task.take(), slot.ticket);
-            slot.running = Some(ticket);
+            slot.running = true;
             drop(slot);
             // SAFETY: `join` keeps the closure alive until `finished` reaches `ticket`.
             let result = task.map(|t| catch_unwind(AssertUnwindSafe(|| unsafe { (*t.0)() })));
             let mut slot = self.lock();
-            slot.running = None;
+            slot.running = false;
             slot.finished = ticket;
             if let Some(Err(panic)) = result {
                 slot.panic = Some((ticket, panic));
@@ -107,6 +107,41 @@ fn helper() -> Option<&'static Helper> {
     })
 }
 
+/// Work of fewer pixels than this is not shared: its half would cost less than the
+/// hand-over (tens of microseconds).
+const MIN_SHARED_PIXELS: usize = 60_000;
+
+/// Where rows `first..last` of work over `pixels` pixels split into an upper and a lower
+/// half for [`join`]: the middle row where `parallel` and the work is large enough to
+/// share, else `last` (no lower half).
+pub fn split_row(parallel: bool, (first, last): (usize, usize), pixels: usize) -> usize {
+    if parallel && pixels >= MIN_SHARED_PIXELS && last > first + 1 {
+        first + (last - first) / 2
+    } else {
+        last
+    }
+}
+
+/// Runs `f(rows, a, b)` over rows `first..last` of `buffer` (rows `row_len` elements
+/// apart, its row 0 being row `first`), in the halves [`split_row`] gives, the lower one
+/// on the helper: `rows` is that half's part of `buffer`, starting at its row `a`.
+pub fn rows<T: Send>(
+    parallel: bool,
+    buffer: &mut [T],
+    row_len: usize,
+    (first, last): (usize, usize),
+    pixels: usize,
+    f: impl Fn(&mut [T], usize, usize) + Sync,
+) {
+    let split = split_row(parallel, (first, last), pixels);
+    let (upper, lower) = buffer.split_at_mut(((split - first) * row_len).min(buffer.len()));
+    join(
+        split < last,
+        || f(upper, first, split),
+        || f(lower, split, last),
+    );
+}
+
 /// Runs `a` and `b`, `b` on the helper thread where `parallel` and the helper is free;
 /// returns when both are done. A panic in either is resumed on the caller (after the
 /// other half is done with what they borrow).
@@ -128,7 +163,7 @@ pub fn join<A: FnOnce(), B: FnOnce() + Send>(parallel: bool, a: A, b: B) {
     };
     let ticket = {
         let mut slot = helper.lock();
-        if slot.task.is_some() || slot.running.is_some() || slot.panic.is_some() {
+        if slot.task.is_some() || slot.running || slot.panic.is_some() {
             // Busy with another caller's half: this frame does both.
             drop(slot);
             a();

@@ -1255,21 +1255,16 @@ fn fill_luma(
             row(src, &mut out[at + x0..at + x1]);
         }
     };
-    let split = if parallel && (x1 - x0) * (y1 - y0) >= MIN_PARALLEL_LUMA {
-        (y0 + y1) / 2
-    } else {
-        y1
-    };
-    let (upper, lower) = luma[y0 * width..].split_at_mut((split - y0) * width);
-    parallel::join(
-        split < y1,
-        || rows(upper, y0, split),
-        || rows(lower, split, y1),
+    let pixels = (x1 - x0) * (y1 - y0);
+    parallel::rows(
+        parallel,
+        &mut luma[y0 * width..],
+        width,
+        (y0, y1),
+        pixels,
+        rows,
     );
 }
-
-/// A region of this many pixels or more is converted to luma on two threads.
-const MIN_PARALLEL_LUMA: usize = 100_000;
 
 /// The compositor's view of the frame plane a layout names.
 fn plane_of<'a>(
@@ -1380,5 +1375,45 @@ impl VideoFilterImpl for FaceCompose {
         self.tracking.store(false, Ordering::SeqCst);
         gst::debug!(CAT, imp = self, "configured for {:?}", in_info);
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The luma of a region converted on two threads is the luma converted on one, and
+    /// outside the region the buffer keeps what it had.
+    #[test]
+    fn luma_shared_with_the_helper_is_the_same() {
+        let (width, height, ps) = (640, 480, 4);
+        let stride = width * ps + 12;
+        let data: Vec<u8> = (0..stride * height)
+            .map(|i| (i * 7 + i / 977) as u8)
+            .collect();
+        let region = (37, 21, 611, 459);
+        let grey_row = |src: &[u8], out: &mut [u8]| planes::grey_row(src, out, ps, [0, 1, 2]);
+        let lumas = [false, true].map(|parallel| {
+            let mut luma = vec![9u8; width * height];
+            fill_luma(
+                &mut luma,
+                &data,
+                (stride, ps),
+                width,
+                height,
+                region,
+                parallel,
+                grey_row,
+            );
+            luma
+        });
+        assert!(lumas[0] == lumas[1]);
+        let serial = &lumas[0];
+        assert_eq!(serial[20 * width + 100], 9, "above the region");
+        let y = 200;
+        let row = &data[y * stride + 37 * ps..y * stride + 611 * ps];
+        let mut expected = vec![0u8; 611 - 37];
+        grey_row(row, &mut expected);
+        assert_eq!(&serial[y * width + 37..y * width + 611], &expected[..]);
     }
 }

@@ -71,12 +71,9 @@ impl RegionWarp {
         // padding.
         let row = (bw + 1) * ps;
         // The region's rows in two bands, the lower one from region row `split` on,
-        // copied and then warped by the helper thread.
-        let split = if parallel && bh >= 2 * MIN_BAND_ROWS {
-            bh / 2
-        } else {
-            bh + 1
-        };
+        // copied and then warped by the helper thread (the copy's extra last row goes
+        // with the lower band).
+        let split = parallel::split_row(parallel, (0, bh), bw * bh);
         let mut upper: [&mut [u8]; 2] = [&mut [], &mut []];
         let mut lower: [&mut [u8]; 2] = [&mut [], &mut []];
         let n = planes.len();
@@ -104,7 +101,7 @@ impl RegionWarp {
             }
         };
         parallel::join(
-            split <= bh,
+            split < bh,
             || copy(&mut upper[..n], 0),
             || copy(&mut lower[..n], split),
         );
@@ -123,7 +120,6 @@ impl RegionWarp {
             target: &self.plane_target,
             regions: &regions[..planes.len()],
         };
-        let split = split.min(bh);
         let stride = plane.stride;
         let mut upper: [&mut [u8]; 2] = [&mut [], &mut []];
         let mut lower: [&mut [u8]; 2] = [&mut [], &mut []];
@@ -153,10 +149,6 @@ impl RegionWarp {
         );
     }
 }
-
-/// A warp shares its rows with the helper thread only from twice this many rows up: a
-/// smaller one costs less than the hand-over.
-const MIN_BAND_ROWS: usize = 48;
 
 /// One geometry's warp: the render mesh's triangles with their corners in region
 /// coordinates and the region copies it reads (one per plane, laid out alike).
