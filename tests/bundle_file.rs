@@ -343,7 +343,7 @@ fn a_regressor_round_trips_and_its_indices_are_checked() {
 
     let mut bad = b.clone();
     let r = std::sync::Arc::make_mut(bad.regressor.as_mut().unwrap());
-    r.stages[2].leaves[1] = f32::INFINITY;
+    r.stages[2].leaves[1] = 0x7c00; // +∞ in half precision
     let e = Bundle::from_bytes(&bad.to_bytes()).unwrap_err();
     assert!(e.to_string().contains("regressor.leaves"), "{e}");
 }

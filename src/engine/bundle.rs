@@ -223,7 +223,7 @@ fn add_regressor(t: &mut BTreeMap<String, Tensor>, r: &ShapeRegressor) {
             bytes: r
                 .stages
                 .iter()
-                .flat_map(|s| s.leaves.iter().flat_map(|&v| half::bits(v).to_le_bytes()))
+                .flat_map(|s| s.leaves.iter().flat_map(|&v| v.to_le_bytes()))
                 .collect(),
         },
     );
@@ -853,11 +853,16 @@ impl<'a> Reader<'a> {
             Dtype::F16,
             &[Some(s), Some(t), Some(splits + 1), Some(k)],
         )?;
-        let leaves: Vec<f32> = data
+        let leaves: Vec<u16> = data
             .chunks_exact(2)
-            .map(|c| half::value(u16::from_le_bytes([c[0], c[1]])))
+            .map(|c| u16::from_le_bytes([c[0], c[1]]))
             .collect();
-        check_finite(name, &leaves)?;
+        if let Some(i) = leaves.iter().position(|&h| !half::value(h).is_finite()) {
+            return fail(
+                name,
+                format!("value {i} is not finite ({})", half::value(leaves[i])),
+            );
+        }
         let stages = (0..s)
             .map(|si| Stage {
                 anchors: anchors[si * p..(si + 1) * p]

@@ -30,6 +30,19 @@ pub fn avx2() -> bool {
     }
 }
 
+/// Whether the AVX2 loops that also convert half precision (F16C) run.
+#[inline]
+pub fn f16c() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        avx2() && std::arch::is_x86_feature_detected!("f16c")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// Which loops run, for test output: a test that compares the two says which it ran.
 pub fn loops() -> &'static str {
     if avx2() {

@@ -36,16 +36,17 @@ pub fn bits(v: f32) -> u16 {
     sign | h as u16
 }
 
-/// Half-precision bits as `f32`.
+/// Half-precision bits as `f32` (exact: every half value is an `f32`).
+#[inline]
 pub fn value(h: u16) -> f32 {
-    let sign = if h & 0x8000 != 0 { -1.0 } else { 1.0 };
-    let exp = ((h >> 10) & 0x1f) as i32;
-    let man = (h & 0x3ff) as f32;
+    let sign = ((h & 0x8000) as u32) << 16;
+    let exp = ((h >> 10) & 0x1f) as u32;
+    let man = (h & 0x3ff) as u32;
     match exp {
-        0 => sign * man * (2.0f32).powi(-24),
-        0x1f if man == 0.0 => sign * f32::INFINITY,
-        0x1f => f32::NAN,
-        _ => sign * (1.0 + man / 1024.0) * (2.0f32).powi(exp - 15),
+        // Subnormal (or zero): man · 2⁻²⁴, exact in f32.
+        0 => f32::from_bits(sign | (man as f32 * f32::from_bits(0x3380_0000)).to_bits()),
+        0x1f => f32::from_bits(sign | 0x7f80_0000 | (man << 13)),
+        _ => f32::from_bits(sign | ((exp + 127 - 15) << 23) | (man << 13)),
     }
 }
 
@@ -57,6 +58,28 @@ pub fn round(v: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every half value converts to the `f32` its definition gives.
+    #[test]
+    fn every_value_is_exact() {
+        for h in 0..=u16::MAX {
+            let sign = if h & 0x8000 != 0 { -1.0f64 } else { 1.0 };
+            let exp = ((h >> 10) & 0x1f) as i32;
+            let man = (h & 0x3ff) as f64;
+            let want = match exp {
+                0 => sign * man * 2f64.powi(-24),
+                0x1f if man == 0.0 => sign * f64::INFINITY,
+                0x1f => f64::NAN,
+                _ => sign * (1.0 + man / 1024.0) * 2f64.powi(exp - 15),
+            };
+            let got = value(h);
+            if want.is_nan() {
+                assert!(got.is_nan(), "{h:#06x}");
+            } else {
+                assert_eq!(got.to_bits(), (want as f32).to_bits(), "{h:#06x}");
+            }
+        }
+    }
 
     #[test]
     fn round_trip() {

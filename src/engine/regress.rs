@@ -78,13 +78,15 @@ pub struct Split {
 /// shape's frame) and its trees, of fixed depth `d`, stored one after the other (so that
 /// a prediction reads memory in order): each tree's `2^d − 1` splits in breadth-first
 /// order (node `n`'s children are `2n + 1` and `2n + 2`), and its `2^d` leaves of `K`
-/// coefficients each.
+/// coefficients each, as half-precision bits (as the bundle stores them: a frame's
+/// cascade reads one leaf of every tree, scattered over megabytes, and half the bytes is
+/// fewer cache misses).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Stage {
     pub anchors: Vec<u16>,
     pub offsets: Vec<Vec2>,
     pub splits: Vec<Split>,
-    pub leaves: Vec<f32>,
+    pub leaves: Vec<u16>,
 }
 
 /// A trained cascade.
@@ -323,6 +325,7 @@ impl ShapeRegressor {
         out: &mut Vec<Vec2>,
     ) {
         let k = self.n_coeffs();
+        let vector = super::cpu::f16c();
         let (o, f) = octave(pose.scale(), self.scale, pyramid.len());
         let view = &pyramid[o];
         for stage in &self.stages {
@@ -332,8 +335,8 @@ impl ShapeRegressor {
             let n_splits = (1usize << self.depth) - 1;
             let leaf_len = (n_splits + 1) * k;
             // Every tree's leaf first (the splits read only this stage's grey levels),
-            // then their sum: the leaves' reads, scattered over megabytes, no longer wait
-            // on each other.
+            // each asked for as it is found, then their sum: the leaves' reads, scattered
+            // over megabytes, no longer wait on each other.
             let grey = &ws.grey;
             ws.leaves.clear();
             ws.leaves.extend(
@@ -348,16 +351,12 @@ impl ShapeRegressor {
                             let right = grey[s.a as usize] - grey[s.b as usize] <= s.threshold;
                             n = 2 * n + 1 + right as usize;
                         }
-                        (t * leaf_len + (n - n_splits) * k) as u32
+                        let at = t * leaf_len + (n - n_splits) * k;
+                        prefetch(&stage.leaves, at, k);
+                        at as u32
                     }),
             );
-            for &at in &ws.leaves {
-                let at = at as usize;
-                let leaf = stage.leaves.get(at..at + k).unwrap_or_default();
-                for (c, v) in ws.coeffs.iter_mut().zip(leaf) {
-                    *c += v;
-                }
-            }
+            add_leaves(&mut ws.coeffs, &stage.leaves, &ws.leaves, vector);
         }
         shape_from(&self.mean, &self.basis, &ws.coeffs, &mut ws.shape);
         out.clear();
@@ -368,6 +367,79 @@ impl ShapeRegressor {
         let mut out = Vec::new();
         self.predict_into(pyramid, pose, &mut RegressionWorkspace::default(), &mut out);
         out
+    }
+}
+
+/// Asks the cache for `leaves[at..at + k]` (its first and last line), to be read soon.
+#[inline(always)]
+fn prefetch(leaves: &[u16], at: usize, k: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        if at + k <= leaves.len() && k > 0 {
+            let first = leaves[at..].as_ptr() as *const i8;
+            let last = leaves[at + k - 1..].as_ptr() as *const i8;
+            // SAFETY: a prefetch only hints the cache; both addresses lie in `leaves`.
+            unsafe {
+                _mm_prefetch::<_MM_HINT_T0>(first);
+                _mm_prefetch::<_MM_HINT_T0>(last);
+            }
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (leaves, at, k);
+}
+
+/// Adds to `coeffs` the leaves (half-precision bits, `coeffs.len()` each) that start at
+/// each of `starts` in `leaves`, in order: with F16C eight coefficients at a time where
+/// `vector`, the same sums either way (each coefficient adds the same values in the same
+/// order).
+fn add_leaves(coeffs: &mut [f32], leaves: &[u16], starts: &[u32], vector: bool) {
+    let k = coeffs.len();
+    #[cfg(target_arch = "x86_64")]
+    if vector {
+        // SAFETY: `vector` is `cpu::f16c()`: the CPU has AVX2 and F16C.
+        unsafe { add_leaves_f16c(coeffs, leaves, starts) };
+        return;
+    }
+    let _ = vector;
+    for &at in starts {
+        let at = at as usize;
+        let leaf = leaves.get(at..at + k).unwrap_or_default();
+        for (c, &v) in coeffs.iter_mut().zip(leaf) {
+            *c += super::half::value(v);
+        }
+    }
+}
+
+/// # Safety
+/// The CPU must have AVX2 and F16C.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,f16c")]
+unsafe fn add_leaves_f16c(coeffs: &mut [f32], leaves: &[u16], starts: &[u32]) {
+    use std::arch::x86_64::*;
+    let k = coeffs.len();
+    let whole = k / 8 * 8;
+    for &at in starts {
+        let at = at as usize;
+        let Some(leaf) = leaves.get(at..at + k) else {
+            continue;
+        };
+        for (c, v) in coeffs[..whole]
+            .chunks_exact_mut(8)
+            .zip(leaf[..whole].chunks_exact(8))
+        {
+            // SAFETY: eight u16 (16 bytes) read and eight f32 read and written, in
+            // bounds by the chunks' lengths.
+            unsafe {
+                let h = _mm_loadu_si128(v.as_ptr() as *const __m128i);
+                let sum = _mm256_add_ps(_mm256_loadu_ps(c.as_ptr()), _mm256_cvtph_ps(h));
+                _mm256_storeu_ps(c.as_mut_ptr(), sum);
+            }
+        }
+        for (c, &v) in coeffs[whole..].iter_mut().zip(&leaf[whole..]) {
+            *c += super::half::value(v);
+        }
     }
 }
 
@@ -545,7 +617,9 @@ pub fn train(
             debug_assert_eq!(splits.len(), n_splits);
             debug_assert_eq!(leaves.len(), n_leaves * k);
             stage.splits.extend(splits);
-            stage.leaves.extend(leaves);
+            stage
+                .leaves
+                .extend(leaves.iter().map(|&v| super::half::bits(v)));
             progress();
         }
         let rms = (residual.iter().map(|v| (*v as f64).powi(2)).sum::<f64>() / n as f64).sqrt();
@@ -719,4 +793,38 @@ fn fit_tree(
             }
         });
     (splits, leaves)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The vector sum of the leaves is the portable one, bit for bit (`cpu::loops` says
+    /// whether this machine compared them).
+    #[test]
+    fn leaves_add_up_the_same_with_and_without_f16c() {
+        let mut rng = Rng(7);
+        for k in [1usize, 7, 8, 9, 37, 40] {
+            let leaves: Vec<u16> = (0..64 * k)
+                .map(|_| crate::engine::half::bits((rng.unit() - 0.5) * 0.01))
+                .collect();
+            let starts: Vec<u32> = (0..500).map(|_| (rng.below(64) * k) as u32).collect();
+            let mut portable = vec![0.25f32; k];
+            add_leaves(&mut portable, &leaves, &starts, false);
+            let mut vector = vec![0.25f32; k];
+            add_leaves(&mut vector, &leaves, &starts, crate::engine::cpu::f16c());
+            eprintln!("{}", crate::engine::cpu::loops());
+            assert_eq!(
+                portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                vector.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                "k = {k}"
+            );
+            // And the sum is the leaves' values added in order.
+            let mut want = 0.25f32;
+            for &at in &starts {
+                want += crate::engine::half::value(leaves[at as usize]);
+            }
+            assert_eq!(portable[0], want);
+        }
+    }
 }
