@@ -5,7 +5,7 @@
 //! of anchor points around the face and a lattice of points in the band between the
 //! face's outline and the ring. The anchors are placed by the tracked pose and do not
 //! move; the band's points move with the outline and fade smoothly to rest at the ring
-//! ([`super::displacement`]), so the warp meets the untouched background with no seam
+//! (`super::displacement`), so the warp meets the untouched background with no seam
 //! and no bend at the outline; only the ring's bounding box is read or written.
 //! Triangles that the synthesized shape would fold over are pulled back toward the
 //! tracked shape first (in [`Compositor::prepare`]).

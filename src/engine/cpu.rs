@@ -44,6 +44,7 @@ pub fn f16c() -> bool {
 }
 
 /// Which loops run, for test output: a test that compares the two says which it ran.
+#[cfg(test)]
 pub fn loops() -> &'static str {
     if avx2() {
         "AVX2 loops"

@@ -107,15 +107,6 @@ impl Lattice {
         }
     }
 
-    /// How many points the lattice has.
-    pub fn len(&self) -> usize {
-        self.points.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.points.is_empty()
-    }
-
     /// The points in the reference frame.
     pub fn points(&self) -> &[Vec2] {
         &self.points
@@ -274,7 +265,11 @@ mod tests {
     fn the_band_follows_the_outline_and_fades_at_the_ring() {
         let (face, ring, mesh) = face_and_ring();
         let lattice = Lattice::new(&face, &ring, &mesh, 1.35);
-        assert!(lattice.len() > 20, "{} points", lattice.len());
+        assert!(
+            lattice.points().len() > 20,
+            "{} points",
+            lattice.points().len()
+        );
         let outline = convex_hull(&face);
         assert_eq!(outline.len(), 12, "the ellipse's points: {outline:?}");
         let mut source: Vec<Vec2> = face.iter().chain(&ring).copied().collect();
@@ -286,7 +281,7 @@ mod tests {
             .collect();
         lattice.extend(&mut source, &mut target);
         let base = face.len() + ring.len();
-        assert_eq!(source.len(), base + lattice.len());
+        assert_eq!(source.len(), base + lattice.points().len());
         let c = centroid(&face);
         let (mut near, mut far) = (0, 0);
         for (k, &q) in lattice.points().iter().enumerate() {

@@ -44,7 +44,7 @@ pub struct FaceTuning {
     /// Self-enrolment of an unknown person (with identity `auto` only).
     pub enrol: bool,
     /// Whether the helper thread takes half of the warp and of the pyramid's reductions
-    /// ([`super::parallel`]).
+    /// (`super::parallel`).
     pub parallel: bool,
 }
 

@@ -372,7 +372,7 @@ fn half_row_lanes(dst: &mut [u8], a: &[u8], b: &[u8]) {
 /// As [`half_into`], but only the output pixels over `(x0, y0, x1, y1)` of `src` are
 /// written (the rest of `out` keeps what it had): a tracked face needs only its
 /// surroundings. `parallel`: the lower half of a large region's rows on the helper
-/// thread ([`super::parallel`]), the same bytes.
+/// thread (`super::parallel`), the same bytes.
 pub fn half_region_into(
     src: &ImageView,
     out: &mut OwnedImage,

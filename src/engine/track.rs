@@ -95,7 +95,7 @@ pub struct TrackerOptions {
     pub max_acquired_roll: f32,
     pub smoothing: Smoothing,
     /// Whether the pyramid's reductions of a large face share their rows with the
-    /// helper thread ([`super::parallel`]; the same bytes).
+    /// helper thread (`super::parallel`; the same bytes).
     pub parallel: bool,
 }
 

@@ -52,7 +52,9 @@ pub fn vector_usable(region: &Region) -> bool {
 /// Writes the span's samples of channels at byte `offsets` inside each pixel: the
 /// vector loop where [`vector_usable`] and the span is checked to lie inside the region
 /// and `row`, else the portable one (whose slice indexing panics on a span that does
-/// not, rather than reading outside).
+/// not, rather than reading outside). The warp calls the kernels directly; this is
+/// what the tests hold them to.
+#[cfg(test)]
 pub fn blend_span<const N: usize>(
     region: &Region,
     row: &mut [u8],
@@ -71,6 +73,7 @@ pub fn blend_span<const N: usize>(
 
 /// Whether both ends of `span` sample inside `region` (a pixel and its right and lower
 /// neighbours) and its last pixel's channels lie inside a row of `row_len` bytes.
+#[cfg(test)]
 fn span_inside(region: &Region, row_len: usize, offsets: &[usize], span: &Span) -> bool {
     if span.count == 0 {
         return true;
@@ -200,6 +203,7 @@ mod avx2 {
     ///
     /// # Safety
     /// As [`blend_span`].
+    #[cfg(test)]
     #[target_feature(enable = "avx2")]
     pub unsafe fn blend_span_avx2<const N: usize>(
         region: &Region,

@@ -5,17 +5,17 @@
 //!   to render models and test images. [`rasterize`] gives every pixel of a triangle with
 //!   its barycentric weights.
 //! - [`frame`]: the AAM's reference frame, the pixels of the mean shape's mesh with their
-//!   triangles and weights, and [`sampling`]: an image warped into that frame each fit
+//!   triangles and weights, and `sampling`: an image warped into that frame each fit
 //!   iteration (`I(W(x; p))`), portable and AVX2 with the same values.
-//! - [`region`]: a frame region warped onto itself in place (the composition), in row
-//!   spans whose fixed-point bilinear samples are [`bilinear`]'s, portable and AVX2 with
+//! - `region`: a frame region warped onto itself in place (the composition), in row
+//!   spans whose fixed-point bilinear samples are `bilinear`'s, portable and AVX2 with
 //!   the same bytes, optionally on two threads; onto [`Plane`]s of any layout and
 //!   subsampling.
 
-pub mod bilinear;
+pub(crate) mod bilinear;
 pub mod frame;
-pub mod region;
-pub mod sampling;
+pub(crate) mod region;
+pub(crate) mod sampling;
 
 use glam::Vec2;
 

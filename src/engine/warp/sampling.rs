@@ -44,10 +44,6 @@ impl TriangleRuns {
         self.w1.len()
     }
 
-    pub fn is_empty(&self) -> bool {
-        self.w1.is_empty()
-    }
-
     /// Writes to `out[k]` (in this order) channel 0 of `view` sampled bilinearly at pixel
     /// `k`'s point on its triangle's `corners` (image pixels of `view`), clamped to the
     /// border, scaled by `gain`.
