@@ -857,7 +857,7 @@ impl<'a> Reader<'a> {
             .chunks_exact(2)
             .map(|c| u16::from_le_bytes([c[0], c[1]]))
             .collect();
-        if let Some(i) = leaves.iter().position(|&h| !half::value(h).is_finite()) {
+        if let Some(i) = leaves.iter().position(|&h| !half::is_finite(h)) {
             return fail(
                 name,
                 format!("value {i} is not finite ({})", half::value(leaves[i])),

@@ -50,6 +50,13 @@ pub fn value(h: u16) -> f32 {
     }
 }
 
+/// Whether half-precision bits hold a finite value (not an infinity or NaN: those have
+/// every exponent bit set).
+#[inline]
+pub fn is_finite(h: u16) -> bool {
+    h & 0x7c00 != 0x7c00
+}
+
 /// `v` rounded to the nearest half-precision value.
 pub fn round(v: f32) -> f32 {
     value(bits(v))
@@ -58,6 +65,14 @@ pub fn round(v: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The bit test for finite values agrees with the values.
+    #[test]
+    fn finite_bits_are_finite_values() {
+        for h in 0..=u16::MAX {
+            assert_eq!(is_finite(h), value(h).is_finite(), "{h:#06x}");
+        }
+    }
 
     /// Every half value converts to the `f32` its definition gives.
     #[test]

@@ -124,7 +124,11 @@ pub fn orthonormalize(columns: &[DVector<f64>]) -> Vec<DVector<f64>> {
         for _ in 0..2 {
             for o in &out {
                 let d = o.dot(&v);
-                v -= o * d;
+                // v −= o·d, element by element in place (the same arithmetic as the
+                // vector expression, without a temporary a step).
+                for (v, o) in v.as_mut_slice().iter_mut().zip(o.as_slice()) {
+                    *v -= o * d;
+                }
             }
         }
         let norm = v.norm();
