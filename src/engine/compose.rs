@@ -56,6 +56,8 @@ impl Compositor {
         let lattice = Lattice::new(reference, &ring, &Mesh::delaunay(&anchored)?, RING_SCALE);
         let all: Vec<Vec2> = anchored.iter().chain(lattice.points()).copied().collect();
         let mesh = Mesh::delaunay(&all)?;
+        // The warp's vector loop is timed once a process: here, not in a frame.
+        super::warp::bilinear::vector_loop();
         Ok(Compositor {
             mesh,
             n_face: reference.len(),

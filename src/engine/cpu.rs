@@ -17,6 +17,20 @@ pub fn portable_forced() -> bool {
     })
 }
 
+/// The variable that chooses the warp's vector loop: `1` (or `true`, `yes`) the gather
+/// one, `0` (or `false`, `no`) the row one; unset, the faster on a timed warp.
+pub const GATHER_VAR: &str = "FACECOMPOSE_GATHER";
+
+/// What `FACECOMPOSE_GATHER` asks of the warp's vector loop, if anything.
+pub fn gather_forced() -> Option<bool> {
+    let v = std::env::var(GATHER_VAR).ok()?;
+    match v.trim().to_ascii_lowercase().as_str() {
+        "1" | "true" | "yes" => Some(true),
+        "0" | "false" | "no" => Some(false),
+        _ => None,
+    }
+}
+
 /// Whether the AVX2 loops run: the CPU has AVX2 and the portable ones are not forced.
 #[inline]
 pub fn avx2() -> bool {

@@ -36,6 +36,108 @@ pub struct Span {
     pub out_stride: usize,
 }
 
+/// The loops a span can take. `PORTABLE` runs everywhere. On x86-64 with AVX2,
+/// `ROWS` picks a group's neighbours out of two row loads where its eight points lie
+/// on one source row and reads them lane by lane where they do not, and `GATHER` reads
+/// every group's neighbours with gather instructions: no branch on the points, but
+/// gathers are slow on some CPUs, so [`vector_loop`] times the two once. All three
+/// write the same bytes.
+pub const PORTABLE: u8 = 0;
+pub const ROWS: u8 = 1;
+pub const GATHER: u8 = 2;
+
+/// The vector loop spans take on this machine: `GATHER` or `ROWS`, whichever
+/// [`time_vector_loops`] measured faster (or `FACECOMPOSE_GATHER` chose), `PORTABLE`
+/// without AVX2. Measured once a process, a few milliseconds; the compositor asks for
+/// it when it is made so that no frame waits on it.
+pub fn vector_loop() -> u8 {
+    static CHOSEN: std::sync::OnceLock<u8> = std::sync::OnceLock::new();
+    *CHOSEN.get_or_init(|| {
+        if !crate::engine::cpu::avx2() {
+            return PORTABLE;
+        }
+        let gather = crate::engine::cpu::gather_forced().unwrap_or_else(|| {
+            let (rows, gather) = time_vector_loops();
+            gather < rows
+        });
+        if gather { GATHER } else { ROWS }
+    })
+}
+
+/// The time the `ROWS` and the `GATHER` loop take on one synthetic warp, the least of
+/// several alternating rounds: luma and four-byte pixels, spans of 5 to 45 pixels (a
+/// triangle's rows) of a map turned by up to ±0.2 rad and scaled by 1.02, so that
+/// some groups lie on one source row and others cross rows, as a face's warp has them.
+#[cfg(target_arch = "x86_64")]
+pub fn time_vector_loops() -> (std::time::Duration, std::time::Duration) {
+    use std::time::{Duration, Instant};
+    const SIDE: usize = 96;
+    let mut best = [[Duration::MAX; 2]; 2];
+    for (p, ps) in [1usize, 4].into_iter().enumerate() {
+        let stride = (SIDE + 1) * ps;
+        let data: Vec<u8> = (0..stride * (SIDE + 1) + PADDING)
+            .map(|i| (i.wrapping_mul(2654435761) >> 9) as u8)
+            .collect();
+        let region = Region {
+            data: &data,
+            width: SIDE,
+            height: SIDE,
+            stride,
+            pixel_stride: ps,
+        };
+        let spans: Vec<Span> = (0..240)
+            .map(|r| {
+                let angle = ((r % 9) as f32 - 4.0) * 0.05;
+                let (sin, cos) = angle.sin_cos();
+                let fix = |v: f32| (v * 65536.0) as i64;
+                Span {
+                    x: fix(4.3 + (r % 5) as f32 * 7.1),
+                    y: fix(16.0 + (r % 64) as f32 + 0.37),
+                    dx: fix(1.02 * cos),
+                    dy: fix(1.02 * sin),
+                    count: 5 + r * 7 % 41,
+                    out_stride: ps,
+                }
+            })
+            .collect();
+        let mut row = vec![0u8; 48 * ps];
+        for _ in 0..15 {
+            for (k, best) in best[p].iter_mut().enumerate() {
+                let start = Instant::now();
+                for span in &spans {
+                    // SAFETY: AVX2 is present (the caller asked `cpu::avx2`), the region
+                    // suits the vector loop (96 pixels a side, padded), and each span's
+                    // ends lie inside it and its row.
+                    unsafe {
+                        if ps == 1 {
+                            match k {
+                                0 => avx2::blend_span_avx2::<1, ROWS>(&region, &mut row, [0], span),
+                                _ => {
+                                    avx2::blend_span_avx2::<1, GATHER>(&region, &mut row, [0], span)
+                                }
+                            }
+                        } else {
+                            let o = [0, 1, 2];
+                            match k {
+                                0 => avx2::blend_span_avx2::<3, ROWS>(&region, &mut row, o, span),
+                                _ => avx2::blend_span_avx2::<3, GATHER>(&region, &mut row, o, span),
+                            }
+                        }
+                    }
+                }
+                std::hint::black_box(&mut row);
+                *best = (*best).min(start.elapsed());
+            }
+        }
+    }
+    (best[0][0] + best[1][0], best[0][1] + best[1][1])
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+pub fn time_vector_loops() -> (std::time::Duration, std::time::Duration) {
+    (std::time::Duration::ZERO, std::time::Duration::ZERO)
+}
+
 /// Whether spans over `region` take the vector loop on this machine.
 pub fn vector_usable(region: &Region) -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -55,17 +157,17 @@ pub fn vector_usable(region: &Region) -> bool {
 /// not, rather than reading outside). The warp calls the kernels directly; this is
 /// what the tests hold them to.
 #[cfg(test)]
-pub fn blend_span<const N: usize>(
+pub fn blend_span<const N: usize, const LOOP: u8>(
     region: &Region,
     row: &mut [u8],
     offsets: [usize; N],
     span: &Span,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if vector_usable(region) && span_inside(region, row.len(), &offsets, span) {
+    if LOOP != PORTABLE && vector_usable(region) && span_inside(region, row.len(), &offsets, span) {
         // SAFETY: AVX2 is present, the region suits the vector loop and every point of
         // the span lies inside it (its two ends do, the rest lie between them).
-        unsafe { avx2::blend_span_avx2(region, row, offsets, span) };
+        unsafe { avx2::blend_span_avx2::<N, LOOP>(region, row, offsets, span) };
         return;
     }
     blend_span_portable(region, row, offsets, span);
@@ -95,23 +197,23 @@ fn span_inside(region: &Region, row_len: usize, offsets: &[usize], span: &Span) 
         && written.is_some_and(|w| w < row_len)
 }
 
-/// As [`blend_span`], the loop chosen by `VECTOR`, for callers that check
-/// [`vector_usable`] once for many spans and compile themselves for AVX2.
+/// As [`blend_span`], the loop `LOOP`, for callers that check [`vector_usable`] once
+/// for many spans and compile themselves for AVX2.
 ///
 /// # Safety
-/// With `VECTOR`, [`vector_usable`] must hold for `region`, and the caller must be
-/// compiled with AVX2 enabled (it inlines the vector loop).
+/// With a vector `LOOP`, [`vector_usable`] must hold for `region`, and the caller must
+/// be compiled with AVX2 enabled (it inlines the vector loop).
 #[inline(always)]
-pub unsafe fn blend_span_with<const N: usize, const VECTOR: bool>(
+pub unsafe fn blend_span_with<const N: usize, const LOOP: u8>(
     region: &Region,
     row: &mut [u8],
     offsets: [usize; N],
     span: &Span,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if VECTOR {
+    if LOOP != PORTABLE {
         // SAFETY: as the caller promised.
-        unsafe { avx2::blend_span(region, row, offsets, span) };
+        unsafe { avx2::blend_span::<N, LOOP>(region, row, offsets, span) };
         return;
     }
     blend_span_portable(region, row, offsets, span);
@@ -185,7 +287,7 @@ fn lerp2(p00: i32, p10: i32, p01: i32, p11: i32, fx: i32, fy: i32) -> i32 {
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::{FRAC_BITS, PADDING, Region, Span};
+    use super::{FRAC_BITS, GATHER, PADDING, Region, Span};
 
     /// Whether the region's layout suits the vector loop: four-byte reads at a
     /// sample's neighbours reach every channel of a pixel of at most four bytes, and
@@ -203,26 +305,26 @@ mod avx2 {
     ///
     /// # Safety
     /// As [`blend_span`].
-    #[cfg(test)]
     #[target_feature(enable = "avx2")]
-    pub unsafe fn blend_span_avx2<const N: usize>(
+    pub unsafe fn blend_span_avx2<const N: usize, const LOOP: u8>(
         region: &Region,
         row: &mut [u8],
         offsets: [usize; N],
         span: &Span,
     ) {
-        unsafe { blend_span(region, row, offsets, span) }
+        unsafe { blend_span::<N, LOOP>(region, row, offsets, span) }
     }
 
-    /// The whole span, eight pixels at a time, with [`super::blend`]'s integers; a span
-    /// longer than eight ends with its last eight pixels, one shorter is one group that
-    /// repeats its last point in the spare lanes and writes only its own pixels.
+    /// The whole span, eight pixels at a time, with [`super::blend`]'s integers, the
+    /// neighbours read as `LOOP` says; a span longer than eight ends with its last eight
+    /// pixels, one shorter is one group that repeats its last point in the spare lanes
+    /// and writes only its own pixels.
     ///
     /// # Safety
     /// AVX2 must be present, the caller compiled for it, and [`usable`] must hold for
     /// `region`; every point of the span must lie inside the region.
     #[inline(always)]
-    pub unsafe fn blend_span<const N: usize>(
+    pub unsafe fn blend_span<const N: usize, const LOOP: u8>(
         region: &Region,
         row: &mut [u8],
         offsets: [usize; N],
@@ -247,7 +349,7 @@ mod avx2 {
             if count < 8 {
                 // One partial group: the lanes past the last point repeat it.
                 let (vx, vy) = points(span, 0, count as i32 - 1);
-                blend8(
+                blend8::<N, LOOP>(
                     region,
                     row,
                     offsets,
@@ -265,7 +367,7 @@ mod avx2 {
             let full = count / 8;
             for c in 0..full {
                 let e = ends(c * 8, c * 8 + 7);
-                blend8(region, row, offsets, out, c * 8, 8, vx, vy, e);
+                blend8::<N, LOOP>(region, row, offsets, out, c * 8, 8, vx, vy, e);
                 vx = _mm256_add_epi32(vx, step_x);
                 vy = _mm256_add_epi32(vy, step_y);
             }
@@ -274,7 +376,7 @@ mod avx2 {
                 // give the same bytes, and every store is whole.
                 let first = count - 8;
                 let (vx, vy) = points(span, first as i32, count as i32 - 1);
-                blend8(
+                blend8::<N, LOOP>(
                     region,
                     row,
                     offsets,
@@ -324,7 +426,7 @@ mod avx2 {
     /// the last of the points (x, y, x, y): the points lie on the segment between.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn blend8<const N: usize>(
+    unsafe fn blend8<const N: usize, const LOOP: u8>(
         region: &Region,
         row: &mut [u8],
         offsets: [usize; N],
@@ -355,8 +457,26 @@ mod avx2 {
             );
             let wy = _mm256_slli_epi32::<8>(fy);
             let (lo, hi) = (ends[0].min(ends[2]) >> 16, ends[0].max(ends[2]) >> 16);
-            let (g00, g01, g10, g11) = if ps == 1 && ends[1] >> 16 == ends[3] >> 16 && hi - lo <= 14
-            {
+            let (g00, g01, g10, g11) = if LOOP == GATHER {
+                // Four bytes from each of the sample's top-left and bottom-left pixels
+                // (and, for wide pixels, from their right neighbours), gathered.
+                let i = _mm256_add_epi32(
+                    _mm256_mullo_epi32(iy, _mm256_set1_epi32(stride as i32)),
+                    _mm256_mullo_epi32(ix, _mm256_set1_epi32(ps as i32)),
+                );
+                let g00 = _mm256_i32gather_epi32::<1>(base as *const i32, i);
+                let g01 = _mm256_i32gather_epi32::<1>(base.add(stride) as *const i32, i);
+                if pair {
+                    (g00, g01, g00, g01)
+                } else {
+                    (
+                        g00,
+                        g01,
+                        _mm256_i32gather_epi32::<1>(base.add(ps) as *const i32, i),
+                        _mm256_i32gather_epi32::<1>(base.add(stride + ps) as *const i32, i),
+                    )
+                }
+            } else if ps == 1 && ends[1] >> 16 == ends[3] >> 16 && hi - lo <= 14 {
                 // One source row pair and at most sixteen bytes of each (the usual case,
                 // the warp being near the identity): two loads and a byte shuffle, each
                 // lane's two bytes picked by its offset from the leftmost.
@@ -648,14 +768,38 @@ mod tests {
             assert!(!span_inside(&region, 8, &[0], &span));
             let mut row = vec![0u8; 8];
             let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                blend_span::<1>(&region, &mut row, [0], &span)
+                blend_span::<1, ROWS>(&region, &mut row, [0], &span)
+            }));
+            assert!(run.is_err(), "a span outside the region stops");
+            let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                blend_span::<1, GATHER>(&region, &mut row, [0], &span)
             }));
             assert!(run.is_err(), "a span outside the region stops");
         }
     }
 
-    /// The vector loop (where the machine has it) writes the portable loop's bytes, for
-    /// every pixel layout the element uses and spans in every direction.
+    /// The loop the warp takes is a vector one exactly where the machine has AVX2, and
+    /// `FACECOMPOSE_GATHER` chooses which.
+    #[test]
+    fn the_warp_takes_a_vector_loop_where_the_machine_has_one() {
+        let chosen = vector_loop();
+        let (rows, gather) = time_vector_loops();
+        eprintln!("warp loop {chosen} (1 rows, 2 gather): rows {rows:?}, gather {gather:?}");
+        if !crate::engine::cpu::avx2() {
+            assert_eq!(chosen, PORTABLE);
+            return;
+        }
+        assert!(chosen == ROWS || chosen == GATHER);
+        assert!(rows > std::time::Duration::ZERO && gather > std::time::Duration::ZERO);
+        match crate::engine::cpu::gather_forced() {
+            Some(true) => assert_eq!(chosen, GATHER),
+            Some(false) => assert_eq!(chosen, ROWS),
+            None => {}
+        }
+    }
+
+    /// Both vector loops (where the machine has them) write the portable loop's bytes,
+    /// for every pixel layout the element uses and spans in every direction.
     #[test]
     fn every_span_writes_the_portable_loops_bytes() {
         eprintln!("bilinear spans: {}", crate::engine::cpu::loops());
@@ -686,6 +830,13 @@ mod tests {
                 (m(w) / 4, m(h) / 4 + 60000, 50000, 3000, 24),
                 (m(w) / 2, m(h) / 2 + 4000, -40000, -2500, 19),
                 (m(w) / 3, m(h) / 3 + 30000, 70000, 9000, 8),
+                // Groups whose points cross two to five source rows.
+                (m(w) / 4, m(h) / 4 + 50000, 60000, 20000, 27),
+                (m(w) / 5, m(h) / 5, 50000, 30000, 16),
+                (m(w) / 2, m(h) - 1, -30000, -25000, 21),
+                (m(w) / 3, m(h) - 2 * 65536 - 1000, 30000, 12000, 11),
+                (m(w) / 6, m(h) / 6 + 1000, 65536, 40000, 14),
+                (m(w) / 2, m(h) / 2, 20000, 60000, 11),
             ];
             for (x, y, dx, dy, count) in spans {
                 let span = Span {
@@ -705,13 +856,25 @@ mod tests {
                 };
                 for offsets in layouts {
                     let before: Vec<u8> = (0..count * ps).map(|i| (i * 37 % 256) as u8).collect();
-                    let mut fast = before.clone();
+                    let (mut rows, mut gather) = (before.clone(), before.clone());
                     let mut portable = before.clone();
                     match offsets[..] {
-                        [a] => blend_span::<1>(&region, &mut fast, [a], &span),
-                        [a, b] => blend_span::<2>(&region, &mut fast, [a, b], &span),
-                        [a, b, c] => blend_span::<3>(&region, &mut fast, [a, b, c], &span),
-                        [a, b, c, d] => blend_span::<4>(&region, &mut fast, [a, b, c, d], &span),
+                        [a] => {
+                            blend_span::<1, ROWS>(&region, &mut rows, [a], &span);
+                            blend_span::<1, GATHER>(&region, &mut gather, [a], &span);
+                        }
+                        [a, b] => {
+                            blend_span::<2, ROWS>(&region, &mut rows, [a, b], &span);
+                            blend_span::<2, GATHER>(&region, &mut gather, [a, b], &span);
+                        }
+                        [a, b, c] => {
+                            blend_span::<3, ROWS>(&region, &mut rows, [a, b, c], &span);
+                            blend_span::<3, GATHER>(&region, &mut gather, [a, b, c], &span);
+                        }
+                        [a, b, c, d] => {
+                            blend_span::<4, ROWS>(&region, &mut rows, [a, b, c, d], &span);
+                            blend_span::<4, GATHER>(&region, &mut gather, [a, b, c, d], &span);
+                        }
                         _ => unreachable!(),
                     }
                     for k in 0..count {
@@ -721,10 +884,13 @@ mod tests {
                             blend::<1>(&region, &mut portable, k * ps, [off], cx, cy, ps, stride);
                         }
                     }
-                    assert_eq!(
-                        fast, portable,
-                        "pixel stride {ps}, channels {offsets:?}, span {x} {y} {dx} {dy}"
-                    );
+                    for (name, fast) in [("rows", rows), ("gather", gather)] {
+                        assert_eq!(
+                            fast, portable,
+                            "{name} loop, pixel stride {ps}, channels {offsets:?}, \
+                             span {x} {y} {dx} {dy}"
+                        );
+                    }
                 }
             }
         }

@@ -8,7 +8,10 @@
 use glam::Vec2;
 
 use super::Plane;
-use super::bilinear::{PADDING, Region, Span, blend, blend_span_with, vector_usable};
+use super::bilinear::{
+    GATHER, PADDING, PORTABLE, ROWS, Region, Span, blend, blend_span_with, vector_loop,
+    vector_usable,
+};
 use crate::engine::mesh::signed_area2;
 use crate::engine::parallel;
 
@@ -170,29 +173,36 @@ fn warp_plane<const N: usize>(
     #[cfg(target_arch = "x86_64")]
     if job.regions.iter().all(vector_usable) {
         // SAFETY: AVX2 is present and the regions suit the vector loop.
-        unsafe { warp_plane_avx2::<N>(job, out, outs, offsets) };
+        unsafe {
+            match vector_loop() {
+                GATHER => warp_plane_avx2::<N, GATHER>(job, out, outs, offsets),
+                _ => warp_plane_avx2::<N, ROWS>(job, out, outs, offsets),
+            }
+        };
         return;
     }
     // SAFETY: the portable loop has no precondition.
-    unsafe { warp_triangles::<N, false>(job, out, outs, offsets) };
+    unsafe { warp_triangles::<N, PORTABLE>(job, out, outs, offsets) };
 }
 
+/// # Safety
+/// As [`blend_span_with`] for a vector `LOOP`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn warp_plane_avx2<const N: usize>(
+unsafe fn warp_plane_avx2<const N: usize, const LOOP: u8>(
     job: &Job,
     out: &PlaneRows,
     outs: &mut [&mut [u8]],
     offsets: [usize; N],
 ) {
     // SAFETY: compiled for AVX2; the caller checked the regions.
-    unsafe { warp_triangles::<N, true>(job, out, outs, offsets) };
+    unsafe { warp_triangles::<N, LOOP>(job, out, outs, offsets) };
 }
 
 /// # Safety
-/// As [`blend_span_with`] for `VECTOR`.
+/// As [`blend_span_with`] for `LOOP`.
 #[inline(always)]
-unsafe fn warp_triangles<const N: usize, const VECTOR: bool>(
+unsafe fn warp_triangles<const N: usize, const LOOP: u8>(
     job: &Job,
     out: &PlaneRows,
     outs: &mut [&mut [u8]],
@@ -205,7 +215,7 @@ unsafe fn warp_triangles<const N: usize, const VECTOR: bool>(
             continue;
         }
         // SAFETY: passed on.
-        unsafe { warp_triangle::<N, VECTOR>(job.regions, out, outs, offsets, s, d) };
+        unsafe { warp_triangle::<N, LOOP>(job.regions, out, outs, offsets, s, d) };
     }
 }
 
@@ -224,9 +234,9 @@ struct PlaneRows {
 /// (the map is affine on a triangle), fixed-point weights.
 ///
 /// # Safety
-/// As [`blend_span_with`] for `VECTOR`.
+/// As [`blend_span_with`] for `LOOP`.
 #[inline(always)]
-unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
+unsafe fn warp_triangle<const N: usize, const LOOP: u8>(
     regions: &[Region],
     out: &PlaneRows,
     outs: &mut [&mut [u8]],
@@ -252,8 +262,9 @@ unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
     let maxx = (region.width - 1) as f32;
     let maxy = (region.height - 1) as f32;
     // Rounding: one instruction where compiled for AVX2 (SSE4.1), else without libm.
-    let ceil = |v: f32| if VECTOR { v.ceil() } else { ceil(v) };
-    let floor = |v: f32| if VECTOR { v.floor() } else { floor(v) };
+    let vector = LOOP != PORTABLE;
+    let ceil = |v: f32| if vector { v.ceil() } else { ceil(v) };
+    let floor = |v: f32| if vector { v.floor() } else { floor(v) };
     // The corners from top to bottom; the long edge v0 → v2 bounds every row on one
     // side, v0 → v1 and then v1 → v2 on the other. Each edge's x(y) is taken from its
     // upper end, so that neighbouring triangles agree on their shared edge.
@@ -333,7 +344,7 @@ unsafe fn warp_triangle<const N: usize, const VECTOR: bool>(
                 for (region, data) in regions.iter().zip(outs.iter_mut()) {
                     // SAFETY: passed on; both ends, so every point, lie inside the region.
                     unsafe {
-                        blend_span_with::<N, VECTOR>(region, &mut data[start..end], offsets, &span)
+                        blend_span_with::<N, LOOP>(region, &mut data[start..end], offsets, &span)
                     };
                 }
             } else {
