@@ -16,7 +16,7 @@ use nalgebra::{DMatrix, DVector};
 use super::image::{ImageView, octave_for_ratio};
 use super::mesh::Mesh;
 use super::model::{Aam, AppearanceLevel, level_scale};
-use super::pca::orthonormalize;
+use super::pca::extend_orthonormal;
 use super::shape::Similarity;
 use super::warp::frame::ReferenceFrame;
 use super::warp::sampling::TriangleRuns;
@@ -192,23 +192,47 @@ struct Columns16 {
 
 impl Columns16 {
     fn new(m: &DMatrix<f32>) -> Columns16 {
-        let mut data = Vec::with_capacity(m.len());
+        let rows = m.nrows();
+        let mut data = vec![0i16; m.len()];
         let mut scale = Vec::with_capacity(m.ncols());
-        for c in m.column_iter() {
-            let max = c.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+        // (Slices and lane-wise maxima, so that both loops vectorize: the matrices
+        // are a few million entries, made for each fitter at start-up.)
+        for (c, out) in m
+            .as_slice()
+            .chunks_exact(rows.max(1))
+            .zip(data.chunks_exact_mut(rows.max(1)))
+        {
+            let mut lanes = [0.0f32; 8];
+            let chunks = c.chunks_exact(8);
+            let tail = chunks
+                .remainder()
+                .iter()
+                .fold(0.0f32, |a, v| a.max(v.abs()));
+            for x in chunks {
+                for k in 0..8 {
+                    let v = x[k].abs();
+                    lanes[k] = if v > lanes[k] { v } else { lanes[k] };
+                }
+            }
+            let max = lanes.iter().fold(tail, |a, &v| a.max(v));
             let s = if max > 0.0 {
                 max / i16::MAX as f32
             } else {
                 1.0
             };
-            data.extend(c.iter().map(|v| (v / s).round() as i16));
+            // Rounded to nearest (ties to even) by adding and taking away 1.5 · 2²³,
+            // exact below 2²²: `round` is a libm call a value where the target has no
+            // rounding instruction.
+            const ROUND: f32 = 12_582_912.0;
+            let inv = 1.0 / s;
+            for (o, v) in out.iter_mut().zip(c) {
+                *o = ((v * inv + ROUND) - ROUND) as i16;
+            }
             scale.push(s);
         }
-        Columns16 {
-            rows: m.nrows(),
-            data,
-            scale,
-        }
+        // (A matrix without rows has no chunks: its columns are scaled by one.)
+        scale.resize(m.ncols(), 1.0);
+        Columns16 { rows, data, scale }
     }
 
     fn ncols(&self) -> usize {
@@ -320,19 +344,16 @@ impl FitLevel {
                 sd[(i, j)] = (grad[i][0] * dx + grad[i][1] * dy) * scale;
             }
         }
-        let mut cols: Vec<DVector<f64>> = level
-            .model
-            .basis
-            .column_iter()
-            .map(|c| DVector::from_iterator(p, order.iter().map(|&i| c[i] as f64)))
-            .collect();
-        cols.push(DVector::from_iterator(
-            p,
-            template.iter().map(|v| *v as f64),
-        ));
-        cols.push(DVector::from_element(p, 1.0));
-        let q = orthonormalize(&cols);
-        let projector = DMatrix::from_fn(p, q.len(), |i, j| q[j][i] as f32);
+        // The texture's eigen-vectors (in the frame's pixel order), then lighting: gain
+        // (the template) and bias (a constant), orthonormalized against them.
+        let basis = DMatrix::from_fn(p, level.model.basis.ncols(), |i, j| {
+            level.model.basis[(order[i], j)] as f64
+        });
+        let lighting = [
+            DVector::from_iterator(p, template.iter().map(|v| *v as f64)),
+            DVector::from_element(p, 1.0),
+        ];
+        let projector = extend_orthonormal(&basis, &lighting).map(|v| v as f32);
         // The pose phase projects out lighting only (gain and bias: the last two columns).
         let lighting = projector.columns(projector.ncols() - 2, 2).into_owned();
         let sd_pose = sd.columns(0, 4).into_owned();
@@ -343,8 +364,11 @@ impl FitLevel {
             .try_inverse()
             .unwrap_or_else(|| DMatrix::zeros(4, 4))
             .map(|v| v as f32);
-        let sd = &sd - &projector * projector.tr_mul(&sd);
-        let mut h = sd.map(|v| v as f64).tr_mul(&sd.map(|v| v as f64));
+        // (Transposed products: the product kernel, four times faster than `tr_mul`'s
+        // dot per entry on these tall matrices.)
+        let sd = &sd - &projector * (projector.transpose() * &sd);
+        let sd64 = sd.map(|v| v as f64);
+        let mut h = sd64.transpose() * &sd64;
         let prior = prior_weights(eigenvalues);
         for (j, w) in prior.iter().enumerate() {
             h[(4 + j, 4 + j)] += *w as f64;

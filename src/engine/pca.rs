@@ -115,25 +115,25 @@ pub fn pca(samples: &DMatrix<f64>, variance: f64, max_components: usize) -> PcaR
     }
 }
 
-/// Gram–Schmidt (applied twice for stability): orthonormalize `columns` in order,
-/// dropping any that is numerically in the span of those before it.
-pub fn orthonormalize(columns: &[DVector<f64>]) -> Vec<DVector<f64>> {
-    let mut out: Vec<DVector<f64>> = Vec::new();
+/// `basis` (orthonormal columns) with `columns` appended, each orthonormalized against
+/// the basis and the columns before it by Gram–Schmidt (applied twice for stability);
+/// one numerically in their span is dropped. The basis is taken as it is: the bundle
+/// loader checks its orthonormality, so only the new columns cost anything (a product
+/// with the basis each, not the basis against itself).
+pub fn extend_orthonormal(basis: &DMatrix<f64>, columns: &[DVector<f64>]) -> DMatrix<f64> {
+    let mut out = basis.clone();
     for c in columns {
         let mut v = c.clone();
         for _ in 0..2 {
-            for o in &out {
-                let d = o.dot(&v);
-                // v −= o·d, element by element in place (the same arithmetic as the
-                // vector expression, without a temporary a step).
-                for (v, o) in v.as_mut_slice().iter_mut().zip(o.as_slice()) {
-                    *v -= o * d;
-                }
-            }
+            // v −= Q (Qᵀ v), with the columns accepted so far.
+            let d = out.tr_mul(&v);
+            v.gemv(-1.0, &out, &d, 1.0);
         }
         let norm = v.norm();
         if norm > 1e-8 * c.norm().max(1e-30) && norm > 1e-12 {
-            out.push(v / norm);
+            let k = out.ncols();
+            out = out.insert_column(k, 0.0);
+            out.set_column(k, &(v / norm));
         }
     }
     out
@@ -142,7 +142,9 @@ pub fn orthonormalize(columns: &[DVector<f64>]) -> Vec<DVector<f64>> {
 /// Largest deviation of `BᵀB` from the identity.
 pub fn orthonormality_error(basis: &DMatrix<f32>) -> f32 {
     let b = basis.map(|v| v as f64);
-    let g = b.tr_mul(&b);
+    // (The product kernel, not `tr_mul`'s dot per entry: four times faster on a
+    // texture basis, which makes this check a visible part of loading a bundle.)
+    let g = b.transpose() * &b;
     let mut worst = 0.0f64;
     for i in 0..g.nrows() {
         for j in 0..g.ncols() {
@@ -210,5 +212,35 @@ mod tests {
         for (a, b) in r.eigenvalues.iter().zip(ev) {
             assert!((*a as f64 - b).abs() < 1e-4 * b.max(1.0));
         }
+    }
+    /// New columns come out orthonormal to the basis and to each other, the basis
+    /// unchanged, and a column in their span dropped; from an empty basis the result
+    /// spans the columns given.
+    #[test]
+    fn extending_an_orthonormal_basis_keeps_it_and_orthonormalizes_the_rest() {
+        // Pseudo-random columns of 12 entries.
+        let x = DMatrix::from_fn(12, 7, |i, j| {
+            ((i * 7919 + j * 104_729) % 1009) as f64 / 1009.0 - 0.5
+        });
+        let (d, n) = (x.nrows(), 5);
+        let cols: Vec<DVector<f64>> = (0..n).map(|j| x.column(j).into_owned()).collect();
+        let q = extend_orthonormal(&DMatrix::zeros(d, 0), &cols);
+        assert_eq!(q.ncols(), n);
+        assert!(orthonormality_error(&q.map(|v| v as f32)) < 1e-6);
+        // Each column lies in the span: Q Qᵀ c = c.
+        for c in &cols {
+            assert!((&q * q.tr_mul(c) - c).norm() < 1e-9 * c.norm());
+        }
+        let basis = q.columns(0, 3).into_owned();
+        let extra = [
+            x.column(n).into_owned(),
+            // In the span of the basis and the column before: dropped.
+            basis.column(1) * 2.0 - x.column(n) * 0.5,
+            x.column(n + 1).into_owned(),
+        ];
+        let e = extend_orthonormal(&basis, &extra);
+        assert_eq!(e.ncols(), 5);
+        assert_eq!(e.columns(0, 3), basis.columns(0, 3));
+        assert!(orthonormality_error(&e.map(|v| v as f32)) < 1e-6);
     }
 }

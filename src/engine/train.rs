@@ -14,7 +14,7 @@ use super::mesh::{Mesh, MeshError};
 use super::model::{
     Aam, AppearanceLevel, Bundle, ComponentAsm, GENERIC, Identity, ShapeModel, level_scale,
 };
-use super::pca::{LinearModel, orthonormalize, pca};
+use super::pca::{LinearModel, extend_orthonormal, pca};
 use super::regress::{RegressionOptions, RegressionReport, RegressionSample, ShapeRegressor};
 use super::scheme::{Component, Scheme};
 use super::shape::{Similarity, procrustes, to_vector};
@@ -304,9 +304,13 @@ fn shape_model(aligned: &[Vec<Vec2>], o: &TrainOptions) -> (ShapeModel, f64) {
             .column_iter()
             .map(|c| c.map(|v| v as f64).into_owned()),
     );
-    let ortho = orthonormalize(&all);
-    let similarity = f32_matrix(&ortho[..4], 2 * l);
-    let shape_cols = &ortho[4..];
+    let ortho = extend_orthonormal(&DMatrix::zeros(2 * l, 0), &all);
+    let similarity = ortho.columns(0, 4).map(|v| v as f32);
+    let shape_cols: Vec<DVector<f64>> = ortho
+        .column_iter()
+        .skip(4)
+        .map(|c| c.into_owned())
+        .collect();
     let n = aligned.len().max(2) as f64;
     let eigenvalues = shape_cols
         .iter()
@@ -322,7 +326,7 @@ fn shape_model(aligned: &[Vec<Vec2>], o: &TrainOptions) -> (ShapeModel, f64) {
         ShapeModel {
             pdm: LinearModel {
                 mean: r.model.mean.clone(),
-                basis: f32_matrix(shape_cols, 2 * l),
+                basis: f32_matrix(&shape_cols, 2 * l),
                 eigenvalues,
             },
             similarity,
