@@ -117,9 +117,12 @@ fn bench(c: &mut Criterion) {
     group.measurement_time(Duration::from_secs(5));
     for (w, h) in [(640, 480), (1280, 720), (1920, 1080)] {
         for format in ["I420", "RGBx"] {
+            // Square pixels, the 5:4 picture letterboxed: without them the scaler keeps
+            // its shape with a 45:64 pixel aspect at 16:9 sizes, and every face is 42 %
+            // wider than it is (a face no camera gives; a person's own AAM loses it).
             let (caps, frames) = common::decode(
                 &video,
-                &format!("format={format},width={w},height={h}"),
+                &format!("format={format},width={w},height={h},pixel-aspect-ratio=1/1"),
                 0,
                 100,
             );

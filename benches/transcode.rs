@@ -14,6 +14,7 @@ use std::time::Instant;
 use gst::prelude::*;
 
 /// One transcode's wall time; `element`: the element and its properties, or empty.
+/// The picture is scaled with square pixels (letterboxed), as a camera's faces are.
 fn run(video: &std::path::Path, element: &str, (width, height): (u32, u32)) -> f64 {
     let element = if element.is_empty() {
         String::new()
@@ -22,7 +23,8 @@ fn run(video: &std::path::Path, element: &str, (width, height): (u32, u32)) -> f
     };
     let pipeline = gst::parse::launch(&format!(
         "filesrc location=\"{}\" ! decodebin ! videoconvert ! videoscale ! \
-         video/x-raw,format=I420,width={width},height={height} ! identity eos-after=300 ! {element}\
+         video/x-raw,format=I420,width={width},height={height},pixel-aspect-ratio=1/1 ! \
+         identity eos-after=300 ! {element}\
          x264enc speed-preset=veryfast ! mp4mux ! fakesink",
         video.display()
     ))
