@@ -207,15 +207,33 @@ const SCORE_ONLY: FitOptions = FitOptions {
 /// The largest number of pyramid octaves kept.
 const OCTAVES: usize = 6;
 
-/// The region around a tracked shape that a fit (and the regressor) may read: its
-/// bounding box grown by 3/4 of its larger side on each side, clamped to the frame;
-/// `(x0, y0, x1, y1)`, the whole frame for an empty shape.
+/// The crop around a tracked shape that a drift check's detection searches: its
+/// bounding box grown by 3/4 of its larger side on each side (the face some 2/5 of the
+/// crop), clamped to the frame; `(x0, y0, x1, y1)`, the whole frame for an empty shape.
 pub fn face_region(shape: &[Vec2], width: usize, height: usize) -> (usize, usize, usize, usize) {
+    grown_box(shape, width, height, 0.75)
+}
+
+/// The region around a tracked shape that the next frame's fit and regressor read: its
+/// bounding box grown by 2/5 of its larger side on each side (the regressor's features
+/// lie in the box of the shape it starts from, and a face moves less than that in a
+/// frame), clamped to the frame; the whole frame for an empty shape.
+pub fn fit_region(shape: &[Vec2], width: usize, height: usize) -> (usize, usize, usize, usize) {
+    grown_box(shape, width, height, 0.4)
+}
+
+/// `shape`'s bounding box grown by `margin` of its larger side on each side.
+fn grown_box(
+    shape: &[Vec2],
+    width: usize,
+    height: usize,
+    margin: f32,
+) -> (usize, usize, usize, usize) {
     if shape.is_empty() {
         return (0, 0, width, height);
     }
     let b = FaceBox::of_points(shape);
-    let m = 0.75 * b.width.max(b.height);
+    let m = margin * b.width.max(b.height);
     let clamp = |v: f32, max: usize| (v.max(0.0) as usize).min(max);
     (
         clamp(b.x - m, width),
@@ -456,11 +474,11 @@ impl Tracker {
     }
 
     /// Octave 0 is the frame itself; the others are kept between frames. While a face
-    /// is tracked only its [`face_region`] is reduced (the fit and the regressor read
+    /// is tracked only its [`fit_region`] is reduced (the fit and the regressor read
     /// nowhere else), unless `whole`; otherwise the whole frame.
     fn build_pyramid(&mut self, frame: &ImageView, whole: bool) {
         let (mut x0, mut y0, mut x1, mut y1) = if self.state == TrackState::Tracking && !whole {
-            face_region(&self.fit.shape, frame.width(), frame.height())
+            fit_region(&self.fit.shape, frame.width(), frame.height())
         } else {
             (0, 0, frame.width(), frame.height())
         };
@@ -815,5 +833,27 @@ impl Tracker {
             }
         }
         self.state
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The fit's region holds the shape's box with a margin and lies inside the drift
+    /// check's crop; both are clamped to the frame, and an empty shape has the frame.
+    #[test]
+    fn the_fit_region_holds_the_shape_inside_the_checks_crop() {
+        let shape = [Vec2::new(100.0, 80.0), Vec2::new(200.0, 230.0)];
+        let (w, h) = (640, 480);
+        let fit = fit_region(&shape, w, h);
+        let crop = face_region(&shape, w, h);
+        // The box is 100 × 150: margins of 60 and 112.5 pixels.
+        assert_eq!(fit, (40, 20, 261, 291));
+        assert_eq!(crop, (0, 0, 313, 343));
+        assert!(crop.0 <= fit.0 && crop.1 <= fit.1 && crop.2 >= fit.2 && crop.3 >= fit.3);
+        let corner = [Vec2::new(600.0, 440.0), Vec2::new(639.0, 479.0)];
+        assert_eq!(fit_region(&corner, w, h), (584, 424, 640, 480));
+        assert_eq!(fit_region(&[], w, h), (0, 0, w, h));
     }
 }

@@ -26,7 +26,7 @@ use crate::engine::model::{AUTO, Bundle};
 use crate::engine::parallel;
 use crate::engine::retarget::STRENGTH_RANGE;
 use crate::engine::scheme::Component;
-use crate::engine::track::{REDETECTION_INTERVAL, TrackState, face_region};
+use crate::engine::track::{REDETECTION_INTERVAL, TrackState, face_region, fit_region};
 use crate::engine::warp::Plane;
 
 static CAT: LazyLock<gst::DebugCategory> = LazyLock::new(|| {
@@ -1075,13 +1075,21 @@ fn process(
                 .last_request
                 .is_none_or(|t| time - t >= interval || time < t)
             && !state.detection.busy();
-        // While a face is tracked and no detection is due, only the luma around it is
-        // needed (the fitter samples nowhere else): RGB and UYVY frames convert that
-        // region only.
-        let region = if searching || due || state.luma.len() != width * height {
+        // While tracking, the drift check looks only around the faces (it compares
+        // each track with detections that overlap it); with room for more faces,
+        // every few checks look at the whole frame for new ones.
+        let look_for_new = state.faces.has_room() && state.checks % NEW_FACE_SEARCH_EVERY == 0;
+        let whole = searching || (due && look_for_new);
+        // While faces are tracked, only the luma around them is needed (the fitters
+        // sample nowhere else, a drift check's detection in its crop; an enrolment
+        // crop reaches further, but the AAM it trains reads only the face's mesh): RGB
+        // and UYVY frames convert that region only.
+        let region = if whole || state.luma.len() != width * height {
             (0, 0, width, height)
+        } else if due {
+            tracked_region(&state.faces, width, height, face_region)
         } else {
-            tracked_region(&state.faces, width, height)
+            tracked_region(&state.faces, width, height, fit_region)
         };
         let parallel = state.tuning.face.parallel;
         let view = match state.luma_source {
@@ -1143,12 +1151,7 @@ fn process(
             None
         };
         if due {
-            // While tracking, the drift check looks only around the faces (it compares
-            // each track with detections that overlap it); with room for more faces,
-            // every few checks look at the whole frame for new ones.
-            let look_for_new = state.faces.has_room() && state.checks % NEW_FACE_SEARCH_EVERY == 0;
-            let crop =
-                (!searching && !look_for_new).then(|| tracked_region(&state.faces, width, height));
+            let crop = (!whole).then(|| tracked_region(&state.faces, width, height, face_region));
             if state.detection.request(&view, crop, time) {
                 state.last_request = Some(time);
                 if !searching {
@@ -1218,11 +1221,19 @@ fn process(
     st
 }
 
-/// The box around every tracked face (where the fitters sample), `(x0, y0, x1, y1)`.
-fn tracked_region(faces: &Faces, width: usize, height: usize) -> (usize, usize, usize, usize) {
+/// A region of the frame, `(x0, y0, x1, y1)`.
+type PixelBox = (usize, usize, usize, usize);
+
+/// The box around every tracked face's `region` (the fitters' or the drift check's).
+fn tracked_region(
+    faces: &Faces,
+    width: usize,
+    height: usize,
+    region: fn(&[Vec2], usize, usize) -> PixelBox,
+) -> PixelBox {
     faces
         .tracked()
-        .map(|f| face_region(f.track.shape(), width, height))
+        .map(|f| region(f.track.shape(), width, height))
         .reduce(|a, b| (a.0.min(b.0), a.1.min(b.1), a.2.max(b.2), a.3.max(b.3)))
         .unwrap_or((0, 0, width, height))
 }
