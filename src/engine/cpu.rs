@@ -11,10 +11,22 @@ pub const PORTABLE_VAR: &str = "FACECOMPOSE_PORTABLE";
 /// Whether `FACECOMPOSE_PORTABLE` asks for the portable loops (read once).
 pub fn portable_forced() -> bool {
     static FORCED: OnceLock<bool> = OnceLock::new();
-    *FORCED.get_or_init(|| {
-        std::env::var(PORTABLE_VAR)
-            .is_ok_and(|v| matches!(v.trim().to_ascii_lowercase().as_str(), "1" | "true" | "yes"))
-    })
+    *FORCED.get_or_init(|| flag(PORTABLE_VAR) == Some(true))
+}
+
+/// A yes/no variable: `1`, `true` or `yes`; `0`, `false` or `no`; else (or unset)
+/// `None`.
+fn flag(name: &str) -> Option<bool> {
+    match std::env::var(name)
+        .ok()?
+        .trim()
+        .to_ascii_lowercase()
+        .as_str()
+    {
+        "1" | "true" | "yes" => Some(true),
+        "0" | "false" | "no" => Some(false),
+        _ => None,
+    }
 }
 
 /// The variable that chooses the warp's vector loop: `1` (or `true`, `yes`) the gather
@@ -23,12 +35,7 @@ pub const GATHER_VAR: &str = "FACECOMPOSE_GATHER";
 
 /// What `FACECOMPOSE_GATHER` asks of the warp's vector loop, if anything.
 pub fn gather_forced() -> Option<bool> {
-    let v = std::env::var(GATHER_VAR).ok()?;
-    match v.trim().to_ascii_lowercase().as_str() {
-        "1" | "true" | "yes" => Some(true),
-        "0" | "false" | "no" => Some(false),
-        _ => None,
-    }
+    flag(GATHER_VAR)
 }
 
 /// Whether the AVX2 loops run: the CPU has AVX2 and the portable ones are not forced.

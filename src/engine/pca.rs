@@ -117,9 +117,9 @@ pub fn pca(samples: &DMatrix<f64>, variance: f64, max_components: usize) -> PcaR
 
 /// `basis` (orthonormal columns) with `columns` appended, each orthonormalized against
 /// the basis and the columns before it by Gram–Schmidt (applied twice for stability);
-/// one numerically in their span is dropped. The basis is taken as it is: the bundle
-/// loader checks its orthonormality, so only the new columns cost anything (a product
-/// with the basis each, not the basis against itself).
+/// one numerically in their span is dropped. The basis is taken as it is (the fitter's
+/// comes from a bundle, whose loader checks it orthonormal), so only the new columns
+/// cost anything: a product with the basis each, not the basis against itself.
 pub fn extend_orthonormal(basis: &DMatrix<f64>, columns: &[DVector<f64>]) -> DMatrix<f64> {
     let mut out = basis.clone();
     for c in columns {
@@ -213,6 +213,7 @@ mod tests {
             assert!((*a as f64 - b).abs() < 1e-4 * b.max(1.0));
         }
     }
+
     /// New columns come out orthonormal to the basis and to each other, the basis
     /// unchanged, and a column in their span dropped; from an empty basis the result
     /// spans the columns given.

@@ -269,10 +269,6 @@ fn rows(vectors: &[Vec<f64>]) -> DMatrix<f64> {
     DMatrix::from_fn(vectors.len(), d, |i, j| vectors[i][j])
 }
 
-fn f32_matrix(columns: &[DVector<f64>], dim: usize) -> DMatrix<f32> {
-    DMatrix::from_fn(dim, columns.len(), |i, j| columns[j][i] as f32)
-}
-
 /// Matthews & Baker's similarity eigen-shapes of `mean`, orthonormalized, and the PDM's
 /// eigen-shapes orthonormalized against them (their eigenvalues re-estimated as the
 /// variance of the aligned shapes along each new direction).
@@ -306,18 +302,14 @@ fn shape_model(aligned: &[Vec<Vec2>], o: &TrainOptions) -> (ShapeModel, f64) {
     );
     let ortho = extend_orthonormal(&DMatrix::zeros(2 * l, 0), &all);
     let similarity = ortho.columns(0, 4).map(|v| v as f32);
-    let shape_cols: Vec<DVector<f64>> = ortho
-        .column_iter()
-        .skip(4)
-        .map(|c| c.into_owned())
-        .collect();
+    let shape_cols = ortho.columns(4, ortho.ncols() - 4);
     let n = aligned.len().max(2) as f64;
     let eigenvalues = shape_cols
-        .iter()
+        .column_iter()
         .map(|c| {
             let ss: f64 = x
                 .row_iter()
-                .map(|row| (row.transpose() - &mean).dot(c).powi(2))
+                .map(|row| (row.transpose() - &mean).dot(&c).powi(2))
                 .sum();
             (ss / (n - 1.0)) as f32
         })
@@ -326,7 +318,7 @@ fn shape_model(aligned: &[Vec<Vec2>], o: &TrainOptions) -> (ShapeModel, f64) {
         ShapeModel {
             pdm: LinearModel {
                 mean: r.model.mean.clone(),
-                basis: f32_matrix(&shape_cols, 2 * l),
+                basis: shape_cols.map(|v| v as f32),
                 eigenvalues,
             },
             similarity,

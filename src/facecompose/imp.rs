@@ -1080,16 +1080,16 @@ fn process(
         // every few checks look at the whole frame for new ones.
         let look_for_new = state.faces.has_room() && state.checks % NEW_FACE_SEARCH_EVERY == 0;
         let whole = searching || (due && look_for_new);
+        let crop =
+            (due && !whole).then(|| tracked_region(&state.faces, width, height, face_region));
         // While faces are tracked, only the luma around them is needed (the fitters
         // sample nowhere else, a drift check's detection in its crop; an enrolment
         // crop reaches further, but the AAM it trains reads only the face's mesh): RGB
         // and UYVY frames convert that region only.
         let region = if whole || state.luma.len() != width * height {
             (0, 0, width, height)
-        } else if due {
-            tracked_region(&state.faces, width, height, face_region)
         } else {
-            tracked_region(&state.faces, width, height, fit_region)
+            crop.unwrap_or_else(|| tracked_region(&state.faces, width, height, fit_region))
         };
         let parallel = state.tuning.face.parallel;
         let view = match state.luma_source {
@@ -1150,23 +1150,20 @@ fn process(
         } else {
             None
         };
-        if due {
-            let crop = (!whole).then(|| tracked_region(&state.faces, width, height, face_region));
-            if state.detection.request(&view, crop, time) {
-                state.last_request = Some(time);
-                if !searching {
-                    state.checks += 1;
-                }
-                if !live && searching {
-                    // Not live and no face: this frame waits for its own detection, so
-                    // that the face is changed from the first frame it is in.
-                    state.detection.wait();
-                    boxes = state.detection.take_result().map(|(b, _)| b).or(boxes);
-                } else if !live {
-                    // A check of faces tracked runs beside the next frames, as it does
-                    // live, and is taken a few frames on.
-                    state.collect_at = Some(state.frames + DEFERRED_CHECK_FRAMES);
-                }
+        if due && state.detection.request(&view, crop, time) {
+            state.last_request = Some(time);
+            if !searching {
+                state.checks += 1;
+            }
+            if !live && searching {
+                // Not live and no face: this frame waits for its own detection, so
+                // that the face is changed from the first frame it is in.
+                state.detection.wait();
+                boxes = state.detection.take_result().map(|(b, _)| b).or(boxes);
+            } else if !live {
+                // A check of faces tracked runs beside the next frames, as it does
+                // live, and is taken a few frames on.
+                state.collect_at = Some(state.frames + DEFERRED_CHECK_FRAMES);
             }
         }
         // What self-enrolment did is acted on already, posted by the caller.

@@ -414,6 +414,18 @@ mod avx2 {
         }
     }
 
+    /// Each lane's pixel (`ix`, `iy`) as a byte index into a region of rows `stride`
+    /// bytes apart and pixels `ps` bytes apart.
+    #[inline(always)]
+    unsafe fn byte_index(ix: __m256i, iy: __m256i, stride: usize, ps: usize) -> __m256i {
+        unsafe {
+            _mm256_add_epi32(
+                _mm256_mullo_epi32(iy, _mm256_set1_epi32(stride as i32)),
+                _mm256_mullo_epi32(ix, _mm256_set1_epi32(ps as i32)),
+            )
+        }
+    }
+
     /// Four bytes at `base + at[k] + o` in each lane k.
     #[inline(always)]
     unsafe fn load(base: *const u8, at: &[i32; 8], o: usize) -> __m256i {
@@ -460,10 +472,7 @@ mod avx2 {
             let (g00, g01, g10, g11) = if LOOP == GATHER {
                 // Four bytes from each of the sample's top-left and bottom-left pixels
                 // (and, for wide pixels, from their right neighbours), gathered.
-                let i = _mm256_add_epi32(
-                    _mm256_mullo_epi32(iy, _mm256_set1_epi32(stride as i32)),
-                    _mm256_mullo_epi32(ix, _mm256_set1_epi32(ps as i32)),
-                );
+                let i = byte_index(ix, iy, stride, ps);
                 let g00 = _mm256_i32gather_epi32::<1>(base as *const i32, i);
                 let g01 = _mm256_i32gather_epi32::<1>(base.add(stride) as *const i32, i);
                 if pair {
@@ -514,10 +523,7 @@ mod avx2 {
                     pick16(row1, next),
                 )
             } else {
-                let i = _mm256_add_epi32(
-                    _mm256_mullo_epi32(iy, _mm256_set1_epi32(stride as i32)),
-                    _mm256_mullo_epi32(ix, _mm256_set1_epi32(ps as i32)),
-                );
+                let i = byte_index(ix, iy, stride, ps);
                 // Four bytes from each of the sample's top-left and bottom-left pixels
                 // (and, for wide pixels, from their right neighbours).
                 let mut at = [0i32; 8];
