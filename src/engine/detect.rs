@@ -64,11 +64,11 @@ impl FaceBox {
     }
 }
 
-/// The longer side a crop around a tracked face is reduced to (by the nearest integer
-/// factor) for the drift check: the face, about 2/5 of the crop, stays some 45 to 85
-/// pixels across, well above the detector's smallest, and the check costs a fraction of
-/// a whole frame's search.
-pub const CROP_SIDE: usize = 160;
+/// The longer side a crop around a tracked face is reduced to for the drift check: the
+/// face, about 2/5 of the crop, is some 45 pixels across, just above the detector's
+/// 40-pixel window (the smallest face it finds), so that the check costs as little as
+/// it can (the detector's cost follows the image's area).
+pub const CROP_SIDE: usize = 112;
 
 /// How an image reduced for detection maps back to the frame it came from.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -83,9 +83,9 @@ pub struct Reduction {
 
 impl Reduction {
     /// Writes into `out` a copy of `luma` (channel 0), or of its `crop` (`x0, y0, x1,
-    /// y1`), reduced by an integer factor: a whole frame to at most about
-    /// [`DETECTOR_MAX_SIDE`] pixels (the detector works at that size anyway, and the copy
-    /// stays cheap), a crop to about [`CROP_SIDE`]. `None` when nothing is left.
+    /// y1`), reduced so that its longer side is at most [`DETECTOR_MAX_SIDE`] pixels for
+    /// a whole frame (the detector works at that size anyway, and the copy stays cheap)
+    /// and [`CROP_SIDE`] for a crop; never enlarged. `None` when nothing is left.
     pub fn reduce(
         luma: &ImageView,
         crop: Option<(usize, usize, usize, usize)>,
@@ -102,22 +102,29 @@ impl Reduction {
         };
         let (cw, ch) = (cx1.saturating_sub(cx0), cy1.saturating_sub(cy0));
         let long = cw.max(ch);
-        let step = match crop {
-            Some(_) => (long + CROP_SIDE / 2) / CROP_SIDE,
-            None => long / DETECTOR_MAX_SIDE,
-        }
-        .max(1);
-        let (w, h) = (cw / step, ch / step);
+        let side = match crop {
+            Some(_) => CROP_SIDE,
+            None => DETECTOR_MAX_SIDE,
+        };
+        // Frame pixels per reduced pixel: at least one (nothing is enlarged).
+        let step = (long as f32 / side as f32).max(1.0);
+        // (The long side comes out at `side` exactly, not one less by rounding.)
+        let fit = |n: usize| (n as f32 / step + 1e-3) as usize;
+        let (w, h) = (fit(cw), fit(ch));
         if w == 0 || h == 0 {
             return None;
         }
         out.clear();
         out.reserve(w * h);
+        // Each reduced pixel is the mean of four frame pixels spread over the
+        // `step × step` block it covers, at a quarter and three quarters of its side.
+        let at = |i: usize, quarter: f32, origin: usize, end: usize| {
+            (origin + ((i as f32 + quarter) * step) as usize).min(end - 1)
+        };
         for y in 0..h {
+            let (y0, y1) = (at(y, 0.25, cy0, cy1), at(y, 0.75, cy0, cy1));
             out.extend((0..w).map(|x| {
-                // The mean of the step × step block (a 2×2 subsample of it).
-                let (x0, y0) = (cx0 + x * step, cy0 + y * step);
-                let (x1, y1) = (x0 + step / 2, y0 + step / 2);
+                let (x0, x1) = (at(x, 0.25, cx0, cx1), at(x, 0.75, cx0, cx1));
                 let sum = luma.get(x0, y0, 0) as u32
                     + luma.get(x1, y0, 0) as u32
                     + luma.get(x0, y1, 0) as u32
@@ -128,7 +135,7 @@ impl Reduction {
         Some(Reduction {
             width: w,
             height: h,
-            scale: step as f32,
+            scale: step,
             origin: (cx0 as f32, cy0 as f32),
         })
     }
@@ -337,4 +344,90 @@ pub fn pose_from_landmark_box(mean: &[Vec2], b: &FaceBox) -> Similarity {
     let s = (b.width / m.width.max(1e-6) + b.height / m.height.max(1e-6)) * 0.5;
     let c = b.center() - m.center() * s;
     Similarity::new(s as f64, 0.0, c.x as f64, c.y as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A grey frame with a bright square at (x, y) of side `side`.
+    fn frame_with_square(w: usize, h: usize, x: usize, y: usize, side: usize) -> Vec<u8> {
+        let mut data = vec![40u8; w * h];
+        for row in y..y + side {
+            data[row * w + x..row * w + x + side].fill(220);
+        }
+        data
+    }
+
+    /// Where the bright pixels of a reduced image lie: (x0, y0, x1, y1), exclusive ends.
+    fn bright_box(data: &[u8], w: usize) -> (usize, usize, usize, usize) {
+        let bright = data.iter().enumerate().filter(|(_, v)| **v > 130);
+        bright.fold(
+            (usize::MAX, usize::MAX, 0, 0),
+            |(x0, y0, x1, y1), (i, _)| {
+                let (x, y) = (i % w, i / w);
+                (x0.min(x), y0.min(y), x1.max(x + 1), y1.max(y + 1))
+            },
+        )
+    }
+
+    /// A crop of a large frame is reduced by a fractional step to the drift check's side,
+    /// and what it shows maps back to where it is in the frame.
+    #[test]
+    fn a_crop_is_reduced_to_its_side_and_maps_back_to_the_frame() {
+        let (w, h) = (1920, 1080);
+        let data = frame_with_square(w, h, 700, 400, 300);
+        let luma = ImageView::new(&data, w, h, w, 1).unwrap();
+        let crop = (520, 250, 1460, 1010);
+        let mut out = Vec::new();
+        let r = Reduction::reduce(&luma, Some(crop), &mut out).unwrap();
+        // 940 pixels to 112: a step of 8.39, not the 8 or 9 an integer step would take.
+        assert_eq!(r.width, CROP_SIDE);
+        assert!(
+            (r.scale - 940.0 / CROP_SIDE as f32).abs() < 1e-4,
+            "{}",
+            r.scale
+        );
+        assert_eq!(r.height, (760.0 / r.scale) as usize);
+        assert_eq!(out.len(), r.width * r.height);
+        let (x0, y0, x1, y1) = bright_box(&out, r.width);
+        let mut found = [FaceBox {
+            x: x0 as f32,
+            y: y0 as f32,
+            width: (x1 - x0) as f32,
+            height: (y1 - y0) as f32,
+            score: 1.0,
+        }];
+        r.to_frame(&mut found);
+        let f = found[0];
+        for (got, want) in [
+            (f.x, 700.0),
+            (f.y, 400.0),
+            (f.width, 300.0),
+            (f.height, 300.0),
+        ] {
+            assert!((got - want).abs() <= r.scale, "{f:?}");
+        }
+    }
+
+    /// A whole frame is reduced to at most the detector's side, and a small crop is
+    /// copied as it is (never enlarged).
+    #[test]
+    fn a_frame_is_reduced_to_the_detectors_side_and_a_small_crop_is_kept() {
+        let (w, h) = (1000, 700);
+        let data = frame_with_square(w, h, 100, 100, 50);
+        let luma = ImageView::new(&data, w, h, w, 1).unwrap();
+        let mut out = Vec::new();
+        let r = Reduction::reduce(&luma, None, &mut out).unwrap();
+        assert_eq!((r.width, r.height), (DETECTOR_MAX_SIDE, 224));
+        assert_eq!(r.origin, (0.0, 0.0));
+        let r = Reduction::reduce(&luma, Some((90, 80, 170, 160)), &mut out).unwrap();
+        assert_eq!((r.width, r.height, r.scale), (80, 80, 1.0));
+        let expected: Vec<u8> = (80..160)
+            .flat_map(|y| data[y * w + 90..y * w + 170].iter().copied())
+            .collect();
+        assert_eq!(out, expected);
+        assert!(Reduction::reduce(&luma, Some((990, 0, 1200, 700)), &mut out).is_some());
+        assert!(Reduction::reduce(&luma, Some((1000, 0, 1200, 700)), &mut out).is_none());
+    }
 }
