@@ -39,7 +39,8 @@ pub struct Span {
 /// The loops a span can take. `PORTABLE` runs everywhere. On x86-64 with AVX2,
 /// `ROWS` picks a group's neighbours out of two row loads where its eight points lie
 /// on one source row and reads them lane by lane where they do not, and `GATHER` reads
-/// every group's neighbours with gather instructions: no branch on the points, but
+/// every group's neighbours with gather instructions (a four-byte pixel with its right
+/// neighbour as one eight-byte element): no branch on the points, but
 /// gathers are slow on some CPUs, so [`vector_loop`] times the two once. All three
 /// write the same bytes.
 pub const PORTABLE: u8 = 0;
@@ -105,23 +106,18 @@ pub fn time_vector_loops() -> (std::time::Duration, std::time::Duration) {
             for (k, best) in best[p].iter_mut().enumerate() {
                 let start = Instant::now();
                 for span in &spans {
+                    let (regions, rows) = (std::slice::from_ref(&region), &mut [&mut row[..]]);
                     // SAFETY: AVX2 is present (the caller asked `cpu::avx2`), the region
                     // suits the vector loop (96 pixels a side, padded), and each span's
                     // ends lie inside it and its row.
                     unsafe {
-                        if ps == 1 {
-                            match k {
-                                0 => avx2::blend_span_avx2::<1, ROWS>(&region, &mut row, [0], span),
-                                _ => {
-                                    avx2::blend_span_avx2::<1, GATHER>(&region, &mut row, [0], span)
-                                }
+                        match (ps, k) {
+                            (1, 0) => avx2::blend_span_avx2::<1, ROWS>(regions, rows, [0], span),
+                            (1, _) => avx2::blend_span_avx2::<1, GATHER>(regions, rows, [0], span),
+                            (_, 0) => {
+                                avx2::blend_span_avx2::<3, ROWS>(regions, rows, [0, 1, 2], span)
                             }
-                        } else {
-                            let o = [0, 1, 2];
-                            match k {
-                                0 => avx2::blend_span_avx2::<3, ROWS>(&region, &mut row, o, span),
-                                _ => avx2::blend_span_avx2::<3, GATHER>(&region, &mut row, o, span),
-                            }
+                            _ => avx2::blend_span_avx2::<3, GATHER>(regions, rows, [0, 1, 2], span),
                         }
                     }
                 }
@@ -165,9 +161,10 @@ pub fn blend_span<const N: usize, const LOOP: u8>(
 ) {
     #[cfg(target_arch = "x86_64")]
     if LOOP != PORTABLE && vector_usable(region) && span_inside(region, row.len(), &offsets, span) {
+        let (regions, rows) = (std::slice::from_ref(region), &mut [row]);
         // SAFETY: AVX2 is present, the region suits the vector loop and every point of
         // the span lies inside it (its two ends do, the rest lie between them).
-        unsafe { avx2::blend_span_avx2::<N, LOOP>(region, row, offsets, span) };
+        unsafe { avx2::blend_span_avx2::<N, LOOP>(regions, rows, offsets, span) };
         return;
     }
     blend_span_portable(region, row, offsets, span);
@@ -197,26 +194,32 @@ fn span_inside(region: &Region, row_len: usize, offsets: &[usize], span: &Span) 
         && written.is_some_and(|w| w < row_len)
 }
 
-/// As [`blend_span`], the loop `LOOP`, for callers that check [`vector_usable`] once
-/// for many spans and compile themselves for AVX2.
+/// The span of each of `regions` (of one layout) into its row of `rows`, the loop
+/// `LOOP`, for callers that check [`vector_usable`] once for many spans and compile
+/// themselves for AVX2: a vector loop computes the points and weights once for all the
+/// regions (I420's U and V planes).
 ///
 /// # Safety
-/// With a vector `LOOP`, [`vector_usable`] must hold for `region`, and the caller must
-/// be compiled with AVX2 enabled (it inlines the vector loop).
+/// With a vector `LOOP`, [`vector_usable`] must hold for every region, the regions
+/// must share one layout (size, stride and pixel stride), every point of the span must
+/// lie inside them and each row must hold the span; the caller must be compiled with
+/// AVX2 enabled (it inlines the vector loop).
 #[inline(always)]
 pub unsafe fn blend_span_with<const N: usize, const LOOP: u8>(
-    region: &Region,
-    row: &mut [u8],
+    regions: &[Region],
+    rows: &mut [&mut [u8]],
     offsets: [usize; N],
     span: &Span,
 ) {
     #[cfg(target_arch = "x86_64")]
     if LOOP != PORTABLE {
         // SAFETY: as the caller promised.
-        unsafe { avx2::blend_span::<N, LOOP>(region, row, offsets, span) };
+        unsafe { avx2::blend_span::<N, LOOP>(regions, rows, offsets, span) };
         return;
     }
-    blend_span_portable(region, row, offsets, span);
+    for (region, row) in regions.iter().zip(rows.iter_mut()) {
+        blend_span_portable(region, row, offsets, span);
+    }
 }
 
 /// The portable loop.
@@ -307,26 +310,27 @@ mod avx2 {
     /// As [`blend_span`].
     #[target_feature(enable = "avx2")]
     pub unsafe fn blend_span_avx2<const N: usize, const LOOP: u8>(
-        region: &Region,
-        row: &mut [u8],
+        regions: &[Region],
+        rows: &mut [&mut [u8]],
         offsets: [usize; N],
         span: &Span,
     ) {
-        unsafe { blend_span::<N, LOOP>(region, row, offsets, span) }
+        unsafe { blend_span::<N, LOOP>(regions, rows, offsets, span) }
     }
 
-    /// The whole span, eight pixels at a time, with [`super::blend`]'s integers, the
-    /// neighbours read as `LOOP` says; a span longer than eight ends with its last eight
-    /// pixels, one shorter is one group that repeats its last point in the spare lanes
-    /// and writes only its own pixels.
+    /// The whole span of each of `regions` into its row of `rows`, eight pixels at a
+    /// time, with [`super::blend`]'s integers, the neighbours read as `LOOP` says; a span
+    /// longer than eight ends with its last eight pixels, one shorter is one group that
+    /// repeats its last point in the spare lanes and writes only its own pixels.
     ///
     /// # Safety
     /// AVX2 must be present, the caller compiled for it, and [`usable`] must hold for
-    /// `region`; every point of the span must lie inside the region.
+    /// every region; the regions must share one layout (size, stride and pixel stride);
+    /// every point of the span must lie inside them, and each row must hold the span.
     #[inline(always)]
     pub unsafe fn blend_span<const N: usize, const LOOP: u8>(
-        region: &Region,
-        row: &mut [u8],
+        regions: &[Region],
+        rows: &mut [&mut [u8]],
         offsets: [usize; N],
         span: &Span,
     ) {
@@ -350,8 +354,8 @@ mod avx2 {
                 // One partial group: the lanes past the last point repeat it.
                 let (vx, vy) = points(span, 0, count as i32 - 1);
                 blend8::<N, LOOP>(
-                    region,
-                    row,
+                    regions,
+                    rows,
                     offsets,
                     out,
                     0,
@@ -367,7 +371,7 @@ mod avx2 {
             let full = count / 8;
             for c in 0..full {
                 let e = ends(c * 8, c * 8 + 7);
-                blend8::<N, LOOP>(region, row, offsets, out, c * 8, 8, vx, vy, e);
+                blend8::<N, LOOP>(regions, rows, offsets, out, c * 8, 8, vx, vy, e);
                 vx = _mm256_add_epi32(vx, step_x);
                 vy = _mm256_add_epi32(vy, step_y);
             }
@@ -377,8 +381,8 @@ mod avx2 {
                 let first = count - 8;
                 let (vx, vy) = points(span, first as i32, count as i32 - 1);
                 blend8::<N, LOOP>(
-                    region,
-                    row,
+                    regions,
+                    rows,
                     offsets,
                     out,
                     first,
@@ -433,14 +437,15 @@ mod avx2 {
         unsafe { _mm256_setr_epi32(l(0), l(1), l(2), l(3), l(4), l(5), l(6), l(7)) }
     }
 
-    /// The samples at the eight 16.16 points (`vx`, `vy`), written for the first `n`
-    /// of them to pixels `first..first + n` of the span. `ends` holds the first and
-    /// the last of the points (x, y, x, y): the points lie on the segment between.
+    /// The samples at the eight 16.16 points (`vx`, `vy`) of each of `regions` (of one
+    /// layout), written for the first `n` of them to pixels `first..first + n` of the
+    /// span in the region's row of `rows`. `ends` holds the first and the last of the
+    /// points (x, y, x, y): the points lie on the segment between.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     unsafe fn blend8<const N: usize, const LOOP: u8>(
-        region: &Region,
-        row: &mut [u8],
+        regions: &[Region],
+        rows: &mut [&mut [u8]],
         offsets: [usize; N],
         out_stride: usize,
         first: usize,
@@ -449,9 +454,11 @@ mod avx2 {
         vy: __m256i,
         ends: [i32; 4],
     ) {
-        let ps = region.pixel_stride;
-        let stride = region.stride;
-        let base = region.data.as_ptr();
+        let Some(layout) = regions.first() else {
+            return;
+        };
+        let ps = layout.pixel_stride;
+        let stride = layout.stride;
         // A pixel of one or two bytes has its right neighbour in the same four-byte
         // read; wider ones need a second.
         let pair = ps <= 2;
@@ -468,137 +475,138 @@ mod avx2 {
                 _mm256_slli_epi32::<8>(fx),
             );
             let wy = _mm256_slli_epi32::<8>(fy);
-            let (lo, hi) = (ends[0].min(ends[2]) >> 16, ends[0].max(ends[2]) >> 16);
-            let (g00, g01, g10, g11) = if LOOP == GATHER {
-                // Four bytes from each of the sample's top-left and bottom-left pixels
-                // (and, for wide pixels, from their right neighbours), gathered.
-                let i = byte_index(ix, iy, stride, ps);
-                let g00 = _mm256_i32gather_epi32::<1>(base as *const i32, i);
-                let g01 = _mm256_i32gather_epi32::<1>(base.add(stride) as *const i32, i);
-                if pair {
-                    (g00, g01, g00, g01)
-                } else {
-                    (
-                        g00,
-                        g01,
-                        _mm256_i32gather_epi32::<1>(base.add(ps) as *const i32, i),
-                        _mm256_i32gather_epi32::<1>(base.add(stride + ps) as *const i32, i),
-                    )
+            // The points, weights and byte offsets are the same in every region; each
+            // region's neighbours are read and blended into its row.
+            for (region, row) in regions.iter().zip(rows.iter_mut()) {
+                let base = region.data.as_ptr();
+                if LOOP == GATHER && ps == 4 {
+                    // Each sample's pixel with its right neighbour, eight bytes, gathered
+                    // from its row and the row below: four gathers of four, not of eight.
+                    let i = byte_index(ix, iy, stride, ps);
+                    let (first4, last4) =
+                        (_mm256_castsi256_si128(i), _mm256_extracti128_si256::<1>(i));
+                    let top = base as *const i64;
+                    let bottom = base.add(stride) as *const i64;
+                    let pairs = [
+                        _mm256_i32gather_epi64::<1>(top, first4),
+                        _mm256_i32gather_epi64::<1>(top, last4),
+                        _mm256_i32gather_epi64::<1>(bottom, first4),
+                        _mm256_i32gather_epi64::<1>(bottom, last4),
+                    ];
+                    store4(row, first, n, &offsets, pixel_pairs4(pairs, wx, wy));
+                    continue;
                 }
-            } else if ps == 1 && ends[1] >> 16 == ends[3] >> 16 && hi - lo <= 14 {
-                // One source row pair and at most sixteen bytes of each (the usual case,
-                // the warp being near the identity): two loads and a byte shuffle, each
-                // lane's two bytes picked by its offset from the leftmost.
-                let at = base.add((ends[1] >> 16) as usize * stride + lo as usize);
-                let r0 = _mm256_broadcastsi128_si256(_mm_loadu_si128(at as *const __m128i));
-                let r1 =
-                    _mm256_broadcastsi128_si256(_mm_loadu_si128(at.add(stride) as *const __m128i));
-                let rel = _mm256_sub_epi32(ix, _mm256_set1_epi32(lo));
-                // Bytes rel and rel + 1 into the lane's two low bytes, zeros above.
-                let pick = _mm256_add_epi32(
-                    _mm256_or_si256(rel, _mm256_slli_epi32::<8>(rel)),
-                    _mm256_set1_epi32(0x8080_0100u32 as i32),
-                );
-                let g00 = _mm256_shuffle_epi8(r0, pick);
-                let g01 = _mm256_shuffle_epi8(r1, pick);
-                (g00, g01, g00, g01)
-            } else if ps == 4 && ends[1] >> 16 == ends[3] >> 16 && hi - lo <= 14 {
-                // Four-byte pixels from one source row pair, at most sixteen of each row:
-                // two 32-byte loads a row, each lane's pixel picked by a permute.
-                let at = base.add((ends[1] >> 16) as usize * stride + 4 * lo as usize);
-                let row0 = (
-                    _mm256_loadu_si256(at as *const __m256i),
-                    _mm256_loadu_si256(at.add(32) as *const __m256i),
-                );
-                let row1 = (
-                    _mm256_loadu_si256(at.add(stride) as *const __m256i),
-                    _mm256_loadu_si256(at.add(stride + 32) as *const __m256i),
-                );
-                let rel = _mm256_sub_epi32(ix, _mm256_set1_epi32(lo));
-                let next = _mm256_add_epi32(rel, _mm256_set1_epi32(1));
-                (
-                    pick16(row0, rel),
-                    pick16(row1, rel),
-                    pick16(row0, next),
-                    pick16(row1, next),
-                )
-            } else {
-                let i = byte_index(ix, iy, stride, ps);
-                // Four bytes from each of the sample's top-left and bottom-left pixels
-                // (and, for wide pixels, from their right neighbours).
-                let mut at = [0i32; 8];
-                _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, i);
-                let g00 = load(base, &at, 0);
-                let g01 = load(base, &at, stride);
-                if pair {
-                    (g00, g01, g00, g01)
-                } else {
-                    (g00, g01, load(base, &at, ps), load(base, &at, stride + ps))
-                }
-            };
-            let right = if pair { 8 * ps as i32 } else { 0 };
-            let g = [g00, g10, g01, g11];
-            if ps == 4 {
-                // Whole pixels, all four bytes computed at once; the bytes that are not
-                // channels kept from the destination, lanes past `n` neither read nor
-                // written.
-                let mut written = 0i32;
-                for &off in &offsets {
-                    written |= 0xff << (8 * off);
-                }
-                let written = _mm256_set1_epi32(written);
-                let value = _mm256_and_si256(written, pixels4(g, wx, wy));
-                let dst = row[first * 4..].as_mut_ptr() as *mut i32;
-                // The row holds whole pixels through its last (see `warp_triangle`).
-                debug_assert!(row.len() >= (first + n) * 4);
-                if n == 8 {
-                    let keep = _mm256_andnot_si256(written, _mm256_loadu_si256(dst as *const _));
-                    _mm256_storeu_si256(dst as *mut _, _mm256_or_si256(keep, value));
-                } else {
-                    let lanes = _mm256_cmpgt_epi32(
-                        _mm256_set1_epi32(n as i32),
-                        _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+                let (lo, hi) = (ends[0].min(ends[2]) >> 16, ends[0].max(ends[2]) >> 16);
+                let (g00, g01, g10, g11) = if LOOP == GATHER {
+                    // Four bytes from each of the sample's top-left and bottom-left pixels
+                    // (and, for wide pixels, from their right neighbours), gathered.
+                    let i = byte_index(ix, iy, stride, ps);
+                    let g00 = _mm256_i32gather_epi32::<1>(base as *const i32, i);
+                    let g01 = _mm256_i32gather_epi32::<1>(base.add(stride) as *const i32, i);
+                    if pair {
+                        (g00, g01, g00, g01)
+                    } else {
+                        (
+                            g00,
+                            g01,
+                            _mm256_i32gather_epi32::<1>(base.add(ps) as *const i32, i),
+                            _mm256_i32gather_epi32::<1>(base.add(stride + ps) as *const i32, i),
+                        )
+                    }
+                } else if ps == 1 && ends[1] >> 16 == ends[3] >> 16 && hi - lo <= 14 {
+                    // One source row pair and at most sixteen bytes of each (the usual case,
+                    // the warp being near the identity): two loads and a byte shuffle, each
+                    // lane's two bytes picked by its offset from the leftmost.
+                    let at = base.add((ends[1] >> 16) as usize * stride + lo as usize);
+                    let r0 = _mm256_broadcastsi128_si256(_mm_loadu_si128(at as *const __m128i));
+                    let r1 = _mm256_broadcastsi128_si256(_mm_loadu_si128(
+                        at.add(stride) as *const __m128i
+                    ));
+                    let rel = _mm256_sub_epi32(ix, _mm256_set1_epi32(lo));
+                    // Bytes rel and rel + 1 into the lane's two low bytes, zeros above.
+                    let pick = _mm256_add_epi32(
+                        _mm256_or_si256(rel, _mm256_slli_epi32::<8>(rel)),
+                        _mm256_set1_epi32(0x8080_0100u32 as i32),
                     );
-                    let keep = _mm256_andnot_si256(written, _mm256_maskload_epi32(dst, lanes));
-                    _mm256_maskstore_epi32(dst, lanes, _mm256_or_si256(keep, value));
-                }
-                return;
-            }
-            for &off in &offsets {
-                let v = if ps == 1 {
-                    // The pixel and its right neighbour are the lane's two low bytes
-                    // (the only channel is at offset 0).
-                    let pairs = _mm256_set1_epi32(0xffff);
-                    between_rows(
-                        pair_sum(_mm256_and_si256(g00, pairs), wx),
-                        pair_sum(_mm256_and_si256(g01, pairs), wx),
-                        wy,
+                    let g00 = _mm256_shuffle_epi8(r0, pick);
+                    let g01 = _mm256_shuffle_epi8(r1, pick);
+                    (g00, g01, g00, g01)
+                } else if ps == 4 && ends[1] >> 16 == ends[3] >> 16 && hi - lo <= 14 {
+                    // Four-byte pixels from one source row pair, at most sixteen of each row:
+                    // two 32-byte loads a row, each lane's pixel picked by a permute.
+                    let at = base.add((ends[1] >> 16) as usize * stride + 4 * lo as usize);
+                    let row0 = (
+                        _mm256_loadu_si256(at as *const __m256i),
+                        _mm256_loadu_si256(at.add(32) as *const __m256i),
+                    );
+                    let row1 = (
+                        _mm256_loadu_si256(at.add(stride) as *const __m256i),
+                        _mm256_loadu_si256(at.add(stride + 32) as *const __m256i),
+                    );
+                    let rel = _mm256_sub_epi32(ix, _mm256_set1_epi32(lo));
+                    let next = _mm256_add_epi32(rel, _mm256_set1_epi32(1));
+                    (
+                        pick16(row0, rel),
+                        pick16(row1, rel),
+                        pick16(row0, next),
+                        pick16(row1, next),
                     )
                 } else {
-                    channel(g, off, right, wx, wy)
+                    let i = byte_index(ix, iy, stride, ps);
+                    // Four bytes from each of the sample's top-left and bottom-left pixels
+                    // (and, for wide pixels, from their right neighbours).
+                    let mut at = [0i32; 8];
+                    _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, i);
+                    let g00 = load(base, &at, 0);
+                    let g01 = load(base, &at, stride);
+                    if pair {
+                        (g00, g01, g00, g01)
+                    } else {
+                        (g00, g01, load(base, &at, ps), load(base, &at, stride + ps))
+                    }
                 };
-                // Each lane's low byte, in order, in the low eight bytes.
-                let packed = _mm256_permutevar8x32_epi32(
-                    _mm256_shuffle_epi8(
-                        v,
-                        _mm256_setr_epi8(
-                            0, 4, 8, 12, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, 0, 4, 8,
-                            12, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+                let right = if pair { 8 * ps as i32 } else { 0 };
+                let g = [g00, g10, g01, g11];
+                if ps == 4 {
+                    store4(row, first, n, &offsets, pixels4(g, wx, wy));
+                    continue;
+                }
+                for &off in &offsets {
+                    let v = if ps == 1 {
+                        // The pixel and its right neighbour are the lane's two low bytes
+                        // (the only channel is at offset 0).
+                        let pairs = _mm256_set1_epi32(0xffff);
+                        between_rows(
+                            pair_sum(_mm256_and_si256(g00, pairs), wx),
+                            pair_sum(_mm256_and_si256(g01, pairs), wx),
+                            wy,
+                        )
+                    } else {
+                        channel(g, off, right, wx, wy)
+                    };
+                    // Each lane's low byte, in order, in the low eight bytes.
+                    let packed = _mm256_permutevar8x32_epi32(
+                        _mm256_shuffle_epi8(
+                            v,
+                            _mm256_setr_epi8(
+                                0, 4, 8, 12, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, 0, 4,
+                                8, 12, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+                            ),
                         ),
-                    ),
-                    _mm256_setr_epi32(0, 4, 1, 1, 1, 1, 1, 1),
-                );
-                let bytes = (_mm256_extract_epi64::<0>(packed) as u64).to_le_bytes();
-                let o = first * out_stride + off;
-                if out_stride == 1 && n == 8 {
-                    row[o..o + 8].copy_from_slice(&bytes);
-                } else if out_stride == 1 && n >= 4 {
-                    // Two four-byte stores that overlap, each of the right bytes.
-                    row[o..o + 4].copy_from_slice(&bytes[..4]);
-                    row[o + n - 4..o + n].copy_from_slice(&bytes[n - 4..n]);
-                } else {
-                    for (l, &b) in bytes[..n].iter().enumerate() {
-                        row[o + l * out_stride] = b;
+                        _mm256_setr_epi32(0, 4, 1, 1, 1, 1, 1, 1),
+                    );
+                    let bytes = (_mm256_extract_epi64::<0>(packed) as u64).to_le_bytes();
+                    let o = first * out_stride + off;
+                    if out_stride == 1 && n == 8 {
+                        row[o..o + 8].copy_from_slice(&bytes);
+                    } else if out_stride == 1 && n >= 4 {
+                        // Two four-byte stores that overlap, each of the right bytes.
+                        row[o..o + 4].copy_from_slice(&bytes[..4]);
+                        row[o + n - 4..o + n].copy_from_slice(&bytes[n - 4..n]);
+                    } else {
+                        for (l, &b) in bytes[..n].iter().enumerate() {
+                            row[o + l * out_stride] = b;
+                        }
                     }
                 }
             }
@@ -684,18 +692,13 @@ mod avx2 {
     unsafe fn pixels4(g: [__m256i; 4], wx: __m256i, wy: __m256i) -> __m256i {
         unsafe {
             // Interleaved with the right neighbour's bytes: pixels 0, 1 | 4, 5 in the
-            // low unpack, 2, 3 | 6, 7 in the high one; each pixel's weights repeated
-            // for its four byte pairs in the same order.
-            let wx2 = _mm256_or_si256(wx, _mm256_slli_epi32::<16>(wx));
-            let wy2 = _mm256_or_si256(wy, _mm256_slli_epi32::<16>(wy));
-            let (wx_lo, wx_hi) = (
-                _mm256_unpacklo_epi32(wx2, wx2),
-                _mm256_unpackhi_epi32(wx2, wx2),
+            // low unpack, 2, 3 | 6, 7 in the high one.
+            let (low, high) = (
+                _mm256_setr_epi32(0, 0, 1, 1, 4, 4, 5, 5),
+                _mm256_setr_epi32(2, 2, 3, 3, 6, 6, 7, 7),
             );
-            let (wy_lo, wy_hi) = (
-                _mm256_unpacklo_epi32(wy2, wy2),
-                _mm256_unpackhi_epi32(wy2, wy2),
-            );
+            let (wx_lo, wx_hi) = (pixel_weights(wx, low), pixel_weights(wx, high));
+            let (wy_lo, wy_hi) = (pixel_weights(wy, low), pixel_weights(wy, high));
             let top_lo = pair_sum(_mm256_unpacklo_epi8(g[0], g[1]), wx_lo);
             let top_hi = pair_sum(_mm256_unpackhi_epi8(g[0], g[1]), wx_hi);
             let bottom_lo = pair_sum(_mm256_unpacklo_epi8(g[2], g[3]), wx_lo);
@@ -704,6 +707,85 @@ mod avx2 {
                 between_rows(top_lo, bottom_lo, wy_lo),
                 between_rows(top_hi, bottom_hi, wy_hi),
             )
+        }
+    }
+
+    /// A weight per lane, as [`blend8`] makes them (16 bits), repeated for the four
+    /// channel pairs of a pixel: the lanes' weights in the order `lanes` gives, each
+    /// twice.
+    #[inline(always)]
+    unsafe fn pixel_weights(w: __m256i, lanes: __m256i) -> __m256i {
+        unsafe {
+            let twice = _mm256_or_si256(w, _mm256_slli_epi32::<16>(w));
+            _mm256_permutevar8x32_epi32(twice, lanes)
+        }
+    }
+
+    /// As [`pixels4`], from each sample's four-byte pixel and its right neighbour read
+    /// as one eight-byte element: `[top 0..4, top 4..8, bottom 0..4, bottom 4..8]`,
+    /// four pixels a register.
+    #[inline(always)]
+    unsafe fn pixel_pairs4(pairs: [__m256i; 4], wx: __m256i, wy: __m256i) -> __m256i {
+        unsafe {
+            // The two pixels' bytes interleaved, (left, right) for each channel, as
+            // `pair_sum` takes them.
+            let interleave = _mm256_setr_epi8(
+                0, 4, 1, 5, 2, 6, 3, 7, 8, 12, 9, 13, 10, 14, 11, 15, 0, 4, 1, 5, 2, 6, 3, 7, 8,
+                12, 9, 13, 10, 14, 11, 15,
+            );
+            // (No closure here: a closure does not inherit the caller's AVX2.)
+            let p = [
+                _mm256_shuffle_epi8(pairs[0], interleave),
+                _mm256_shuffle_epi8(pairs[1], interleave),
+                _mm256_shuffle_epi8(pairs[2], interleave),
+                _mm256_shuffle_epi8(pairs[3], interleave),
+            ];
+            // Each pixel's weights for its four channels, pixels 0..4 and 4..8.
+            let (first4, last4) = (
+                _mm256_setr_epi32(0, 0, 1, 1, 2, 2, 3, 3),
+                _mm256_setr_epi32(4, 4, 5, 5, 6, 6, 7, 7),
+            );
+            let (wx_a, wx_b) = (pixel_weights(wx, first4), pixel_weights(wx, last4));
+            let (wy_a, wy_b) = (pixel_weights(wy, first4), pixel_weights(wy, last4));
+            let a = between_rows(pair_sum(p[0], wx_a), pair_sum(p[2], wx_a), wy_a);
+            let b = between_rows(pair_sum(p[1], wx_b), pair_sum(p[3], wx_b), wy_b);
+            // The pack takes 128-bit halves: pixels 0, 1, 4, 5 | 2, 3, 6, 7, put in order.
+            _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packus_epi16(a, b))
+        }
+    }
+
+    /// Writes eight four-byte pixels' `value` from pixel `first` of `row` on, the first
+    /// `n` of them: the bytes at `offsets` (the channels), the others kept; lanes past
+    /// `n` neither read nor written.
+    #[inline(always)]
+    unsafe fn store4<const N: usize>(
+        row: &mut [u8],
+        first: usize,
+        n: usize,
+        offsets: &[usize; N],
+        value: __m256i,
+    ) {
+        unsafe {
+            let mut written = 0i32;
+            for &off in offsets {
+                written |= 0xff << (8 * off);
+            }
+            let written = _mm256_set1_epi32(written);
+            let value = _mm256_and_si256(written, value);
+            let dst = row[first * 4..].as_mut_ptr() as *mut i32;
+            // The row holds whole pixels through its last (see `warp_triangle`).
+            debug_assert!(row.len() >= (first + n) * 4);
+            if n == 8 {
+                let keep = _mm256_andnot_si256(written, _mm256_loadu_si256(dst as *const _));
+                _mm256_storeu_si256(dst as *mut _, _mm256_or_si256(keep, value));
+            } else {
+                let lanes = _mm256_cmpgt_epi32(
+                    _mm256_set1_epi32(n as i32),
+                    _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+                );
+                let keep = _mm256_andnot_si256(written, _mm256_maskload_epi32(dst, lanes));
+                _mm256_maskstore_epi32(dst, lanes, _mm256_or_si256(keep, value));
+            }
         }
     }
 

@@ -341,12 +341,14 @@ unsafe fn warp_triangle<const N: usize, const LOOP: u8>(
                     count: xb - xa + 1,
                     out_stride: ops,
                 };
-                for (region, data) in regions.iter().zip(outs.iter_mut()) {
-                    // SAFETY: passed on; both ends, so every point, lie inside the region.
-                    unsafe {
-                        blend_span_with::<N, LOOP>(region, &mut data[start..end], offsets, &span)
-                    };
+                // Each plane's row (one or two planes, the regions of one layout).
+                let mut rows: [&mut [u8]; 2] = [&mut [], &mut []];
+                for (row, data) in rows.iter_mut().zip(outs.iter_mut()) {
+                    *row = &mut data[start..end];
                 }
+                let rows = &mut rows[..regions.len().min(2)];
+                // SAFETY: passed on; both ends, so every point, lie inside the regions.
+                unsafe { blend_span_with::<N, LOOP>(regions, rows, offsets, &span) };
             } else {
                 for (region, data) in regions.iter().zip(outs.iter_mut()) {
                     let row = &mut data[start..end];
