@@ -171,7 +171,10 @@ impl std::fmt::Debug for FaceDetector {
 /// The longer side of the image the detector searches, by default.
 pub const DETECTOR_MAX_SIDE: usize = 320;
 
-/// Faces smaller than this many pixels (in the downscaled image) are not searched for.
+/// The detector's smallest face setting, and the smallest image side searched (in the
+/// downscaled image). The detector searches from its 40-pixel window down (rustface
+/// 0.1.7 does not enlarge the image for smaller faces whatever this says), so the
+/// smallest face it finds is about 40 pixels across.
 const MIN_FACE: u32 = 20;
 
 impl FaceDetector {
