@@ -475,6 +475,8 @@ mod avx2 {
                 _mm256_slli_epi32::<8>(fx),
             );
             let wy = _mm256_slli_epi32::<8>(fy);
+            // The group's leftmost and rightmost source columns.
+            let (lo, hi) = (ends[0].min(ends[2]) >> 16, ends[0].max(ends[2]) >> 16);
             // The points, weights and byte offsets are the same in every region; each
             // region's neighbours are read and blended into its row.
             for (region, row) in regions.iter().zip(rows.iter_mut()) {
@@ -496,7 +498,6 @@ mod avx2 {
                     store4(row, first, n, &offsets, pixel_pairs4(pairs, wx, wy));
                     continue;
                 }
-                let (lo, hi) = (ends[0].min(ends[2]) >> 16, ends[0].max(ends[2]) >> 16);
                 let (g00, g01, g10, g11) = if LOOP == GATHER {
                     // Four bytes from each of the sample's top-left and bottom-left pixels
                     // (and, for wide pixels, from their right neighbours), gathered.
