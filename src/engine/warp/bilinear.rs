@@ -37,12 +37,12 @@ pub struct Span {
 }
 
 /// The loops a span can take. `PORTABLE` runs everywhere. On x86-64 with AVX2,
-/// `ROWS` picks a group's neighbours out of two row loads where its eight points lie
-/// on one source row and reads them lane by lane where they do not, and `GATHER` reads
-/// every group's neighbours with gather instructions (a four-byte pixel with its right
-/// neighbour as one eight-byte element): no branch on the points, but
-/// gathers are slow on some CPUs, so [`vector_loop`] times the two once. All three
-/// write the same bytes.
+/// `ROWS` picks a group's neighbours out of row loads where its eight points lie on
+/// one source row (two for one-byte pixels) and reads them lane by lane where they do
+/// not, and `GATHER` reads every group's neighbours with gather instructions (a
+/// four-byte pixel with its right neighbour as one eight-byte element): no branch on
+/// the points, but gathers are slow on some CPUs, so [`vector_loop`] times the two
+/// once. All three write the same bytes.
 pub const PORTABLE: u8 = 0;
 pub const ROWS: u8 = 1;
 pub const GATHER: u8 = 2;
@@ -369,11 +369,15 @@ mod avx2 {
             let (mut vx, mut vy) = points(span, 0, 7);
             let (step_x, step_y) = (_mm256_set1_epi32(dx * 8), _mm256_set1_epi32(dy * 8));
             let full = count / 8;
+            // The groups' ends, stepped as their points are.
+            let mut e = ends(0, 7);
             for c in 0..full {
-                let e = ends(c * 8, c * 8 + 7);
                 blend8::<N, LOOP>(regions, rows, offsets, out, c * 8, 8, vx, vy, e);
                 vx = _mm256_add_epi32(vx, step_x);
                 vy = _mm256_add_epi32(vy, step_y);
+                for (v, d) in e.iter_mut().zip([dx, dy, dx, dy]) {
+                    *v = v.wrapping_add(d.wrapping_mul(8));
+                }
             }
             if count > full * 8 {
                 // The last eight pixels, overlapping the group before: the same points
@@ -430,6 +434,43 @@ mod avx2 {
         }
     }
 
+    /// Sixteen bytes from `at`, in both halves.
+    #[inline(always)]
+    unsafe fn sixteen(at: *const u8) -> __m256i {
+        unsafe { _mm256_broadcastsi128_si256(_mm_loadu_si128(at as *const __m128i)) }
+    }
+
+    /// Four bytes from each of the samples' top-left and bottom-left pixels (and, for
+    /// wide pixels, from their right neighbours: `[p00, p01, p10, p11]`), read lane by
+    /// lane: the row loop's groups whose points spread further than its row loads.
+    /// (Out of line, so that the usual groups do not set up its lanes.)
+    ///
+    /// # Safety
+    /// As [`blend8`]'s points.
+    #[cold]
+    #[inline(never)]
+    #[target_feature(enable = "avx2")]
+    unsafe fn lane_neighbours(
+        base: *const u8,
+        ix: __m256i,
+        iy: __m256i,
+        stride: usize,
+        ps: usize,
+    ) -> [__m256i; 4] {
+        unsafe {
+            let i = byte_index(ix, iy, stride, ps);
+            let mut at = [0i32; 8];
+            _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, i);
+            let g00 = load(base, &at, 0);
+            let g01 = load(base, &at, stride);
+            if ps <= 2 {
+                [g00, g01, g00, g01]
+            } else {
+                [g00, g01, load(base, &at, ps), load(base, &at, stride + ps)]
+            }
+        }
+    }
+
     /// Four bytes at `base + at[k] + o` in each lane k.
     #[inline(always)]
     unsafe fn load(base: *const u8, at: &[i32; 8], o: usize) -> __m256i {
@@ -475,8 +516,10 @@ mod avx2 {
                 _mm256_slli_epi32::<8>(fx),
             );
             let wy = _mm256_slli_epi32::<8>(fy);
-            // The group's leftmost and rightmost source columns.
+            // The group's leftmost and rightmost source columns, and its top and bottom
+            // source rows.
             let (lo, hi) = (ends[0].min(ends[2]) >> 16, ends[0].max(ends[2]) >> 16);
+            let (top, bottom) = (ends[1].min(ends[3]) >> 16, ends[1].max(ends[3]) >> 16);
             // The points, weights and byte offsets are the same in every region; each
             // region's neighbours are read and blended into its row.
             for (region, row) in regions.iter().zip(rows.iter_mut()) {
@@ -514,28 +557,35 @@ mod avx2 {
                             _mm256_i32gather_epi32::<1>(base.add(stride + ps) as *const i32, i),
                         )
                     }
-                } else if ps == 1 && ends[1] >> 16 == ends[3] >> 16 && hi - lo <= 14 {
-                    // One source row pair and at most sixteen bytes of each (the usual case,
-                    // the warp being near the identity): two loads and a byte shuffle, each
-                    // lane's two bytes picked by its offset from the leftmost.
-                    let at = base.add((ends[1] >> 16) as usize * stride + lo as usize);
-                    let r0 = _mm256_broadcastsi128_si256(_mm_loadu_si128(at as *const __m128i));
-                    let r1 = _mm256_broadcastsi128_si256(_mm_loadu_si128(
-                        at.add(stride) as *const __m128i
-                    ));
+                } else if ps == 1 && hi - lo <= 14 && bottom - top <= 1 {
+                    // At most two source rows (the usual case, the warp being near the
+                    // identity) and sixteen bytes of each: a load from each of the rows
+                    // the samples and their lower neighbours lie on, and a byte shuffle,
+                    // each lane's two bytes picked by its offset from the leftmost.
+                    let at = base.add(top as usize * stride + lo as usize);
                     let rel = _mm256_sub_epi32(ix, _mm256_set1_epi32(lo));
                     // Bytes rel and rel + 1 into the lane's two low bytes, zeros above.
                     let pick = _mm256_add_epi32(
                         _mm256_or_si256(rel, _mm256_slli_epi32::<8>(rel)),
                         _mm256_set1_epi32(0x8080_0100u32 as i32),
                     );
-                    let g00 = _mm256_shuffle_epi8(r0, pick);
-                    let g01 = _mm256_shuffle_epi8(r1, pick);
-                    (g00, g01, g00, g01)
-                } else if ps == 4 && ends[1] >> 16 == ends[3] >> 16 && hi - lo <= 14 {
+                    let r0 = _mm256_shuffle_epi8(sixteen(at), pick);
+                    let r1 = _mm256_shuffle_epi8(sixteen(at.add(stride)), pick);
+                    if top == bottom {
+                        (r0, r1, r0, r1)
+                    } else {
+                        // The lanes whose sample lies on the lower row take the rows one
+                        // further down.
+                        let r2 = _mm256_shuffle_epi8(sixteen(at.add(2 * stride)), pick);
+                        let lower = _mm256_cmpgt_epi32(iy, _mm256_set1_epi32(top));
+                        let g00 = _mm256_blendv_epi8(r0, r1, lower);
+                        let g01 = _mm256_blendv_epi8(r1, r2, lower);
+                        (g00, g01, g00, g01)
+                    }
+                } else if ps == 4 && top == bottom && hi - lo <= 14 {
                     // Four-byte pixels from one source row pair, at most sixteen of each row:
                     // two 32-byte loads a row, each lane's pixel picked by a permute.
-                    let at = base.add((ends[1] >> 16) as usize * stride + 4 * lo as usize);
+                    let at = base.add(top as usize * stride + 4 * lo as usize);
                     let row0 = (
                         _mm256_loadu_si256(at as *const __m256i),
                         _mm256_loadu_si256(at.add(32) as *const __m256i),
@@ -553,18 +603,8 @@ mod avx2 {
                         pick16(row1, next),
                     )
                 } else {
-                    let i = byte_index(ix, iy, stride, ps);
-                    // Four bytes from each of the sample's top-left and bottom-left pixels
-                    // (and, for wide pixels, from their right neighbours).
-                    let mut at = [0i32; 8];
-                    _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, i);
-                    let g00 = load(base, &at, 0);
-                    let g01 = load(base, &at, stride);
-                    if pair {
-                        (g00, g01, g00, g01)
-                    } else {
-                        (g00, g01, load(base, &at, ps), load(base, &at, stride + ps))
-                    }
+                    let [g00, g01, g10, g11] = lane_neighbours(base, ix, iy, stride, ps);
+                    (g00, g01, g10, g11)
                 };
                 let right = if pair { 8 * ps as i32 } else { 0 };
                 let g = [g00, g10, g01, g11];
