@@ -215,11 +215,14 @@ pub fn face_region(shape: &[Vec2], width: usize, height: usize) -> (usize, usize
 }
 
 /// The region around a tracked shape that the next frame's fit and regressor read: its
-/// bounding box grown by 2/5 of its larger side on each side (the regressor's features
-/// lie in the box of the shape it starts from, and a face moves less than that in a
-/// frame), clamped to the frame; the whole frame for an empty shape.
+/// bounding box grown by 1/5 of its larger side on each side (the regressor's features
+/// lie in the box of the shape it starts from, the mean laid on the last shape moved by
+/// the track's velocity, and a face strays less than that from its predicted place in a
+/// frame), clamped to the frame; the whole frame for an empty shape. A frame's RGB
+/// formats convert only this region to luma, and the pyramid reduces only it: at 1080p
+/// it is most of the luma conversion's cost.
 pub fn fit_region(shape: &[Vec2], width: usize, height: usize) -> (usize, usize, usize, usize) {
-    grown_box(shape, width, height, 0.4)
+    grown_box(shape, width, height, 0.2)
 }
 
 /// `shape`'s bounding box grown by `margin` of its larger side on each side.
@@ -848,12 +851,12 @@ mod tests {
         let (w, h) = (640, 480);
         let fit = fit_region(&shape, w, h);
         let crop = face_region(&shape, w, h);
-        // The box is 100 × 150: margins of 60 and 112.5 pixels.
-        assert_eq!(fit, (40, 20, 261, 291));
+        // The box is 100 × 150: margins of 30 and 112.5 pixels.
+        assert_eq!(fit, (70, 50, 231, 261));
         assert_eq!(crop, (0, 0, 313, 343));
         assert!(crop.0 <= fit.0 && crop.1 <= fit.1 && crop.2 >= fit.2 && crop.3 >= fit.3);
         let corner = [Vec2::new(600.0, 440.0), Vec2::new(639.0, 479.0)];
-        assert_eq!(fit_region(&corner, w, h), (584, 424, 640, 480));
+        assert_eq!(fit_region(&corner, w, h), (592, 432, 640, 480));
         assert_eq!(fit_region(&[], w, h), (0, 0, w, h));
     }
 }
