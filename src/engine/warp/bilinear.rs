@@ -14,13 +14,40 @@ pub const PADDING: usize = 64;
 
 /// The pixels a span reads: `width × height` pixels, `pixel_stride` bytes apart, rows
 /// `stride` bytes apart, with one more row and column than that (the bilinear neighbours
-/// of the last pixels) and [`PADDING`] bytes after.
+/// of the last pixels) and [`PADDING`] bytes after. `paired` (one-byte pixels): each row
+/// holds its pixels interleaved with the row below's, byte `2x` pixel `x` and byte
+/// `2x + 1` the pixel under it (see [`pair_rows`]), so that one four-byte read has all
+/// four neighbours of a sample; `stride` is then two rows' bytes, and the rows' extra
+/// row is in the last one.
 pub struct Region<'a> {
     pub data: &'a [u8],
     pub width: usize,
     pub height: usize,
     pub stride: usize,
     pub pixel_stride: usize,
+    pub paired: bool,
+}
+
+impl Region<'_> {
+    /// The bytes its rows take, without the padding.
+    pub fn rows_len(&self) -> usize {
+        self.stride * (self.height + !self.paired as usize)
+    }
+}
+
+/// Writes `upper` and `lower` (two rows of `n` one-byte pixels) into `out` (`2n + 2`
+/// bytes) interleaved: a row of a paired [`Region`], its last pixel repeated once (the
+/// bilinear neighbours of the edge pixels).
+pub fn pair_rows(upper: &[u8], lower: &[u8], out: &mut [u8]) {
+    for ((o, &a), &b) in out.chunks_exact_mut(2).zip(upper).zip(lower) {
+        o[0] = a;
+        o[1] = b;
+    }
+    let n = upper.len().min(lower.len());
+    if n > 0 && out.len() >= 2 * n + 2 {
+        out[2 * n] = upper[n - 1];
+        out[2 * n + 1] = lower[n - 1];
+    }
 }
 
 /// One span: `count` destination pixels `out_stride` bytes apart from the start of `row`,
@@ -85,6 +112,7 @@ pub fn time_vector_loops() -> (std::time::Duration, std::time::Duration) {
             height: SIDE,
             stride,
             pixel_stride: ps,
+            paired: false,
         };
         let spans: Vec<Span> = (0..240)
             .map(|r| {
@@ -256,12 +284,22 @@ pub fn blend<const N: usize>(
     let (ix, iy) = ((cx >> 16) as usize, (cy >> 16) as usize);
     let fx = ((cx >> (16 - FRAC_BITS)) as u32) & (ONE - 1);
     let fy = ((cy >> (16 - FRAC_BITS)) as u32) & (ONE - 1);
+    let (fx, fy) = (fx as i32, fy as i32);
+    if region.paired {
+        // (Pixel and the one below, then the right neighbour and the one below it.)
+        let i = iy * stride + 2 * ix;
+        let q = &region.data[i..i + 4];
+        let v = lerp2(q[0] as i32, q[2] as i32, q[1] as i32, q[3] as i32, fx, fy) as u8;
+        for off in offsets {
+            row[o + off] = v;
+        }
+        return;
+    }
     // The region has one more row and column than its size, so the neighbours of the
     // last pixel exist.
     let i = iy * stride + ix * ps;
     let r = &region.data[i..i + stride + 2 * ps];
     let (r0, r1) = r.split_at(stride);
-    let (fx, fy) = (fx as i32, fy as i32);
     for off in offsets {
         row[o + off] = lerp2(
             r0[off] as i32,
@@ -298,10 +336,11 @@ mod avx2 {
     pub fn usable(region: &Region) -> bool {
         let ps = region.pixel_stride;
         (1..=4).contains(&ps)
+            && (!region.paired || ps == 1)
             && region.width < 1 << 14
             && region.height < 1 << 14
-            && region.stride * (region.height + 1) < 1 << 30
-            && region.data.len() >= region.stride * (region.height + 1) + PADDING
+            && region.rows_len() < 1 << 30
+            && region.data.len() >= region.rows_len() + PADDING
     }
 
     /// [`blend_span`] compiled for AVX2.
@@ -522,6 +561,29 @@ mod avx2 {
             let (top, bottom) = (ends[1].min(ends[3]) >> 16, ends[1].max(ends[3]) >> 16);
             // The points, weights and byte offsets are the same in every region; each
             // region's neighbours are read and blended into its row.
+            if layout.paired {
+                // Rows paired: the sample's pixel, the one below and their right
+                // neighbours in one four-byte read, put in the order (top left, top
+                // right, bottom left, bottom right), both rows' pairs summed by one
+                // multiply-add with the weights twice.
+                let i = _mm256_add_epi32(
+                    _mm256_mullo_epi32(iy, _mm256_set1_epi32(stride as i32)),
+                    _mm256_slli_epi32::<1>(ix),
+                );
+                let order = _mm256_setr_epi8(
+                    0, 2, 1, 3, 4, 6, 5, 7, 8, 10, 9, 11, 12, 14, 13, 15, 0, 2, 1, 3, 4, 6, 5, 7,
+                    8, 10, 9, 11, 12, 14, 13, 15,
+                );
+                let wx2 = _mm256_or_si256(wx, _mm256_slli_epi32::<16>(wx));
+                for (region, row) in regions.iter().zip(rows.iter_mut()) {
+                    let base = region.data.as_ptr() as *const i32;
+                    let quad = _mm256_shuffle_epi8(_mm256_i32gather_epi32::<1>(base, i), order);
+                    let sums = pair_sum(quad, wx2);
+                    let v = between_rows(sums, _mm256_srli_epi32::<16>(sums), wy);
+                    store1(row, first * out_stride, n, out_stride, v);
+                }
+                return;
+            }
             for (region, row) in regions.iter().zip(rows.iter_mut()) {
                 let base = region.data.as_ptr();
                 if LOOP == GATHER && ps == 4 {
@@ -625,30 +687,38 @@ mod avx2 {
                     } else {
                         channel(g, off, right, wx, wy)
                     };
-                    // Each lane's low byte, in order, in the low eight bytes.
-                    let packed = _mm256_permutevar8x32_epi32(
-                        _mm256_shuffle_epi8(
-                            v,
-                            _mm256_setr_epi8(
-                                0, 4, 8, 12, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, 0, 4,
-                                8, 12, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
-                            ),
-                        ),
-                        _mm256_setr_epi32(0, 4, 1, 1, 1, 1, 1, 1),
-                    );
-                    let bytes = (_mm256_extract_epi64::<0>(packed) as u64).to_le_bytes();
-                    let o = first * out_stride + off;
-                    if out_stride == 1 && n == 8 {
-                        row[o..o + 8].copy_from_slice(&bytes);
-                    } else if out_stride == 1 && n >= 4 {
-                        // Two four-byte stores that overlap, each of the right bytes.
-                        row[o..o + 4].copy_from_slice(&bytes[..4]);
-                        row[o + n - 4..o + n].copy_from_slice(&bytes[n - 4..n]);
-                    } else {
-                        for (l, &b) in bytes[..n].iter().enumerate() {
-                            row[o + l * out_stride] = b;
-                        }
-                    }
+                    store1(row, first * out_stride + off, n, out_stride, v);
+                }
+            }
+        }
+    }
+
+    /// Writes each lane's low byte of `v`, the first `n` lanes, to `row` from byte `o`
+    /// on, `out_stride` bytes apart.
+    #[inline(always)]
+    unsafe fn store1(row: &mut [u8], o: usize, n: usize, out_stride: usize, v: __m256i) {
+        unsafe {
+            // Each lane's low byte, in order, in the low eight bytes.
+            let packed = _mm256_permutevar8x32_epi32(
+                _mm256_shuffle_epi8(
+                    v,
+                    _mm256_setr_epi8(
+                        0, 4, 8, 12, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, 0, 4, 8, 12,
+                        -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+                    ),
+                ),
+                _mm256_setr_epi32(0, 4, 1, 1, 1, 1, 1, 1),
+            );
+            let bytes = (_mm256_extract_epi64::<0>(packed) as u64).to_le_bytes();
+            if out_stride == 1 && n == 8 {
+                row[o..o + 8].copy_from_slice(&bytes);
+            } else if out_stride == 1 && n >= 4 {
+                // Two four-byte stores that overlap, each of the right bytes.
+                row[o..o + 4].copy_from_slice(&bytes[..4]);
+                row[o + n - 4..o + n].copy_from_slice(&bytes[n - 4..n]);
+            } else {
+                for (l, &b) in bytes[..n].iter().enumerate() {
+                    row[o + l * out_stride] = b;
                 }
             }
         }
@@ -856,7 +926,20 @@ mod tests {
             height: h,
             stride: (w + 1) * ps,
             pixel_stride: ps,
+            paired: false,
         }
+    }
+
+    /// The rows of a `w × h` one-byte region (as [`region_of`] lays them) paired, with the
+    /// padding.
+    fn pair_region(data: &[u8], w: usize, h: usize) -> Vec<u8> {
+        let stride = w + 1;
+        let mut out = vec![0u8; h * 2 * stride + PADDING];
+        for (y, row) in out.chunks_exact_mut(2 * stride).take(h).enumerate() {
+            let (upper, lower) = (&data[y * stride..][..w], &data[(y + 1) * stride..][..w]);
+            pair_rows(upper, lower, row);
+        }
+        out
     }
 
     /// A span that leaves the region or the row is not given to the vector loop: the
@@ -1013,7 +1096,35 @@ mod tests {
                             blend::<1>(&region, &mut portable, k * ps, [off], cx, cy, ps, stride);
                         }
                     }
-                    for (name, fast) in [("rows", rows), ("gather", gather)] {
+                    // One-byte pixels also from the copy with paired rows, every loop.
+                    let mut from_pairs = Vec::new();
+                    if ps == 1 {
+                        let paired = pair_region(&data, w, h);
+                        let paired = Region {
+                            data: &paired,
+                            width: w,
+                            height: h,
+                            stride: 2 * (w + 1),
+                            pixel_stride: 1,
+                            paired: true,
+                        };
+                        for (name, k) in [("paired rows", 0), ("paired gather", 1)] {
+                            let mut out = before.clone();
+                            if k == 0 {
+                                blend_span::<1, ROWS>(&paired, &mut out, [0], &span);
+                            } else {
+                                blend_span::<1, GATHER>(&paired, &mut out, [0], &span);
+                            }
+                            from_pairs.push((name, out));
+                        }
+                        let mut out = before.clone();
+                        blend_span::<1, PORTABLE>(&paired, &mut out, [0], &span);
+                        from_pairs.push(("paired portable", out));
+                    }
+                    for (name, fast) in [("rows", rows), ("gather", gather)]
+                        .into_iter()
+                        .chain(from_pairs)
+                    {
                         assert_eq!(
                             fast, portable,
                             "{name} loop, pixel stride {ps}, channels {offsets:?}, \

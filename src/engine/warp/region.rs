@@ -9,7 +9,7 @@ use glam::Vec2;
 
 use super::Plane;
 use super::bilinear::{
-    GATHER, PADDING, PORTABLE, ROWS, Region, Span, blend, blend_span_with, vector_loop,
+    GATHER, PADDING, PORTABLE, ROWS, Region, Span, blend, blend_span_with, pair_rows, vector_loop,
     vector_usable,
 };
 use crate::engine::mesh::signed_area2;
@@ -71,8 +71,11 @@ impl RegionWarp {
         let (channels, o) = (plane.channels, plane.offsets);
         // The sources: a copy of each plane's region, with its last column and row
         // repeated once (the bilinear neighbours of the edge pixels), and the sampler's
-        // padding.
-        let row = (bw + 1) * ps;
+        // padding. Where the gather loop reads one-byte pixels, each row of the copy
+        // holds the row below too, interleaved (`paired`: one read a sample).
+        let paired = ps == 1 && channels == 1 && pairs_rows();
+        let row = if paired { 2 * (bw + 1) } else { (bw + 1) * ps };
+        let rows = if paired { bh } else { bh + 1 };
         // The region's rows in two bands, the lower one from region row `split` on,
         // copied and then warped by the helper thread (the copy's extra last row goes
         // with the lower band).
@@ -83,23 +86,30 @@ impl RegionWarp {
         for ((u, l), scratch) in upper.iter_mut().zip(&mut lower).zip(&mut self.scratch[..n]) {
             // (Of the same length as on the last frame, no byte is written here; grown,
             // with room for the face to come nearer.)
-            let len = (bh + 1) * row + PADDING;
+            let len = rows * row + PADDING;
             if scratch.capacity() < len {
                 scratch.reserve_exact(len + len / 2 - scratch.len());
             }
             scratch.resize(len, 0);
-            let (rows, padding) = scratch.split_at_mut((bh + 1) * row);
+            let (rows, padding) = scratch.split_at_mut(rows * row);
             padding.fill(0);
             (*u, *l) = rows.split_at_mut(split * row);
         }
         let copy = |dst: &mut [&mut [u8]], first: usize| {
             for (plane, dst) in planes.iter().zip(dst.iter_mut()) {
+                let at = |k: usize| {
+                    let s = (py0 + first + k).min(py1 - 1) * plane.stride + px0 * ps;
+                    &plane.data[s..s + bw * ps]
+                };
                 for (k, d) in dst.chunks_exact_mut(row).enumerate() {
-                    let y = (py0 + first + k).min(py1 - 1);
-                    let s = y * plane.stride + px0 * ps;
+                    if paired {
+                        pair_rows(at(k), at(k + 1), d);
+                        continue;
+                    }
                     let (pixels, last) = d.split_at_mut(bw * ps);
-                    pixels.copy_from_slice(&plane.data[s..s + bw * ps]);
-                    last.copy_from_slice(&plane.data[s + (bw - 1) * ps..s + bw * ps]);
+                    let source = at(k);
+                    pixels.copy_from_slice(source);
+                    last.copy_from_slice(&source[(bw - 1) * ps..]);
                 }
             }
         };
@@ -114,6 +124,7 @@ impl RegionWarp {
             height: bh,
             stride: row,
             pixel_stride: ps,
+            paired,
         };
         let [first, second] = &self.scratch;
         let regions = [region(first), region(second)];
@@ -151,6 +162,13 @@ impl RegionWarp {
             || band((split, bh), &mut lower[..n]),
         );
     }
+}
+
+/// Whether one-byte planes are copied with their rows paired: where the gather loop
+/// runs (it reads a sample's four neighbours with one gather from such a copy, and the
+/// other loops read it one sample at a time).
+fn pairs_rows() -> bool {
+    crate::engine::cpu::avx2() && vector_loop() == GATHER
 }
 
 /// One geometry's warp: the render mesh's triangles with their corners in region
