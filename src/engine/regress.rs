@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use super::image::{ImageView, octave_for_ratio};
 use super::pca::pca;
 use super::shape::Similarity;
+use super::warp::bilinear::GATHER;
 
 /// How the cascade is trained.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -66,8 +67,10 @@ impl Default for RegressionOptions {
     }
 }
 
-/// A split: go left when `grey[a] − grey[b] > threshold`.
+/// A split: go left when `grey[a] − grey[b] > threshold`. (Laid out as C does, so that
+/// the vector traversal gathers its fields.)
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[repr(C)]
 pub struct Split {
     pub a: u16,
     pub b: u16,
@@ -326,36 +329,17 @@ impl ShapeRegressor {
     ) {
         let k = self.n_coeffs();
         let vector = super::cpu::f16c();
+        let gather = super::cpu::avx2() && super::warp::bilinear::vector_loop() == GATHER;
         let (o, f) = octave(pose.scale(), self.scale, pyramid.len());
         let view = &pyramid[o];
         for stage in &self.stages {
             shape_from(&self.mean, &self.basis, &ws.coeffs, &mut ws.shape);
             ws.grey.resize(stage.anchors.len(), 0.0);
             read_features(stage, &self.mean, &ws.shape, pose, view, f, &mut ws.grey);
-            let n_splits = (1usize << self.depth) - 1;
-            let leaf_len = (n_splits + 1) * k;
             // Every tree's leaf first (the splits read only this stage's grey levels),
             // each asked for as it is found, then their sum: the leaves' reads, scattered
             // over megabytes, no longer wait on each other.
-            let grey = &ws.grey;
-            ws.leaves.clear();
-            ws.leaves.extend(
-                stage
-                    .splits
-                    .chunks_exact(n_splits)
-                    .enumerate()
-                    .map(|(t, splits)| {
-                        let mut n = 0usize;
-                        for _ in 0..self.depth {
-                            let s = splits[n];
-                            let right = grey[s.a as usize] - grey[s.b as usize] <= s.threshold;
-                            n = 2 * n + 1 + right as usize;
-                        }
-                        let at = t * leaf_len + (n - n_splits) * k;
-                        prefetch(&stage.leaves, at, k);
-                        at as u32
-                    }),
-            );
+            leaf_starts(stage, self.depth, k, &ws.grey, gather, &mut ws.leaves);
             add_leaves(&mut ws.coeffs, &stage.leaves, &ws.leaves, vector);
         }
         shape_from(&self.mean, &self.basis, &ws.coeffs, &mut ws.shape);
@@ -368,6 +352,110 @@ impl ShapeRegressor {
         self.predict_into(pyramid, pose, &mut RegressionWorkspace::default(), &mut out);
         out
     }
+}
+
+/// Where each tree's leaf starts in `stage.leaves` (of `k` coefficients, `depth`
+/// levels), for the stage's grey levels `grey`, into `starts`, each leaf asked of the
+/// cache as it is found. With `gather` (AVX2, gathers measured fast), eight trees at a
+/// time, the same leaves. A split's feature past `grey` reads its last one (a bundle's
+/// loader refuses such splits).
+fn leaf_starts(
+    stage: &Stage,
+    depth: u32,
+    k: usize,
+    grey: &[f32],
+    gather: bool,
+    starts: &mut Vec<u32>,
+) {
+    let n_splits = (1usize << depth) - 1;
+    let leaf_len = (n_splits + 1) * k;
+    starts.clear();
+    let Some(last) = grey.len().checked_sub(1) else {
+        return;
+    };
+    let trees = stage.splits.len() / n_splits;
+    let mut vector_trees = 0;
+    #[cfg(target_arch = "x86_64")]
+    if gather && leaf_len * trees < 1 << 31 && stage.splits.len() < 1 << 28 {
+        // SAFETY: `gather` says AVX2 is present; the sizes fit 32-bit lanes.
+        vector_trees = unsafe { leaf_starts_avx2(stage, depth, k, grey, starts) };
+    }
+    let _ = gather;
+    for t in vector_trees..trees {
+        let splits = &stage.splits[t * n_splits..(t + 1) * n_splits];
+        let mut n = 0usize;
+        for _ in 0..depth {
+            let s = splits[n];
+            let (a, b) = ((s.a as usize).min(last), (s.b as usize).min(last));
+            let right = grey[a] - grey[b] <= s.threshold;
+            n = 2 * n + 1 + right as usize;
+        }
+        let at = t * leaf_len + (n - n_splits) * k;
+        prefetch(&stage.leaves, at, k);
+        starts.push(at as u32);
+    }
+}
+
+/// [`leaf_starts`] for the stage's trees in whole groups of eight, each level's splits,
+/// features and thresholds gathered for the group's eight nodes at once; returns the
+/// trees done.
+///
+/// # Safety
+/// AVX2 must be present; `grey` must not be empty; a stage's leaf offsets and split
+/// indices must fit 31 bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn leaf_starts_avx2(
+    stage: &Stage,
+    depth: u32,
+    k: usize,
+    grey: &[f32],
+    starts: &mut Vec<u32>,
+) -> usize {
+    use std::arch::x86_64::*;
+    let n_splits = (1usize << depth) - 1;
+    let leaf_len = (n_splits + 1) * k;
+    let groups = stage.splits.len() / n_splits / 8;
+    let splits = stage.splits.as_ptr() as *const i32;
+    unsafe {
+        let last = _mm256_set1_epi32(grey.len() as i32 - 1);
+        let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let one = _mm256_set1_epi32(1);
+        let low = _mm256_set1_epi32(0xffff);
+        for g in 0..groups {
+            // Each lane's tree's first split, and the node it is at.
+            let first = _mm256_mullo_epi32(
+                _mm256_add_epi32(_mm256_set1_epi32(8 * g as i32), lanes),
+                _mm256_set1_epi32(n_splits as i32),
+            );
+            let mut n = _mm256_setzero_si256();
+            for _ in 0..depth {
+                // The split's pair (a, b) and threshold, eight bytes a split.
+                let at = _mm256_add_epi32(first, n);
+                let pair = _mm256_i32gather_epi32::<8>(splits, at);
+                let threshold = _mm256_i32gather_ps::<8>(splits.add(1) as *const f32, at);
+                let a = _mm256_min_epu32(_mm256_and_si256(pair, low), last);
+                let b = _mm256_min_epu32(_mm256_srli_epi32::<16>(pair), last);
+                let ga = _mm256_i32gather_ps::<4>(grey.as_ptr(), a);
+                let gb = _mm256_i32gather_ps::<4>(grey.as_ptr(), b);
+                // Right (all ones) where grey[a] − grey[b] ≤ threshold: n → 2n + 1 + right.
+                let right = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LE_OQ>(
+                    _mm256_sub_ps(ga, gb),
+                    threshold,
+                ));
+                n = _mm256_sub_epi32(_mm256_add_epi32(_mm256_slli_epi32::<1>(n), one), right);
+            }
+            let mut leaf = [0i32; 8];
+            _mm256_storeu_si256(leaf.as_mut_ptr() as *mut __m256i, n);
+            for (lane, &n) in leaf.iter().enumerate() {
+                let t = 8 * g + lane;
+                let at = t * leaf_len + (n as usize - n_splits) * k;
+                prefetch(&stage.leaves, at, k);
+                starts.push(at as u32);
+            }
+        }
+    }
+    groups * 8
 }
 
 /// Asks the cache for `leaves[at..at + k]` (its first and last line), to be read soon.
@@ -825,6 +913,52 @@ mod tests {
                 want += crate::engine::half::value(leaves[at as usize]);
             }
             assert_eq!(portable[0], want);
+        }
+    }
+
+    /// The trees traversed eight at a time reach the leaves the one-by-one traversal
+    /// reaches (where the machine gathers; `cpu::loops` says whether it compared them),
+    /// ties at the thresholds included, for groups of eight and a rest.
+    #[test]
+    fn the_vector_traversal_reaches_the_same_leaves() {
+        let mut rng = Rng(11);
+        for (depth, trees, features) in [(5u32, 500usize, 400usize), (3, 13, 9), (1, 8, 2)] {
+            let n_splits = (1usize << depth) - 1;
+            let k = 5;
+            let grey: Vec<f32> = (0..features).map(|_| rng.unit().round() * 0.5).collect();
+            let splits = (0..trees * n_splits)
+                .map(|_| Split {
+                    a: rng.below(features) as u16,
+                    b: rng.below(features) as u16,
+                    // Some thresholds tie with a difference of the grey levels.
+                    threshold: [-0.5, 0.0, 0.5, rng.unit() - 0.5][rng.below(4)],
+                })
+                .collect();
+            let stage = Stage {
+                anchors: vec![0; features],
+                offsets: vec![Vec2::ZERO; features],
+                splits,
+                leaves: vec![0; trees * (n_splits + 1) * k],
+            };
+            let (mut one, mut eight) = (Vec::new(), Vec::new());
+            leaf_starts(&stage, depth, k, &grey, false, &mut one);
+            leaf_starts(
+                &stage,
+                depth,
+                k,
+                &grey,
+                crate::engine::cpu::avx2(),
+                &mut eight,
+            );
+            eprintln!("{}", crate::engine::cpu::loops());
+            assert_eq!(one.len(), trees);
+            assert_eq!(one, eight, "depth {depth}, {trees} trees");
+            // Every start is a leaf of its own tree.
+            let leaf_len = (n_splits + 1) * k;
+            for (t, &at) in one.iter().enumerate() {
+                let at = at as usize;
+                assert!(at >= t * leaf_len && at < (t + 1) * leaf_len && at % k == 0);
+            }
         }
     }
 }
