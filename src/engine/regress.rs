@@ -422,40 +422,49 @@ unsafe fn leaf_starts_avx2(
         let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
         let one = _mm256_set1_epi32(1);
         let low = _mm256_set1_epi32(0xffff);
-        for g in 0..groups {
+        // Groups walked in pairs, whose levels' gathers do not wait on each other.
+        const WALKS: usize = 2;
+        let pairs = groups / WALKS;
+        for g in 0..pairs {
             // Each lane's tree's first split, and the node it is at.
-            let first = _mm256_mullo_epi32(
-                _mm256_add_epi32(_mm256_set1_epi32(8 * g as i32), lanes),
-                _mm256_set1_epi32(n_splits as i32),
-            );
-            let mut n = _mm256_setzero_si256();
-            for _ in 0..depth {
-                // The split's pair (a, b) and threshold, eight bytes a split.
-                let at = _mm256_add_epi32(first, n);
-                let pair = _mm256_i32gather_epi32::<8>(splits, at);
-                let threshold = _mm256_i32gather_ps::<8>(splits.add(1) as *const f32, at);
-                let a = _mm256_min_epu32(_mm256_and_si256(pair, low), last);
-                let b = _mm256_min_epu32(_mm256_srli_epi32::<16>(pair), last);
-                let ga = _mm256_i32gather_ps::<4>(grey.as_ptr(), a);
-                let gb = _mm256_i32gather_ps::<4>(grey.as_ptr(), b);
-                // Right (all ones) where grey[a] − grey[b] ≤ threshold: n → 2n + 1 + right.
-                let right = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LE_OQ>(
-                    _mm256_sub_ps(ga, gb),
-                    threshold,
-                ));
-                n = _mm256_sub_epi32(_mm256_add_epi32(_mm256_slli_epi32::<1>(n), one), right);
+            let mut first = [_mm256_setzero_si256(); WALKS];
+            for (w, f) in first.iter_mut().enumerate() {
+                let tree = _mm256_add_epi32(_mm256_set1_epi32((8 * (WALKS * g + w)) as i32), lanes);
+                *f = _mm256_mullo_epi32(tree, _mm256_set1_epi32(n_splits as i32));
             }
-            let mut leaf = [0i32; 8];
-            _mm256_storeu_si256(leaf.as_mut_ptr() as *mut __m256i, n);
+            let mut n = [_mm256_setzero_si256(); WALKS];
+            for _ in 0..depth {
+                for (n, &first) in n.iter_mut().zip(&first) {
+                    // The split's pair (a, b) and threshold, eight bytes a split.
+                    let at = _mm256_add_epi32(first, *n);
+                    let pair = _mm256_i32gather_epi32::<8>(splits, at);
+                    let threshold = _mm256_i32gather_ps::<8>(splits.add(1) as *const f32, at);
+                    let a = _mm256_min_epu32(_mm256_and_si256(pair, low), last);
+                    let b = _mm256_min_epu32(_mm256_srli_epi32::<16>(pair), last);
+                    let ga = _mm256_i32gather_ps::<4>(grey.as_ptr(), a);
+                    let gb = _mm256_i32gather_ps::<4>(grey.as_ptr(), b);
+                    // Right (all ones) where grey[a] − grey[b] ≤ threshold: n → 2n + 1 +
+                    // right.
+                    let right = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LE_OQ>(
+                        _mm256_sub_ps(ga, gb),
+                        threshold,
+                    ));
+                    *n = _mm256_sub_epi32(_mm256_add_epi32(_mm256_slli_epi32::<1>(*n), one), right);
+                }
+            }
+            let mut leaf = [0i32; 8 * WALKS];
+            for (w, &n) in n.iter().enumerate() {
+                _mm256_storeu_si256(leaf[8 * w..].as_mut_ptr() as *mut __m256i, n);
+            }
             for (lane, &n) in leaf.iter().enumerate() {
-                let t = 8 * g + lane;
+                let t = 8 * WALKS * g + lane;
                 let at = t * leaf_len + (n as usize - n_splits) * k;
                 prefetch(&stage.leaves, at, k);
                 starts.push(at as u32);
             }
         }
+        pairs * WALKS * 8
     }
-    groups * 8
 }
 
 /// Asks the cache for `leaves[at..at + k]` (its first and last line), to be read soon.
@@ -525,10 +534,39 @@ unsafe fn add_leaves_f16c(coeffs: &mut [f32], leaves: &[u16], starts: &[u32]) {
                 _mm256_storeu_ps(c.as_mut_ptr(), sum);
             }
         }
-        for (c, &v) in coeffs[whole..].iter_mut().zip(&leaf[whole..]) {
-            *c += super::half::value(v);
-        }
     }
+    if whole == k {
+        return;
+    }
+    // The last coefficients, fewer than eight, summed over the leaves in one register:
+    // eight halves read where the leaves hold them (the lanes past a leaf's end added
+    // and dropped), else converted one by one.
+    let mut sum = [0f32; 8];
+    sum[..k - whole].copy_from_slice(&coeffs[whole..]);
+    // SAFETY: eight u16 read where `get` found them, eight f32 read and written in
+    // `sum`.
+    unsafe {
+        let mut acc = _mm256_loadu_ps(sum.as_ptr());
+        for &at in starts {
+            let at = at as usize;
+            let Some(leaf) = leaves.get(at..at + k) else {
+                continue;
+            };
+            let v = match leaves.get(at + whole..at + whole + 8) {
+                Some(h) => _mm256_cvtph_ps(_mm_loadu_si128(h.as_ptr() as *const __m128i)),
+                None => {
+                    let mut v = [0f32; 8];
+                    for (v, &h) in v.iter_mut().zip(&leaf[whole..]) {
+                        *v = super::half::value(h);
+                    }
+                    _mm256_loadu_ps(v.as_ptr())
+                }
+            };
+            acc = _mm256_add_ps(acc, v);
+        }
+        _mm256_storeu_ps(sum.as_mut_ptr(), acc);
+    }
+    coeffs[whole..].copy_from_slice(&sum[..k - whole]);
 }
 
 /// The box frame laid on the image: a similarity, after an optional flip of the frame
