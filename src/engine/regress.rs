@@ -159,14 +159,15 @@ impl Rng {
 fn shape_from(mean: &[Vec2], basis: &DMatrix<f32>, coeffs: &[f32], out: &mut Vec<Vec2>) {
     out.clear();
     out.extend_from_slice(mean);
-    for (j, &c) in coeffs.iter().enumerate() {
+    // The basis column by column (it is stored so), each point's x and y in turn.
+    let rows = basis.nrows();
+    for (col, &c) in basis.as_slice().chunks_exact(rows).zip(coeffs) {
         if c == 0.0 {
             continue;
         }
-        let col = basis.column(j);
-        for (i, p) in out.iter_mut().enumerate() {
-            p.x += col[2 * i] * c;
-            p.y += col[2 * i + 1] * c;
+        for (p, xy) in out.iter_mut().zip(col.chunks_exact(2)) {
+            p.x += xy[0] * c;
+            p.y += xy[1] * c;
         }
     }
 }
