@@ -192,7 +192,9 @@ fn coefficients_into(
 }
 
 /// Grey levels at a stage's feature points for the estimate `shape` (box frame), the box
-/// frame laid on the image by `pose`.
+/// frame laid on the image by `pose`: eight at a time with AVX2 where `vector`, the
+/// same values either way.
+#[allow(clippy::too_many_arguments)]
 fn read_features(
     stage: &Stage,
     mean: &[Vec2],
@@ -200,16 +202,116 @@ fn read_features(
     pose: &BoxFrame,
     view: &ImageView,
     f: f32,
+    vector: bool,
     out: &mut [f32],
 ) {
     // The offsets turn and scale with the estimate (its similarity to the mean).
     let t = Similarity::align(mean, shape);
     let (a, b) = (t.a as f32, t.b as f32);
-    for ((&k, d), g) in stage.anchors.iter().zip(&stage.offsets).zip(out.iter_mut()) {
+    let n = stage.anchors.len().min(stage.offsets.len()).min(out.len());
+    let mut done = 0;
+    let _ = (vector, n);
+    #[cfg(target_arch = "x86_64")]
+    if vector
+        && view.width() >= 2
+        && view.height() >= 2
+        && stage.anchors[..n]
+            .iter()
+            .all(|&k| (k as usize) < shape.len())
+    {
+        // SAFETY: `vector` says AVX2 is present; the view is 2 × 2 or more, every anchor
+        // is a point of `shape`.
+        done = unsafe { read_features_avx2(stage, shape, (a, b), pose, view, f, &mut out[..n]) };
+    }
+    let features = stage.anchors.iter().zip(&stage.offsets).zip(out.iter_mut());
+    for ((&k, d), g) in features.skip(done) {
         let p = shape[k as usize] + Vec2::new(a * d.x - b * d.y, b * d.x + a * d.y);
         let q = (pose.apply(p) + Vec2::splat(0.5)) * f - Vec2::splat(0.5);
         *g = view.sample1(q.x, q.y);
     }
+}
+
+/// [`read_features`] for the features in whole groups of eight, with its arithmetic
+/// (the same grey levels); returns the features read.
+///
+/// # Safety
+/// AVX2 must be present; the view must be at least 2 × 2 and every anchor a point of
+/// `shape`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn read_features_avx2(
+    stage: &Stage,
+    shape: &[Vec2],
+    (a, b): (f32, f32),
+    pose: &BoxFrame,
+    view: &ImageView,
+    f: f32,
+    out: &mut [f32],
+) -> usize {
+    use std::arch::x86_64::*;
+    let groups = out.len() / 8;
+    let points = shape.as_ptr() as *const f32;
+    let q = pose.pose;
+    unsafe {
+        let sampler = super::warp::sampling::avx2::Bilinear8::new(view);
+        let (va, vb) = (_mm256_set1_ps(a), _mm256_set1_ps(b));
+        let (pa, pb) = (_mm256_set1_pd(q.a), _mm256_set1_pd(q.b));
+        let (tx, ty) = (_mm256_set1_pd(q.tx), _mm256_set1_pd(q.ty));
+        let (half, vf) = (_mm256_set1_ps(0.5), _mm256_set1_ps(f));
+        let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        for g in 0..groups {
+            let r = 8 * g..8 * g + 8;
+            let anchors = _mm256_cvtepu16_epi32(_mm_loadu_si128(
+                stage.anchors[r.clone()].as_ptr() as *const __m128i
+            ));
+            let (sx, sy) = (
+                _mm256_i32gather_ps::<8>(points, anchors),
+                _mm256_i32gather_ps::<8>(points.add(1), anchors),
+            );
+            let offsets = stage.offsets[r.clone()].as_ptr() as *const f32;
+            let (dx, dy) = (
+                _mm256_i32gather_ps::<8>(offsets, lanes),
+                _mm256_i32gather_ps::<8>(offsets.add(1), lanes),
+            );
+            // p = shape[k] + (a·d.x − b·d.y, b·d.x + a·d.y)
+            let mut px = _mm256_add_ps(
+                sx,
+                _mm256_sub_ps(_mm256_mul_ps(va, dx), _mm256_mul_ps(vb, dy)),
+            );
+            let py = _mm256_add_ps(
+                sy,
+                _mm256_add_ps(_mm256_mul_ps(vb, dx), _mm256_mul_ps(va, dy)),
+            );
+            if let Some(axis) = pose.flip {
+                px = _mm256_sub_ps(_mm256_set1_ps(axis), px);
+            }
+            // The box frame's similarity in double precision, as `Similarity::apply`,
+            // four lanes at a time.
+            let (x_lo, x_hi) = (_mm256_castps256_ps128(px), _mm256_extractf128_ps::<1>(px));
+            let (y_lo, y_hi) = (_mm256_castps256_ps128(py), _mm256_extractf128_ps::<1>(py));
+            // (A loop, not a closure: closures do not inherit this function's AVX2.)
+            let mut image = [(_mm_setzero_ps(), _mm_setzero_ps()); 2];
+            for (o, (x, y)) in image.iter_mut().zip([(x_lo, y_lo), (x_hi, y_hi)]) {
+                let (x, y) = (_mm256_cvtps_pd(x), _mm256_cvtps_pd(y));
+                let ix = _mm256_add_pd(
+                    _mm256_sub_pd(_mm256_mul_pd(pa, x), _mm256_mul_pd(pb, y)),
+                    tx,
+                );
+                let iy = _mm256_add_pd(
+                    _mm256_add_pd(_mm256_mul_pd(pb, x), _mm256_mul_pd(pa, y)),
+                    ty,
+                );
+                *o = (_mm256_cvtpd_ps(ix), _mm256_cvtpd_ps(iy));
+            }
+            let ix = _mm256_set_m128(image[1].0, image[0].0);
+            let iy = _mm256_set_m128(image[1].1, image[0].1);
+            // Into the octave: (p + 0.5)·f − 0.5.
+            let qx = _mm256_sub_ps(_mm256_mul_ps(_mm256_add_ps(ix, half), vf), half);
+            let qy = _mm256_sub_ps(_mm256_mul_ps(_mm256_add_ps(iy, half), vf), half);
+            _mm256_storeu_ps(out[r].as_mut_ptr(), sampler.sample(qx, qy));
+        }
+    }
+    groups * 8
 }
 
 /// The octave (of `octaves`) to read for a face at `pose` when the training faces had
@@ -330,13 +432,23 @@ impl ShapeRegressor {
     ) {
         let k = self.n_coeffs();
         let vector = super::cpu::f16c();
-        let gather = super::cpu::avx2() && super::warp::bilinear::vector_loop() == GATHER;
+        let avx2 = super::cpu::avx2();
+        let gather = avx2 && super::warp::bilinear::vector_loop() == GATHER;
         let (o, f) = octave(pose.scale(), self.scale, pyramid.len());
         let view = &pyramid[o];
         for stage in &self.stages {
             shape_from(&self.mean, &self.basis, &ws.coeffs, &mut ws.shape);
             ws.grey.resize(stage.anchors.len(), 0.0);
-            read_features(stage, &self.mean, &ws.shape, pose, view, f, &mut ws.grey);
+            read_features(
+                stage,
+                &self.mean,
+                &ws.shape,
+                pose,
+                view,
+                f,
+                avx2,
+                &mut ws.grey,
+            );
             // Every tree's leaf first (the splits read only this stage's grey levels),
             // each asked for as it is found, then their sum: the leaves' reads, scattered
             // over megabytes, no longer wait on each other.
@@ -735,7 +847,8 @@ pub fn train(
                     shape_from(&mean, &basis, coeffs, shape);
                     let (oct, f) = octave(s.pose.scale(), scale, s.pyramid.len());
                     let frame = BoxFrame::new(s.pose, None);
-                    read_features(&stage, &mean, shape, &frame, &s.pyramid[oct], f, g);
+                    let avx2 = super::cpu::avx2();
+                    read_features(&stage, &mean, shape, &frame, &s.pyramid[oct], f, avx2, g);
                 },
             );
         for _ in 0..o.trees {
@@ -998,6 +1111,47 @@ mod tests {
                 let at = at as usize;
                 assert!(at >= t * leaf_len && at < (t + 1) * leaf_len && at % k == 0);
             }
+        }
+    }
+
+    /// The features read eight at a time are the ones read one by one, bit for bit, with
+    /// the box frame flipped or not, points inside and outside the octave, and a rest
+    /// of fewer than eight.
+    #[test]
+    fn features_read_eight_at_a_time_are_the_ones_read_one_by_one() {
+        let mut rng = Rng(5);
+        let (w, h) = (97usize, 61usize);
+        let data: Vec<u8> = (0..w * h).map(|_| rng.below(256) as u8).collect();
+        let view = ImageView::new(&data, w, h, w, 1).expect("view");
+        let mean: Vec<Vec2> = (0..68)
+            .map(|_| Vec2::new(rng.unit() - 0.5, rng.unit() - 0.5))
+            .collect();
+        let shape: Vec<Vec2> = mean
+            .iter()
+            .map(|p| *p * 1.1 + Vec2::new(rng.unit() * 0.05, rng.unit() * 0.05))
+            .collect();
+        let features = 203;
+        let stage = Stage {
+            anchors: (0..features).map(|_| rng.below(68) as u16).collect(),
+            offsets: (0..features)
+                .map(|_| Vec2::new(rng.unit() - 0.5, rng.unit() - 0.5) * 0.6)
+                .collect(),
+            splits: Vec::new(),
+            leaves: Vec::new(),
+        };
+        for flip in [None, Some(0.1)] {
+            // Some points fall outside the octave: the border's values.
+            let frame = BoxFrame::new(Similarity::new(90.0, 0.2, 50.0, 30.0), flip);
+            let (mut one, mut eight) = (vec![0.0; features], vec![0.0; features]);
+            read_features(&stage, &mean, &shape, &frame, &view, 0.5, false, &mut one);
+            let vector = crate::engine::cpu::avx2();
+            read_features(
+                &stage, &mean, &shape, &frame, &view, 0.5, vector, &mut eight,
+            );
+            eprintln!("{}", crate::engine::cpu::loops());
+            let bits = |v: &[f32]| v.iter().map(|g| g.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&one), bits(&eight), "flip {flip:?}");
+            assert!(one.iter().any(|&g| g > 0.0) && one.iter().any(|&g| g != one[0]));
         }
     }
 }

@@ -134,35 +134,114 @@ fn sample_run(view: &ImageView, run: &Run, gain: f32, out: &mut [f32]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-mod avx2 {
+pub(crate) mod avx2 {
     use std::arch::x86_64::*;
 
     use super::{ImageView, Run};
+
+    /// Bilinear samples of channel 0 of a view at eight points, with the portable
+    /// loop's arithmetic (the same values as [`ImageView::sample1`]).
+    pub(crate) struct Bilinear8<'a> {
+        data: &'a [u8],
+        ch: usize,
+        stride: usize,
+        zero: __m256,
+        max: (__m256, __m256),
+        last: (__m256i, __m256i),
+        steps: (__m256i, __m256i),
+        byte: __m256i,
+    }
+
+    impl<'a> Bilinear8<'a> {
+        /// # Safety
+        /// AVX2 must be present and the caller compiled for it; the view must be at
+        /// least 2 × 2.
+        #[inline(always)]
+        pub(crate) unsafe fn new(view: &ImageView<'a>) -> Bilinear8<'a> {
+            let (ch, stride) = (view.channels(), view.stride());
+            let (w, h) = (view.width(), view.height());
+            unsafe {
+                Bilinear8 {
+                    data: view.bytes(),
+                    ch,
+                    stride,
+                    zero: _mm256_setzero_ps(),
+                    max: (
+                        _mm256_set1_ps((w - 1) as f32),
+                        _mm256_set1_ps((h - 1) as f32),
+                    ),
+                    last: (
+                        _mm256_set1_epi32((w - 2) as i32),
+                        _mm256_set1_epi32((h - 2) as i32),
+                    ),
+                    steps: (
+                        _mm256_set1_epi32(stride as i32),
+                        _mm256_set1_epi32(ch as i32),
+                    ),
+                    byte: _mm256_set1_epi32(0xff),
+                }
+            }
+        }
+
+        /// The samples at the points (`x`, `y`), clamped to the border (NaN reads the
+        /// border's pixel 0, as `f32::max` makes it).
+        ///
+        /// # Safety
+        /// As [`Bilinear8::new`].
+        #[inline(always)]
+        pub(crate) unsafe fn sample(&self, x: __m256, y: __m256) -> __m256 {
+            let (data, ch, stride) = (self.data, self.ch, self.stride);
+            unsafe {
+                // max(v, 0) returns 0 for NaN, as the portable loop's `f32::max`.
+                let x = _mm256_min_ps(_mm256_max_ps(x, self.zero), self.max.0);
+                let y = _mm256_min_ps(_mm256_max_ps(y, self.zero), self.max.1);
+                // The left neighbour column stops one short of the border, where the
+                // weight of the right one becomes 1: the value of clamping both.
+                let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(x), self.last.0);
+                let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(y), self.last.1);
+                let fx = _mm256_sub_ps(x, _mm256_cvtepi32_ps(x0));
+                let fy = _mm256_sub_ps(y, _mm256_cvtepi32_ps(y0));
+                let i = _mm256_add_epi32(
+                    _mm256_mullo_epi32(y0, self.steps.0),
+                    _mm256_mullo_epi32(x0, self.steps.1),
+                );
+                let mut at = [0i32; 8];
+                _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, i);
+                // The four neighbours, two bytes a row (x0 + 1 and y0 + 1 stay inside).
+                let (mut top, mut bottom) = ([0i32; 8], [0i32; 8]);
+                for l in 0..8 {
+                    let i = at[l] as usize;
+                    top[l] =
+                        *data.get_unchecked(i) as i32 | (*data.get_unchecked(i + ch) as i32) << 8;
+                    bottom[l] = *data.get_unchecked(i + stride) as i32
+                        | (*data.get_unchecked(i + stride + ch) as i32) << 8;
+                }
+                let t = _mm256_loadu_si256(top.as_ptr() as *const __m256i);
+                let b = _mm256_loadu_si256(bottom.as_ptr() as *const __m256i);
+                let p00 = _mm256_cvtepi32_ps(_mm256_and_si256(t, self.byte));
+                let p10 = _mm256_cvtepi32_ps(_mm256_srli_epi32::<8>(t));
+                let p01 = _mm256_cvtepi32_ps(_mm256_and_si256(b, self.byte));
+                let p11 = _mm256_cvtepi32_ps(_mm256_srli_epi32::<8>(b));
+                let top = _mm256_add_ps(p00, _mm256_mul_ps(_mm256_sub_ps(p10, p00), fx));
+                let bottom = _mm256_add_ps(p01, _mm256_mul_ps(_mm256_sub_ps(p11, p01), fx));
+                _mm256_add_ps(top, _mm256_mul_ps(_mm256_sub_ps(bottom, top), fy))
+            }
+        }
+    }
 
     /// The run eight pixels at a time with the portable loop's arithmetic.
     ///
     /// # Safety
     /// AVX2 must be present; the view must be at least 2 × 2.
     #[target_feature(enable = "avx2")]
-    pub unsafe fn sample_run(view: &ImageView, run: &Run, gain: f32, out: &mut [f32]) {
-        let data = view.bytes();
-        let (ch, stride) = (view.channels(), view.stride());
+    pub(super) unsafe fn sample_run(view: &ImageView, run: &Run, gain: f32, out: &mut [f32]) {
         let n = out.len();
         unsafe {
+            let sampler = Bilinear8::new(view);
             let (ax, ay) = (_mm256_set1_ps(run.a.x), _mm256_set1_ps(run.a.y));
             let (e1x, e1y) = (_mm256_set1_ps(run.e1.x), _mm256_set1_ps(run.e1.y));
             let (e2x, e2y) = (_mm256_set1_ps(run.e2.x), _mm256_set1_ps(run.e2.y));
-            let zero = _mm256_setzero_ps();
-            let maxx = _mm256_set1_ps((view.width() - 1) as f32);
-            let maxy = _mm256_set1_ps((view.height() - 1) as f32);
-            let lastx = _mm256_set1_epi32((view.width() - 2) as i32);
-            let lasty = _mm256_set1_epi32((view.height() - 2) as i32);
-            let vstride = _mm256_set1_epi32(stride as i32);
-            let vch = _mm256_set1_epi32(ch as i32);
             let vgain = _mm256_set1_ps(gain);
-            let byte = _mm256_set1_epi32(0xff);
-            let mut at = [0i32; 8];
-            let (mut top, mut bottom) = ([0i32; 8], [0i32; 8]);
             for k in (0..n).step_by(8) {
                 // The last group (fewer than eight) repeats its last pixel's weights.
                 let (w1, w2) = if k + 8 <= n {
@@ -184,34 +263,7 @@ mod avx2 {
                     _mm256_add_ps(ay, _mm256_mul_ps(e1y, w1)),
                     _mm256_mul_ps(e2y, w2),
                 );
-                // max(v, 0) returns 0 for NaN, as the portable loop's `f32::max`.
-                let x = _mm256_min_ps(_mm256_max_ps(x, zero), maxx);
-                let y = _mm256_min_ps(_mm256_max_ps(y, zero), maxy);
-                let x0 = _mm256_min_epi32(_mm256_cvttps_epi32(x), lastx);
-                let y0 = _mm256_min_epi32(_mm256_cvttps_epi32(y), lasty);
-                let fx = _mm256_sub_ps(x, _mm256_cvtepi32_ps(x0));
-                let fy = _mm256_sub_ps(y, _mm256_cvtepi32_ps(y0));
-                let i =
-                    _mm256_add_epi32(_mm256_mullo_epi32(y0, vstride), _mm256_mullo_epi32(x0, vch));
-                _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, i);
-                // The four neighbours, two bytes a row (x0 + 1 and y0 + 1 stay inside).
-                for l in 0..8 {
-                    let i = at[l] as usize;
-                    top[l] =
-                        *data.get_unchecked(i) as i32 | (*data.get_unchecked(i + ch) as i32) << 8;
-                    bottom[l] = *data.get_unchecked(i + stride) as i32
-                        | (*data.get_unchecked(i + stride + ch) as i32) << 8;
-                }
-                let t = _mm256_loadu_si256(top.as_ptr() as *const __m256i);
-                let b = _mm256_loadu_si256(bottom.as_ptr() as *const __m256i);
-                let p00 = _mm256_cvtepi32_ps(_mm256_and_si256(t, byte));
-                let p10 = _mm256_cvtepi32_ps(_mm256_srli_epi32::<8>(t));
-                let p01 = _mm256_cvtepi32_ps(_mm256_and_si256(b, byte));
-                let p11 = _mm256_cvtepi32_ps(_mm256_srli_epi32::<8>(b));
-                let top = _mm256_add_ps(p00, _mm256_mul_ps(_mm256_sub_ps(p10, p00), fx));
-                let bottom = _mm256_add_ps(p01, _mm256_mul_ps(_mm256_sub_ps(p11, p01), fx));
-                let v = _mm256_add_ps(top, _mm256_mul_ps(_mm256_sub_ps(bottom, top), fy));
-                let v = _mm256_mul_ps(v, vgain);
+                let v = _mm256_mul_ps(sampler.sample(x, y), vgain);
                 if k + 8 <= n {
                     _mm256_storeu_ps(out[k..k + 8].as_mut_ptr(), v);
                 } else {
