@@ -18,7 +18,6 @@ use serde::{Deserialize, Serialize};
 use super::image::{ImageView, octave_for_ratio};
 use super::pca::pca;
 use super::shape::Similarity;
-use super::warp::bilinear::GATHER;
 
 /// How the cascade is trained.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -433,7 +432,7 @@ impl ShapeRegressor {
         let k = self.n_coeffs();
         let vector = super::cpu::f16c();
         let avx2 = super::cpu::avx2();
-        let gather = avx2 && super::warp::bilinear::vector_loop() == GATHER;
+        let gather = super::warp::bilinear::gathers_fast();
         let (o, f) = octave(pose.scale(), self.scale, pyramid.len());
         let view = &pyramid[o];
         for stage in &self.stages {
@@ -835,6 +834,7 @@ pub fn train(
             leaves: Vec::with_capacity(o.trees * n_leaves * k),
         };
         // Everyone's grey levels at the current estimates.
+        let avx2 = super::cpu::avx2();
         grey.par_chunks_mut(p)
             .zip(residual.par_chunks(k))
             .zip(image_of.par_iter())
@@ -847,7 +847,6 @@ pub fn train(
                     shape_from(&mean, &basis, coeffs, shape);
                     let (oct, f) = octave(s.pose.scale(), scale, s.pyramid.len());
                     let frame = BoxFrame::new(s.pose, None);
-                    let avx2 = super::cpu::avx2();
                     read_features(&stage, &mean, shape, &frame, &s.pyramid[oct], f, avx2, g);
                 },
             );

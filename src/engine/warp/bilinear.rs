@@ -92,6 +92,14 @@ pub fn vector_loop() -> u8 {
     })
 }
 
+/// Whether gathers are the fast way to read scattered pixels here: the warp's chosen
+/// loop is `GATHER` (AVX2 present, the portable loops not forced, and gathers timed
+/// faster or asked for). The warp's paired row copies and the regressor's eight-tree
+/// walk take them only then.
+pub fn gathers_fast() -> bool {
+    vector_loop() == GATHER
+}
+
 /// The time the `ROWS` and the `GATHER` loop take on one synthetic warp, the least of
 /// several alternating rounds: luma and four-byte pixels, spans of 5 to 45 pixels (a
 /// triangle's rows) of a map turned by up to ±0.2 rad and scaled by 1.02, so that

@@ -9,8 +9,8 @@ use glam::Vec2;
 
 use super::Plane;
 use super::bilinear::{
-    GATHER, PADDING, PORTABLE, ROWS, Region, Span, blend, blend_span_with, pair_rows, vector_loop,
-    vector_usable,
+    GATHER, PADDING, PORTABLE, ROWS, Region, Span, blend, blend_span_with, gathers_fast, pair_rows,
+    vector_loop, vector_usable,
 };
 use crate::engine::mesh::signed_area2;
 use crate::engine::parallel;
@@ -72,8 +72,9 @@ impl RegionWarp {
         // The sources: a copy of each plane's region, with its last column and row
         // repeated once (the bilinear neighbours of the edge pixels), and the sampler's
         // padding. Where the gather loop reads one-byte pixels, each row of the copy
-        // holds the row below too, interleaved (`paired`: one read a sample).
-        let paired = ps == 1 && channels == 1 && pairs_rows();
+        // holds the row below too, interleaved (`paired`: one read a sample; the other
+        // loops read such a copy one sample at a time).
+        let paired = ps == 1 && channels == 1 && gathers_fast();
         let row = if paired { 2 * (bw + 1) } else { (bw + 1) * ps };
         let rows = if paired { bh } else { bh + 1 };
         // The region's rows in two bands, the lower one from region row `split` on,
@@ -162,13 +163,6 @@ impl RegionWarp {
             || band((split, bh), &mut lower[..n]),
         );
     }
-}
-
-/// Whether one-byte planes are copied with their rows paired: where the gather loop
-/// runs (it reads a sample's four neighbours with one gather from such a copy, and the
-/// other loops read it one sample at a time).
-fn pairs_rows() -> bool {
-    crate::engine::cpu::avx2() && vector_loop() == GATHER
 }
 
 /// One geometry's warp: the render mesh's triangles with their corners in region
