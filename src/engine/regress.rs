@@ -120,10 +120,10 @@ pub struct RegressionWorkspace {
     leaves: Vec<u32>,
 }
 
-/// The boxes near a detector's box that [`ShapeRegressor::predict_from_box_into`] also
-/// starts from: shifted by 3 % of the mean shape's width left, right, up and down, and
-/// scaled by ±4 %.
-const BOX_STARTS: [(f64, f64, f64); 6] = [
+/// The boxes near a detector's box that an acquisition's
+/// [`ShapeRegressor::predict_from_box_into`] also starts from: shifted by 3 % of the
+/// mean shape's width left, right, up and down, and scaled by ±4 %.
+pub const BOX_STARTS: [(f64, f64, f64); 6] = [
     (0.03, 0.0, 0.0),
     (-0.03, 0.0, 0.0),
     (0.0, 0.03, 0.0),
@@ -131,6 +131,14 @@ const BOX_STARTS: [(f64, f64, f64); 6] = [
     (0.0, 0.0, 0.04),
     (0.0, 0.0, -0.04),
 ];
+
+/// The boxes a drift check also starts from: the horizontal shifts of [`BOX_STARTS`].
+/// Three cascades, not seven: on the webcam clip and the talking face the checks'
+/// disagreement with a kept track stays as small (median 0.006 and 0.007, largest 0.025
+/// and 0.020 inter-ocular distances, against 0.006 and 0.030, 0.006 and 0.021 from all
+/// seven; from the box alone the webcam's largest was 0.048), far below a slid track's
+/// (`track::DRIFT_DISTANCE`, 0.08), at 3/7 of the cost on the frame that checks.
+pub const CHECK_STARTS: &[(f64, f64, f64)] = &[BOX_STARTS[0], BOX_STARTS[1]];
 
 /// A small deterministic generator (SplitMix64): training is reproducible.
 struct Rng(u64);
@@ -382,13 +390,15 @@ impl ShapeRegressor {
     }
 
     /// From a detector's box (its pose `pose`): [`ShapeRegressor::predict_symmetric_into`]
-    /// averaged over the box and six boxes near it (`BOX_STARTS`), whose errors differ
-    /// where the box is off: on faces68/test, median NME 0.0337 against 0.0347 from the
-    /// box alone (failures 1.6 % both). Seven cascades: for a face found, not every frame.
+    /// averaged over the box and the boxes near it that `starts` gives (shift x, shift y
+    /// in the mean's widths, scale − 1), whose errors differ where the box is off. With
+    /// [`BOX_STARTS`], on faces68/test, median NME 0.0337 against 0.0347 from the box
+    /// alone (failures 1.6 % both): seven cascades, for a face found, not every frame.
     pub fn predict_from_box_into(
         &self,
         pyramid: &[ImageView],
         pose: &Similarity,
+        starts: &[(f64, f64, f64)],
         mirror: Option<&[usize]>,
         ws: &mut RegressionWorkspace,
         out: &mut Vec<Vec2>,
@@ -399,7 +409,7 @@ impl ShapeRegressor {
         let (width, c) = ((hi - lo) as f64, super::shape::centroid(&self.mean));
         let (cx, cy) = (c.x as f64, c.y as f64);
         let mut start = std::mem::take(&mut ws.start);
-        for &(dx, dy, ds) in &BOX_STARTS {
+        for &(dx, dy, ds) in starts {
             // The box moved by (dx, dy) widths and scaled by 1 + ds about the mean's
             // center, in the box frame.
             let s = 1.0 + ds;
@@ -414,7 +424,7 @@ impl ShapeRegressor {
                 *o += *p;
             }
         }
-        let n = (1 + BOX_STARTS.len()) as f32;
+        let n = (1 + starts.len()) as f32;
         for o in out.iter_mut() {
             *o /= n;
         }

@@ -18,7 +18,7 @@ use super::detect::{BoxToPose, FaceBox};
 use super::fit::{Fit, FitOptions, FitWorkspace, Fitter};
 use super::image::{ImageView, OwnedImage, half_region_into};
 use super::model::{Bundle, GENERIC, TrackedIdentity};
-use super::regress::{RegressionWorkspace, ShapeRegressor};
+use super::regress::{BOX_STARTS, CHECK_STARTS, RegressionWorkspace, ShapeRegressor};
 use super::shape::{Similarity, centroid, normalized_distance};
 
 /// Where the tracker is.
@@ -517,12 +517,18 @@ impl Tracker {
     /// mean on the last frame's shape, while tracking). False when the bundle has no
     /// regressor.
     fn regress(&mut self, frame: &ImageView, pose: &Similarity) -> bool {
-        self.regress_from(frame, pose, false)
+        self.regress_from(frame, pose, &[])
     }
 
-    /// As [`Tracker::regress`]; `from_box`: `pose` is a detector box's, and the cascade
-    /// runs from it and the boxes near it, averaged.
-    fn regress_from(&mut self, frame: &ImageView, pose: &Similarity, from_box: bool) -> bool {
+    /// As [`Tracker::regress`], the cascade also run from the boxes near `pose` that
+    /// `starts` gives (a detector box's: [`BOX_STARTS`] to acquire a face,
+    /// [`CHECK_STARTS`] to check a track), averaged.
+    fn regress_from(
+        &mut self,
+        frame: &ImageView,
+        pose: &Similarity,
+        starts: &[(f64, f64, f64)],
+    ) -> bool {
         let Some(r) = self.regressor.clone() else {
             return false;
         };
@@ -530,11 +536,7 @@ impl Tracker {
         let mut ws = std::mem::take(&mut self.regression_ws);
         let (views, n) = self.views(frame);
         let mirror = self.mirror.as_deref().filter(|_| self.options.symmetric);
-        if from_box {
-            r.predict_from_box_into(&views[..n], pose, mirror, &mut ws, &mut regressed);
-        } else {
-            r.predict_symmetric_into(&views[..n], pose, mirror, &mut ws, &mut regressed);
-        }
+        r.predict_from_box_into(&views[..n], pose, starts, mirror, &mut ws, &mut regressed);
         self.regressed = regressed;
         self.regression_ws = ws;
         true
@@ -665,8 +667,10 @@ impl Tracker {
         // from another markup (`franck`'s from the FGNet points, converted): its track
         // and the regressor's shape differ by 0.06 inter-ocular distances on average on
         // the talking face though both are right, so it has the pose check only.
+        // From the box and two shifted ones: fewer starts than an acquisition's, enough
+        // to tell a slid track from a kept one (see `CHECK_STARTS`).
         if !self.regressor_tracks()
-            || !self.regress_from(frame, &p, true)
+            || !self.regress_from(frame, &p, CHECK_STARTS)
             || self.regressed.len() != self.fit.shape.len()
         {
             return None;
@@ -715,7 +719,7 @@ impl Tracker {
         self.state = TrackState::Searching;
         self.disagreement = None;
         let pose = self.box_to_pose.pose(face);
-        let (start, options) = if self.regress_from(frame, &pose, true) {
+        let (start, options) = if self.regress_from(frame, &pose, &BOX_STARTS) {
             (Start::Regressed, self.options.acquire_regressed)
         } else {
             (Start::Pose(pose), self.options.acquire)

@@ -8,6 +8,7 @@ use nalgebra::DVector;
 use serde::Serialize;
 
 use crate::engine::model::Aam;
+use crate::engine::regress::BOX_STARTS;
 use crate::engine::scheme::Scheme;
 use crate::engine::shape::{Similarity, from_vector, normalized_distance, to_vector};
 
@@ -178,7 +179,14 @@ pub fn eval_images(
                             let mut ws = Default::default();
                             let mirror = bundle.scheme.mirror.as_deref().filter(|_| symmetric);
                             // As the tracker does when a face is found.
-                            r.predict_from_box_into(&views, &pose, mirror, &mut ws, &mut shape);
+                            r.predict_from_box_into(
+                                &views,
+                                &pose,
+                                &BOX_STARTS,
+                                mirror,
+                                &mut ws,
+                                &mut shape,
+                            );
                             Some(shape)
                         }
                         _ => None,
