@@ -1,9 +1,11 @@
 //! A frame region warped onto itself between two shapes of one mesh, in place: the
 //! composition's warp (paper Sec. III-C). Each plane's region is copied once (the
-//! source), then every triangle that moves is drawn in row spans of fixed-point bilinear
-//! samples ([`super::bilinear`]); with `parallel`, the lower half of the rows is copied
-//! and drawn by the helper thread ([`crate::engine::parallel`]), the same bytes either
-//! way.
+//! source), and every triangle that moves is drawn in row spans of fixed-point bilinear
+//! samples ([`super::bilinear`]). On one thread this goes a band of rows at a time: the
+//! rows a band may read copied, then the band drawn, while both are in the cache (a
+//! sample lies no further above or below its pixel than a moving corner does). With
+//! `parallel`, every row is copied first, and the lower half of the rows is copied and
+//! drawn by the helper thread ([`crate::engine::parallel`]). The same bytes either way.
 
 use glam::Vec2;
 
@@ -24,9 +26,15 @@ pub struct RegionWarp {
     /// The two shapes in the coordinates of the region of the plane being warped.
     plane_source: Vec<Vec2>,
     plane_target: Vec<Vec2>,
+    /// The triangles that move.
+    moving: Vec<[u32; 3]>,
     /// The region copies a warp reads, one per plane warped together.
     scratch: [Vec<u8>; 2],
 }
+
+/// Bytes of a region copy's rows that one step of a warp on one thread copies and then
+/// draws, so that the rows it reads and writes are still in the core's cache.
+const BAND_BYTES: usize = 96 << 10;
 
 impl RegionWarp {
     /// Warps `planes` (one or two, of one geometry, each valid) in place from `source`
@@ -62,29 +70,63 @@ impl RegionWarp {
         let (bw, bh) = (px1 - px0, py1 - py0);
         let ps = plane.pixel_stride;
         let origin = Vec2::new(px0 as f32, py0 as f32);
-        self.plane_source.clear();
-        self.plane_source
-            .extend(source.iter().map(|&p| plane.to_plane(p) - origin));
-        self.plane_target.clear();
-        self.plane_target
-            .extend(target.iter().map(|&p| plane.to_plane(p) - origin));
-        let (channels, o) = (plane.channels, plane.offsets);
+        let RegionWarp {
+            plane_source,
+            plane_target,
+            moving,
+            scratch,
+        } = self;
+        plane_source.clear();
+        plane_source.extend(source.iter().map(|&p| plane.to_plane(p) - origin));
+        plane_target.clear();
+        plane_target.extend(target.iter().map(|&p| plane.to_plane(p) - origin));
+        // The triangles that move, and how far above or below its pixel a sample of
+        // theirs lies at most (region rows): the source point minus the pixel is affine
+        // on a triangle, so no further than at a corner.
+        moving.clear();
+        let mut reach = 0.0f32;
+        for tri in triangles {
+            let (Some(s), Some(d)) = (corners(plane_source, tri), corners(plane_target, tri))
+            else {
+                continue;
+            };
+            if (0..3).all(|k| (s[k] - d[k]).abs().max_element() < STILL) {
+                continue;
+            }
+            moving.push(*tri);
+            for k in 0..3 {
+                let dy = (s[k].y - d[k].y).abs();
+                // (A corner that is not finite: every row may be read.)
+                reach = if dy.is_finite() {
+                    reach.max(dy)
+                } else {
+                    f32::INFINITY
+                };
+            }
+        }
+        if moving.is_empty() {
+            return;
+        }
+        let channels = plane.channels;
         // The sources: a copy of each plane's region, with its last column and row
         // repeated once (the bilinear neighbours of the edge pixels), and the sampler's
         // padding. Where the gather loop reads one-byte pixels, each row of the copy
         // holds the row below too, interleaved (`paired`: one read a sample; the other
         // loops read such a copy one sample at a time).
         let paired = ps == 1 && channels == 1 && gathers_fast();
-        let row = if paired { 2 * (bw + 1) } else { (bw + 1) * ps };
-        let rows = if paired { bh } else { bh + 1 };
-        // The region's rows in two bands, the lower one from region row `split` on,
-        // copied and then warped by the helper thread (the copy's extra last row goes
-        // with the lower band).
-        let split = parallel::split_row(parallel, (0, bh), bw * bh);
-        let mut upper: [&mut [u8]; 2] = [&mut [], &mut []];
-        let mut lower: [&mut [u8]; 2] = [&mut [], &mut []];
+        let layout = CopyLayout {
+            paired,
+            row: if paired { 2 * (bw + 1) } else { (bw + 1) * ps },
+            rows: if paired { bh } else { bh + 1 },
+            x0: px0,
+            y0: py0,
+            y1: py1,
+            width: bw,
+            pixel_stride: ps,
+        };
+        let (row, rows) = (layout.row, layout.rows);
         let n = planes.len();
-        for ((u, l), scratch) in upper.iter_mut().zip(&mut lower).zip(&mut self.scratch[..n]) {
+        for scratch in &mut scratch[..n] {
             // (Of the same length as on the last frame, no byte is written here; grown,
             // with room for the face to come nearer.)
             let len = rows * row + PADDING;
@@ -92,81 +134,167 @@ impl RegionWarp {
                 scratch.reserve_exact(len + len / 2 - scratch.len());
             }
             scratch.resize(len, 0);
-            let (rows, padding) = scratch.split_at_mut(rows * row);
-            padding.fill(0);
-            (*u, *l) = rows.split_at_mut(split * row);
+            scratch[rows * row..].fill(0);
         }
-        let copy = |dst: &mut [&mut [u8]], first: usize| {
-            for (plane, dst) in planes.iter().zip(dst.iter_mut()) {
-                let at = |k: usize| {
-                    let s = (py0 + first + k).min(py1 - 1) * plane.stride + px0 * ps;
-                    &plane.data[s..s + bw * ps]
-                };
-                for (k, d) in dst.chunks_exact_mut(row).enumerate() {
-                    if paired {
-                        pair_rows(at(k), at(k + 1), d);
-                        continue;
-                    }
-                    let (pixels, last) = d.split_at_mut(bw * ps);
-                    let source = at(k);
-                    pixels.copy_from_slice(source);
-                    last.copy_from_slice(&source[(bw - 1) * ps..]);
-                }
-            }
-        };
-        parallel::join(
-            split < bh,
-            || copy(&mut upper[..n], 0),
-            || copy(&mut lower[..n], split),
-        );
-        let region = |data| Region {
-            data,
-            width: bw,
-            height: bh,
-            stride: row,
+        let (stride, offsets) = (plane.stride, plane.offsets);
+        let out = |rows| PlaneRows {
+            stride,
             pixel_stride: ps,
-            paired,
+            x0: px0,
+            rows,
+            channels,
+            offsets,
         };
-        let [first, second] = &self.scratch;
-        let regions = [region(first), region(second)];
-        let job = Job {
-            triangles,
-            source: &self.plane_source,
-            target: &self.plane_target,
-            regions: &regions[..planes.len()],
-        };
-        let stride = plane.stride;
-        let mut upper: [&mut [u8]; 2] = [&mut [], &mut []];
-        let mut lower: [&mut [u8]; 2] = [&mut [], &mut []];
-        for ((u, l), plane) in upper.iter_mut().zip(&mut lower).zip(planes.iter_mut()) {
-            let at = ((py0 + split) * stride).min(plane.data.len());
-            let (top, bottom) = plane.data[py0 * stride..].split_at_mut(at - py0 * stride);
-            (*u, *l) = (top, bottom);
-        }
-        let band = |rows: (usize, usize), outs: &mut [&mut [u8]]| {
-            let out = PlaneRows {
-                stride,
-                pixel_stride: ps,
-                x0: px0,
-                rows,
-            };
-            match channels {
-                1 => warp_plane::<1>(&job, &out, outs, [o[0]]),
-                2 => warp_plane::<2>(&job, &out, outs, [o[0], o[1]]),
-                3 => warp_plane::<3>(&job, &out, outs, [o[0], o[1], o[2]]),
-                _ => warp_plane::<4>(&job, &out, outs, o),
+        // The region's rows in two bands, the lower one from region row `split` on,
+        // copied and then warped by the helper thread (the copy's extra last row goes
+        // with the lower band).
+        let split = parallel::split_row(parallel, (0, bh), bw * bh);
+        if split < bh {
+            // Every row copied before either half writes one.
+            let mut upper: [&mut [u8]; 2] = [&mut [], &mut []];
+            let mut lower: [&mut [u8]; 2] = [&mut [], &mut []];
+            for ((u, l), scratch) in upper.iter_mut().zip(&mut lower).zip(&mut scratch[..n]) {
+                (*u, *l) = scratch[..rows * row].split_at_mut(split * row);
             }
+            let shared = &*planes;
+            parallel::join(
+                true,
+                || layout.copy(shared, &mut upper[..n], 0),
+                || layout.copy(shared, &mut lower[..n], split),
+            );
+            let [first, second] = &*scratch;
+            let regions = [layout.region(first), layout.region(second)];
+            let job = Job {
+                triangles: moving,
+                source: plane_source,
+                target: plane_target,
+                regions: &regions[..n],
+            };
+            let mut upper: [&mut [u8]; 2] = [&mut [], &mut []];
+            let mut lower: [&mut [u8]; 2] = [&mut [], &mut []];
+            for ((u, l), plane) in upper.iter_mut().zip(&mut lower).zip(planes.iter_mut()) {
+                let at = ((py0 + split) * stride).min(plane.data.len());
+                (*u, *l) = plane.data[py0 * stride..].split_at_mut(at - py0 * stride);
+            }
+            parallel::join(
+                true,
+                || warp_rows(&job, &out((0, split)), &mut upper[..n]),
+                || warp_rows(&job, &out((split, bh)), &mut lower[..n]),
+            );
+            return;
+        }
+        // On one thread, a band of rows at a time: the rows its samples may read (and
+        // the rows the copy reads from the frame) copied first, then the band drawn.
+        let reach = if reach.is_finite() {
+            reach.ceil() as usize + 1
+        } else {
+            rows
         };
-        parallel::join(
-            split < bh,
-            || band((0, split), &mut upper[..n]),
-            || band((split, bh), &mut lower[..n]),
-        );
+        let band = (BAND_BYTES / row).max(16);
+        let mut copied = 0;
+        let mut first = 0;
+        while first < bh {
+            let last = (first + band).min(bh);
+            let need = (last + reach + 2).min(rows);
+            if need > copied {
+                let mut dst: [&mut [u8]; 2] = [&mut [], &mut []];
+                for (d, scratch) in dst.iter_mut().zip(&mut scratch[..n]) {
+                    *d = &mut scratch[copied * row..need * row];
+                }
+                layout.copy(planes, &mut dst[..n], copied);
+                copied = need;
+            }
+            let [a, b] = &*scratch;
+            let regions = [layout.region(a), layout.region(b)];
+            let job = Job {
+                triangles: moving,
+                source: plane_source,
+                target: plane_target,
+                regions: &regions[..n],
+            };
+            let mut outs: [&mut [u8]; 2] = [&mut [], &mut []];
+            for (o, plane) in outs.iter_mut().zip(planes.iter_mut()) {
+                let at = ((py0 + first) * stride).min(plane.data.len());
+                *o = &mut plane.data[at..];
+            }
+            warp_rows(&job, &out((first, last)), &mut outs[..n]);
+            first = last;
+        }
     }
 }
 
-/// One geometry's warp: the render mesh's triangles with their corners in region
-/// coordinates and the region copies it reads (one per plane, laid out alike).
+/// Triangle `tri`'s corners in `points`, if they are all there.
+fn corners(points: &[Vec2], tri: &[u32; 3]) -> Option<[Vec2; 3]> {
+    let [a, b, c] = tri.map(|i| points.get(i as usize).copied());
+    Some([a?, b?, c?])
+}
+
+/// How a warp copies a plane's region (see [`RegionWarp::warp`]): `rows` rows of `row`
+/// bytes, copy row `k` from the region's row `k` of `width` pixels of `pixel_stride`
+/// bytes from frame column `x0` and row `y0` (clamped to row `y1 − 1`), its last pixel
+/// repeated; `paired`, interleaved with the region's row `k + 1`. The region has rows
+/// `y0..y1`.
+struct CopyLayout {
+    paired: bool,
+    row: usize,
+    rows: usize,
+    x0: usize,
+    y0: usize,
+    y1: usize,
+    width: usize,
+    pixel_stride: usize,
+}
+
+impl CopyLayout {
+    /// The region a warp samples in `data`, a copy laid out so.
+    fn region<'a>(&self, data: &'a [u8]) -> Region<'a> {
+        Region {
+            data,
+            width: self.width,
+            height: self.y1 - self.y0,
+            stride: self.row,
+            pixel_stride: self.pixel_stride,
+            paired: self.paired,
+        }
+    }
+
+    /// Copy rows `first..` into `dst` (one per plane, each holding whole rows from row
+    /// `first` on).
+    fn copy(&self, planes: &[&mut Plane], dst: &mut [&mut [u8]], first: usize) {
+        let (bw, ps) = (self.width, self.pixel_stride);
+        for (plane, dst) in planes.iter().zip(dst.iter_mut()) {
+            let at = |k: usize| {
+                let s = (self.y0 + first + k).min(self.y1 - 1) * plane.stride + self.x0 * ps;
+                &plane.data[s..s + bw * ps]
+            };
+            for (k, d) in dst.chunks_exact_mut(self.row).enumerate() {
+                if self.paired {
+                    pair_rows(at(k), at(k + 1), d);
+                    continue;
+                }
+                let (pixels, last) = d.split_at_mut(bw * ps);
+                let source = at(k);
+                pixels.copy_from_slice(source);
+                last.copy_from_slice(&source[(bw - 1) * ps..]);
+            }
+        }
+    }
+}
+
+/// Draws the rows `out` names of every moving triangle of `job` into `outs` (one per
+/// plane, each starting at the plane's row of region row `out.rows.0`).
+fn warp_rows(job: &Job, out: &PlaneRows, outs: &mut [&mut [u8]]) {
+    let o = out.offsets;
+    match out.channels {
+        1 => warp_plane::<1>(job, out, outs, [o[0]]),
+        2 => warp_plane::<2>(job, out, outs, [o[0], o[1]]),
+        3 => warp_plane::<3>(job, out, outs, [o[0], o[1], o[2]]),
+        _ => warp_plane::<4>(job, out, outs, o),
+    }
+}
+
+/// One geometry's warp: the render mesh's triangles that move, with their corners in
+/// region coordinates, and the region copies it reads (one per plane, laid out alike).
 struct Job<'a> {
     triangles: &'a [[u32; 3]],
     source: &'a [Vec2],
@@ -220,10 +348,13 @@ unsafe fn warp_triangles<const N: usize, const LOOP: u8>(
     outs: &mut [&mut [u8]],
     offsets: [usize; N],
 ) {
+    let (top, bottom) = (out.rows.0 as f32, out.rows.1 as f32 - 1.0);
     for tri in job.triangles {
         let s = tri.map(|i| job.source[i as usize]);
         let d = tri.map(|i| job.target[i as usize]);
-        if (0..3).all(|k| (s[k] - d[k]).abs().max_element() < STILL) {
+        // A triangle wholly above or below the rows has none of them (as
+        // `warp_triangle` would find).
+        if d.iter().all(|p| p.y < top) || d.iter().all(|p| p.y > bottom) {
             continue;
         }
         // SAFETY: passed on.
@@ -238,6 +369,9 @@ struct PlaneRows {
     pixel_stride: usize,
     x0: usize,
     rows: (usize, usize),
+    /// The plane's channels and their byte offsets in a pixel.
+    channels: usize,
+    offsets: [usize; 4],
 }
 
 /// Writes every pixel whose center lies in the destination triangle `d` (region
@@ -396,4 +530,86 @@ fn floor(v: f32) -> f32 {
     }
     let t = v as i32 as f32;
     if t > v { t - 1.0 } else { t }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A `w × h` grid of points (`n × n` cells, two triangles a cell) and its triangles.
+    fn grid(w: f32, h: f32, n: u32) -> (Vec<Vec2>, Vec<[u32; 3]>) {
+        let at = |i: u32, j: u32| j * (n + 1) + i;
+        let points = (0..=n)
+            .flat_map(|j| {
+                (0..=n).map(move |i| Vec2::new(w * i as f32 / n as f32, h * j as f32 / n as f32))
+            })
+            .collect();
+        let triangles = (0..n)
+            .flat_map(|j| {
+                (0..n).flat_map(move |i| {
+                    [
+                        [at(i, j), at(i + 1, j), at(i, j + 1)],
+                        [at(i + 1, j), at(i + 1, j + 1), at(i, j + 1)],
+                    ]
+                })
+            })
+            .collect();
+        (points, triangles)
+    }
+
+    /// On one thread the warp copies and draws a band of rows at a time; with the
+    /// helper it copies every row first. Where samples lie far above and below their
+    /// pixels (further than a band is tall), both write the same bytes, on one-byte and
+    /// on four-byte planes: no row is read after it was written.
+    #[test]
+    fn a_warp_band_by_band_reads_no_row_it_wrote() {
+        let (w, h) = (420usize, 400usize);
+        let (source, triangles) = grid(w as f32 - 1.0, h as f32 - 1.0, 4);
+        // Inner points moved far up and down, and sideways; the border stays.
+        let target: Vec<Vec2> = source
+            .iter()
+            .enumerate()
+            .map(|(k, &p)| {
+                let (i, j) = (k % 5, k / 5);
+                if (1..4).contains(&i) && (1..4).contains(&j) {
+                    let dy = if j % 2 == 0 { 150.0 } else { -130.0 };
+                    p + Vec2::new(9.0 * i as f32 - 18.0, dy)
+                } else {
+                    p
+                }
+            })
+            .collect();
+        for (ps, channels) in [(1usize, 1usize), (4, 3)] {
+            let frame: Vec<u8> = (0..w * h * ps).map(|i| (i * 31 % 251) as u8).collect();
+            let mut outputs = Vec::new();
+            for parallel in [false, true] {
+                let mut data = frame.clone();
+                let mut plane = Plane {
+                    data: &mut data,
+                    width: w,
+                    height: h,
+                    stride: w * ps,
+                    pixel_stride: ps,
+                    offsets: [0, 1, 2, 3],
+                    channels,
+                    log2_sub: (0, 0),
+                };
+                let mut warp = RegionWarp::default();
+                warp.warp(
+                    &triangles,
+                    &source,
+                    &target,
+                    |fw, fh| (0, 0, fw, fh),
+                    &mut [&mut plane],
+                    parallel,
+                );
+                outputs.push(data);
+            }
+            assert_ne!(outputs[0], frame, "{ps}-byte pixels: the warp moves pixels");
+            assert!(
+                outputs[0] == outputs[1],
+                "{ps}-byte pixels: band by band differs from all rows first"
+            );
+        }
+    }
 }
