@@ -547,7 +547,24 @@ unsafe fn leaf_starts_avx2(
         // Groups walked in pairs, whose levels' gathers do not wait on each other.
         const WALKS: usize = 2;
         let pairs = groups / WALKS;
+        // Each pair's splits (some 4 KB, on several cache lines a tree, and a level's
+        // gathers wait for all of theirs) are asked of the cache while the pair before
+        // walks: a cascade's splits (1.2 MB for the default bundle) are more than the
+        // core's cache holds, and a frame's pixels go through it between cascades.
+        let pair_splits = WALKS * 8 * n_splits;
+        let ask = |pair: usize| {
+            let first = (pair * pair_splits).min(stage.splits.len());
+            let last = ((pair + 1) * pair_splits).min(stage.splits.len());
+            let bytes = &stage.splits[first..last];
+            let base = bytes.as_ptr() as *const i8;
+            for at in (0..std::mem::size_of_val(bytes)).step_by(64) {
+                // SAFETY: a prefetch only hints the cache; the address lies in `splits`.
+                _mm_prefetch::<_MM_HINT_T0>(base.add(at));
+            }
+        };
+        ask(0);
         for g in 0..pairs {
+            ask(g + 1);
             // Each lane's tree's first split, and the node it is at.
             let mut first = [_mm256_setzero_si256(); WALKS];
             for (w, f) in first.iter_mut().enumerate() {
