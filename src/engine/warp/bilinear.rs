@@ -233,7 +233,8 @@ fn span_inside(region: &Region, row_len: usize, offsets: &[usize], span: &Span) 
 /// The span of each of `regions` (of one layout) into its row of `rows`, the loop
 /// `LOOP`, for callers that check [`vector_usable`] once for many spans and compile
 /// themselves for AVX2: a vector loop computes the points and weights once for all the
-/// regions (I420's U and V planes).
+/// regions (I420's U and V planes). `PS`: the regions' pixel stride where it is known
+/// when compiling (the loop is then made for it), else 0.
 ///
 /// # Safety
 /// With a vector `LOOP`, [`vector_usable`] must hold for every region, the regions
@@ -241,7 +242,7 @@ fn span_inside(region: &Region, row_len: usize, offsets: &[usize], span: &Span) 
 /// lie inside them and each row must hold the span; the caller must be compiled with
 /// AVX2 enabled (it inlines the vector loop).
 #[inline(always)]
-pub unsafe fn blend_span_with<const N: usize, const LOOP: u8>(
+pub unsafe fn blend_span_with<const N: usize, const LOOP: u8, const PS: usize>(
     regions: &[Region],
     rows: &mut [&mut [u8]],
     offsets: [usize; N],
@@ -250,7 +251,7 @@ pub unsafe fn blend_span_with<const N: usize, const LOOP: u8>(
     #[cfg(target_arch = "x86_64")]
     if LOOP != PORTABLE {
         // SAFETY: as the caller promised.
-        unsafe { avx2::blend_span::<N, LOOP>(regions, rows, offsets, span) };
+        unsafe { avx2::blend_span::<N, LOOP, PS>(regions, rows, offsets, span) };
         return;
     }
     for (region, row) in regions.iter().zip(rows.iter_mut()) {
@@ -362,7 +363,7 @@ mod avx2 {
         offsets: [usize; N],
         span: &Span,
     ) {
-        unsafe { blend_span::<N, LOOP>(regions, rows, offsets, span) }
+        unsafe { blend_span::<N, LOOP, 0>(regions, rows, offsets, span) }
     }
 
     /// The whole span of each of `regions` into its row of `rows`, eight pixels at a
@@ -375,7 +376,7 @@ mod avx2 {
     /// every region; the regions must share one layout (size, stride and pixel stride);
     /// every point of the span must lie inside them, and each row must hold the span.
     #[inline(always)]
-    pub unsafe fn blend_span<const N: usize, const LOOP: u8>(
+    pub unsafe fn blend_span<const N: usize, const LOOP: u8, const PS: usize>(
         regions: &[Region],
         rows: &mut [&mut [u8]],
         offsets: [usize; N],
@@ -400,7 +401,7 @@ mod avx2 {
             if count < 8 {
                 // One partial group: the lanes past the last point repeat it.
                 let (vx, vy) = points(span, 0, count as i32 - 1);
-                blend8::<N, LOOP>(
+                blend8::<N, LOOP, PS>(
                     regions,
                     rows,
                     offsets,
@@ -419,7 +420,7 @@ mod avx2 {
             // The groups' ends, stepped as their points are.
             let mut e = ends(0, 7);
             for c in 0..full {
-                blend8::<N, LOOP>(regions, rows, offsets, out, c * 8, 8, vx, vy, e);
+                blend8::<N, LOOP, PS>(regions, rows, offsets, out, c * 8, 8, vx, vy, e);
                 vx = _mm256_add_epi32(vx, step_x);
                 vy = _mm256_add_epi32(vy, step_y);
                 for (v, d) in e.iter_mut().zip([dx, dy, dx, dy]) {
@@ -431,7 +432,7 @@ mod avx2 {
                 // give the same bytes, and every store is whole.
                 let first = count - 8;
                 let (vx, vy) = points(span, first as i32, count as i32 - 1);
-                blend8::<N, LOOP>(
+                blend8::<N, LOOP, PS>(
                     regions,
                     rows,
                     offsets,
@@ -531,7 +532,7 @@ mod avx2 {
     /// points (x, y, x, y): the points lie on the segment between.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn blend8<const N: usize, const LOOP: u8>(
+    unsafe fn blend8<const N: usize, const LOOP: u8, const PS: usize>(
         regions: &[Region],
         rows: &mut [&mut [u8]],
         offsets: [usize; N],
@@ -545,7 +546,9 @@ mod avx2 {
         let Some(layout) = regions.first() else {
             return;
         };
-        let ps = layout.pixel_stride;
+        // (A pixel stride known when compiling takes the layout's branches out.)
+        debug_assert!(PS == 0 || PS == layout.pixel_stride);
+        let ps = if PS != 0 { PS } else { layout.pixel_stride };
         let stride = layout.stride;
         // A pixel of one or two bytes has its right neighbour in the same four-byte
         // read; wider ones need a second.
@@ -569,7 +572,7 @@ mod avx2 {
             let (top, bottom) = (ends[1].min(ends[3]) >> 16, ends[1].max(ends[3]) >> 16);
             // The points, weights and byte offsets are the same in every region; each
             // region's neighbours are read and blended into its row.
-            if layout.paired {
+            if PS <= 1 && layout.paired {
                 // Rows paired: the sample's pixel, the one below and their right
                 // neighbours in one four-byte read, put in the order (top left, top
                 // right, bottom left, bottom right), both rows' pairs summed by one

@@ -313,36 +313,40 @@ fn warp_plane<const N: usize>(
     #[cfg(target_arch = "x86_64")]
     if job.regions.iter().all(vector_usable) {
         // SAFETY: AVX2 is present and the regions suit the vector loop.
+        // (The gather loop made for the usual pixel strides: one byte, a plane of
+        // luma or chroma; four, RGBx and its kin.)
         unsafe {
-            match vector_loop() {
-                GATHER => warp_plane_avx2::<N, GATHER>(job, out, outs, offsets),
-                _ => warp_plane_avx2::<N, ROWS>(job, out, outs, offsets),
+            match (vector_loop(), out.pixel_stride) {
+                (GATHER, 1) => warp_plane_avx2::<N, GATHER, 1>(job, out, outs, offsets),
+                (GATHER, 4) => warp_plane_avx2::<N, GATHER, 4>(job, out, outs, offsets),
+                (GATHER, _) => warp_plane_avx2::<N, GATHER, 0>(job, out, outs, offsets),
+                _ => warp_plane_avx2::<N, ROWS, 0>(job, out, outs, offsets),
             }
         };
         return;
     }
     // SAFETY: the portable loop has no precondition.
-    unsafe { warp_triangles::<N, PORTABLE>(job, out, outs, offsets) };
+    unsafe { warp_triangles::<N, PORTABLE, 0>(job, out, outs, offsets) };
 }
 
 /// # Safety
 /// As [`blend_span_with`] for a vector `LOOP`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn warp_plane_avx2<const N: usize, const LOOP: u8>(
+unsafe fn warp_plane_avx2<const N: usize, const LOOP: u8, const PS: usize>(
     job: &Job,
     out: &PlaneRows,
     outs: &mut [&mut [u8]],
     offsets: [usize; N],
 ) {
     // SAFETY: compiled for AVX2; the caller checked the regions.
-    unsafe { warp_triangles::<N, LOOP>(job, out, outs, offsets) };
+    unsafe { warp_triangles::<N, LOOP, PS>(job, out, outs, offsets) };
 }
 
 /// # Safety
 /// As [`blend_span_with`] for `LOOP`.
 #[inline(always)]
-unsafe fn warp_triangles<const N: usize, const LOOP: u8>(
+unsafe fn warp_triangles<const N: usize, const LOOP: u8, const PS: usize>(
     job: &Job,
     out: &PlaneRows,
     outs: &mut [&mut [u8]],
@@ -358,7 +362,7 @@ unsafe fn warp_triangles<const N: usize, const LOOP: u8>(
             continue;
         }
         // SAFETY: passed on.
-        unsafe { warp_triangle::<N, LOOP>(job.regions, out, outs, offsets, s, d) };
+        unsafe { warp_triangle::<N, LOOP, PS>(job.regions, out, outs, offsets, s, d) };
     }
 }
 
@@ -382,7 +386,7 @@ struct PlaneRows {
 /// # Safety
 /// As [`blend_span_with`] for `LOOP`.
 #[inline(always)]
-unsafe fn warp_triangle<const N: usize, const LOOP: u8>(
+unsafe fn warp_triangle<const N: usize, const LOOP: u8, const PS: usize>(
     regions: &[Region],
     out: &PlaneRows,
     outs: &mut [&mut [u8]],
@@ -494,7 +498,7 @@ unsafe fn warp_triangle<const N: usize, const LOOP: u8>(
                 }
                 let rows = &mut rows[..regions.len().min(2)];
                 // SAFETY: passed on; both ends, so every point, lie inside the regions.
-                unsafe { blend_span_with::<N, LOOP>(regions, rows, offsets, &span) };
+                unsafe { blend_span_with::<N, LOOP, PS>(regions, rows, offsets, &span) };
             } else {
                 for (region, data) in regions.iter().zip(outs.iter_mut()) {
                     let row = &mut data[start..end];
@@ -555,6 +559,103 @@ mod tests {
             })
             .collect();
         (points, triangles)
+    }
+
+    /// The loop a warp takes for its pixel stride (the vector loop made for one-byte
+    /// and four-byte pixels where the machine has it) writes the portable loop's
+    /// bytes.
+    #[test]
+    fn the_warps_loop_for_its_pixel_stride_writes_the_portable_bytes() {
+        let (w, h) = (200usize, 160usize);
+        let (source, triangles) = grid(w as f32 - 1.0, h as f32 - 1.0, 4);
+        let target: Vec<Vec2> = source
+            .iter()
+            .enumerate()
+            .map(|(k, &p)| {
+                let (i, j) = (k % 5, k / 5);
+                let inner = (1..4).contains(&i) && (1..4).contains(&j);
+                p + if inner {
+                    Vec2::new(3.3 * i as f32 - 5.0, 2.7 * j as f32 - 4.1)
+                } else {
+                    Vec2::ZERO
+                }
+            })
+            .collect();
+        for (ps, channels) in [(1usize, 1usize), (4, 3), (4, 4), (3, 3), (2, 2)] {
+            let frame: Vec<u8> = (0..w * h * ps).map(|i| (i * 37 % 253) as u8).collect();
+            let mut plane_data = frame.clone();
+            let plane = Plane {
+                data: &mut plane_data,
+                width: w,
+                height: h,
+                stride: w * ps,
+                pixel_stride: ps,
+                offsets: [0, 1, 2, 3],
+                channels,
+                log2_sub: (0, 0),
+            };
+            let paired = ps == 1 && gathers_fast();
+            let layout = CopyLayout {
+                paired,
+                row: if paired { 2 * (w + 1) } else { (w + 1) * ps },
+                rows: if paired { h } else { h + 1 },
+                x0: 0,
+                y0: 0,
+                y1: h,
+                width: w,
+                pixel_stride: ps,
+            };
+            let mut copy = vec![0u8; layout.rows * layout.row + PADDING];
+            layout.copy(
+                &[&mut { plane }],
+                &mut [&mut copy[..layout.rows * layout.row]],
+                0,
+            );
+            let regions = [layout.region(&copy)];
+            let job = Job {
+                triangles: &triangles,
+                source: &source,
+                target: &target,
+                regions: &regions,
+            };
+            let out = PlaneRows {
+                stride: w * ps,
+                pixel_stride: ps,
+                x0: 0,
+                rows: (0, h),
+                channels,
+                offsets: [0, 1, 2, 3],
+            };
+            let (mut chosen, mut portable) = (frame.clone(), frame.clone());
+            warp_rows(&job, &out, &mut [&mut chosen[..]]);
+            let o = out.offsets;
+            // SAFETY: the portable loop has no precondition.
+            unsafe {
+                match channels {
+                    1 => {
+                        warp_triangles::<1, PORTABLE, 0>(&job, &out, &mut [&mut portable[..]], [0])
+                    }
+                    2 => warp_triangles::<2, PORTABLE, 0>(
+                        &job,
+                        &out,
+                        &mut [&mut portable[..]],
+                        [o[0], o[1]],
+                    ),
+                    3 => warp_triangles::<3, PORTABLE, 0>(
+                        &job,
+                        &out,
+                        &mut [&mut portable[..]],
+                        [o[0], o[1], o[2]],
+                    ),
+                    _ => warp_triangles::<4, PORTABLE, 0>(&job, &out, &mut [&mut portable[..]], o),
+                }
+            }
+            assert_ne!(portable, frame, "{ps}-byte pixels: the warp moves pixels");
+            assert!(
+                chosen == portable,
+                "{ps}-byte pixels, {channels} channels: the chosen loop differs from the portable one"
+            );
+        }
     }
 
     /// On one thread the warp copies and draws a band of rows at a time; with the
