@@ -162,25 +162,20 @@ impl RegionWarp {
                 || layout.copy(shared, &mut upper[..n], 0),
                 || layout.copy(shared, &mut lower[..n], split),
             );
-            let [first, second] = &*scratch;
-            let regions = [layout.region(first), layout.region(second)];
-            let job = Job {
-                triangles: moving,
-                source: plane_source,
-                target: plane_target,
-                regions: &regions[..n],
-            };
             let mut upper: [&mut [u8]; 2] = [&mut [], &mut []];
             let mut lower: [&mut [u8]; 2] = [&mut [], &mut []];
             for ((u, l), plane) in upper.iter_mut().zip(&mut lower).zip(planes.iter_mut()) {
                 let at = ((py0 + split) * stride).min(plane.data.len());
                 (*u, *l) = plane.data[py0 * stride..].split_at_mut(at - py0 * stride);
             }
-            parallel::join(
-                true,
-                || warp_rows(&job, &out((0, split)), &mut upper[..n]),
-                || warp_rows(&job, &out((split, bh)), &mut lower[..n]),
-            );
+            let job = Job::new(moving, plane_source, plane_target);
+            job.with_regions(&layout, &scratch[..n], |job| {
+                parallel::join(
+                    true,
+                    || warp_rows(job, &out((0, split)), &mut upper[..n]),
+                    || warp_rows(job, &out((split, bh)), &mut lower[..n]),
+                )
+            });
             return;
         }
         // On one thread, a band of rows at a time: the rows its samples may read (and
@@ -204,20 +199,15 @@ impl RegionWarp {
                 layout.copy(planes, &mut dst[..n], copied);
                 copied = need;
             }
-            let [a, b] = &*scratch;
-            let regions = [layout.region(a), layout.region(b)];
-            let job = Job {
-                triangles: moving,
-                source: plane_source,
-                target: plane_target,
-                regions: &regions[..n],
-            };
             let mut outs: [&mut [u8]; 2] = [&mut [], &mut []];
             for (o, plane) in outs.iter_mut().zip(planes.iter_mut()) {
                 let at = ((py0 + first) * stride).min(plane.data.len());
                 *o = &mut plane.data[at..];
             }
-            warp_rows(&job, &out((first, last)), &mut outs[..n]);
+            let job = Job::new(moving, plane_source, plane_target);
+            job.with_regions(&layout, &scratch[..n], |job| {
+                warp_rows(job, &out((first, last)), &mut outs[..n])
+            });
             first = last;
         }
     }
@@ -300,6 +290,34 @@ struct Job<'a> {
     source: &'a [Vec2],
     target: &'a [Vec2],
     regions: &'a [Region<'a>],
+}
+
+impl<'a> Job<'a> {
+    /// The job of drawing `triangles` between the two shapes, with no region yet.
+    fn new(triangles: &'a [[u32; 3]], source: &'a [Vec2], target: &'a [Vec2]) -> Job<'a> {
+        Job {
+            triangles,
+            source,
+            target,
+            regions: &[],
+        }
+    }
+
+    /// `f` of this job reading the region copies `copies` (one per plane) laid out as
+    /// `layout`.
+    fn with_regions<R>(
+        &self,
+        layout: &CopyLayout,
+        copies: &[Vec<u8>],
+        f: impl FnOnce(&Job) -> R,
+    ) -> R {
+        let regions: [Region; 2] =
+            std::array::from_fn(|k| layout.region(copies.get(k).map_or(&[][..], |c| &c[..])));
+        f(&Job {
+            regions: &regions[..copies.len().min(2)],
+            ..*self
+        })
+    }
 }
 
 /// Every triangle that moves: compiled for AVX2 with the vector spans where the machine
@@ -561,6 +579,39 @@ mod tests {
         (points, triangles)
     }
 
+    /// A `w × h` plane of `ps`-byte pixels, rows packed, its first `channels` bytes a
+    /// pixel warped.
+    fn packed(data: &mut [u8], (w, h): (usize, usize), ps: usize, channels: usize) -> Plane<'_> {
+        Plane {
+            data,
+            width: w,
+            height: h,
+            stride: w * ps,
+            pixel_stride: ps,
+            offsets: [0, 1, 2, 3],
+            channels,
+            log2_sub: (0, 0),
+        }
+    }
+
+    /// The points of an `n × n`-cell [`grid`], each inner point (column `i`, row `j`)
+    /// moved by `by(i, j)`; the border stays.
+    fn inner_moved(points: &[Vec2], n: usize, by: impl Fn(usize, usize) -> Vec2) -> Vec<Vec2> {
+        let inner = |i: usize| (1..n).contains(&i);
+        points
+            .iter()
+            .enumerate()
+            .map(|(k, &p)| {
+                let (i, j) = (k % (n + 1), k / (n + 1));
+                if inner(i) && inner(j) {
+                    p + by(i, j)
+                } else {
+                    p
+                }
+            })
+            .collect()
+    }
+
     /// The loop a warp takes for its pixel stride (the vector loop made for one-byte
     /// and four-byte pixels where the machine has it) writes the portable loop's
     /// bytes.
@@ -568,32 +619,13 @@ mod tests {
     fn the_warps_loop_for_its_pixel_stride_writes_the_portable_bytes() {
         let (w, h) = (200usize, 160usize);
         let (source, triangles) = grid(w as f32 - 1.0, h as f32 - 1.0, 4);
-        let target: Vec<Vec2> = source
-            .iter()
-            .enumerate()
-            .map(|(k, &p)| {
-                let (i, j) = (k % 5, k / 5);
-                let inner = (1..4).contains(&i) && (1..4).contains(&j);
-                p + if inner {
-                    Vec2::new(3.3 * i as f32 - 5.0, 2.7 * j as f32 - 4.1)
-                } else {
-                    Vec2::ZERO
-                }
-            })
-            .collect();
+        let target = inner_moved(&source, 4, |i, j| {
+            Vec2::new(3.3 * i as f32 - 5.0, 2.7 * j as f32 - 4.1)
+        });
         for (ps, channels) in [(1usize, 1usize), (4, 3), (4, 4), (3, 3), (2, 2)] {
             let frame: Vec<u8> = (0..w * h * ps).map(|i| (i * 37 % 253) as u8).collect();
             let mut plane_data = frame.clone();
-            let plane = Plane {
-                data: &mut plane_data,
-                width: w,
-                height: h,
-                stride: w * ps,
-                pixel_stride: ps,
-                offsets: [0, 1, 2, 3],
-                channels,
-                log2_sub: (0, 0),
-            };
+            let plane = packed(&mut plane_data, (w, h), ps, channels);
             let paired = ps == 1 && gathers_fast();
             let layout = CopyLayout {
                 paired,
@@ -666,35 +698,17 @@ mod tests {
     fn a_warp_band_by_band_reads_no_row_it_wrote() {
         let (w, h) = (420usize, 400usize);
         let (source, triangles) = grid(w as f32 - 1.0, h as f32 - 1.0, 4);
-        // Inner points moved far up and down, and sideways; the border stays.
-        let target: Vec<Vec2> = source
-            .iter()
-            .enumerate()
-            .map(|(k, &p)| {
-                let (i, j) = (k % 5, k / 5);
-                if (1..4).contains(&i) && (1..4).contains(&j) {
-                    let dy = if j % 2 == 0 { 150.0 } else { -130.0 };
-                    p + Vec2::new(9.0 * i as f32 - 18.0, dy)
-                } else {
-                    p
-                }
-            })
-            .collect();
+        // Inner points moved far up and down, and sideways.
+        let target = inner_moved(&source, 4, |i, j| {
+            let dy = if j % 2 == 0 { 150.0 } else { -130.0 };
+            Vec2::new(9.0 * i as f32 - 18.0, dy)
+        });
         for (ps, channels) in [(1usize, 1usize), (4, 3)] {
             let frame: Vec<u8> = (0..w * h * ps).map(|i| (i * 31 % 251) as u8).collect();
             let mut outputs = Vec::new();
             for parallel in [false, true] {
                 let mut data = frame.clone();
-                let mut plane = Plane {
-                    data: &mut data,
-                    width: w,
-                    height: h,
-                    stride: w * ps,
-                    pixel_stride: ps,
-                    offsets: [0, 1, 2, 3],
-                    channels,
-                    log2_sub: (0, 0),
-                };
+                let mut plane = packed(&mut data, (w, h), ps, channels);
                 let mut warp = RegionWarp::default();
                 warp.warp(
                     &triangles,
