@@ -404,6 +404,10 @@ impl ShapeRegressor {
         out: &mut Vec<Vec2>,
     ) {
         self.predict_symmetric_into(pyramid, pose, mirror, ws, out);
+        if starts.is_empty() {
+            // The box alone (a tracked frame's start): nothing to average.
+            return;
+        }
         let lo = self.mean.iter().fold(f32::MAX, |m, p| m.min(p.x));
         let hi = self.mean.iter().fold(f32::MIN, |m, p| m.max(p.x));
         let (width, c) = ((hi - lo) as f64, super::shape::centroid(&self.mean));

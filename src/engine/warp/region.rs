@@ -145,9 +145,9 @@ impl RegionWarp {
             channels,
             offsets,
         };
-        // The region's rows in two bands, the lower one from region row `split` on,
+        // The region's rows in two halves, the lower one from region row `split` on,
         // copied and then warped by the helper thread (the copy's extra last row goes
-        // with the lower band).
+        // with the lower half).
         let split = parallel::split_row(parallel, (0, bh), bw * bh);
         if split < bh {
             // Every row copied before either half writes one.
