@@ -73,8 +73,8 @@ const DEFERRED_CHECK_FRAMES: u64 = 3;
 const NEW_FACE_SEARCH_EVERY: u64 = 4;
 /// Every face found, up to the cap.
 const DEFAULT_MAX_FACES: u32 = MAX_FACES as u32;
-/// The streaming thread alone: on two shared cores the helper measured from 27 % faster
-/// to 40 % slower a frame (see the element docs).
+/// The streaming thread alone: on two shared cores the helper measured from 18 % faster
+/// (1080p RGBx) to 40 % slower (1080p I420) a frame (see the element docs).
 const DEFAULT_THREADS: u32 = 1;
 
 /// The settings that name things (changing them rebuilds the tracker or retargeters).

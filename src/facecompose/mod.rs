@@ -56,10 +56,11 @@
 //!   streaming thread does that half too: a frame waits only for a half the helper has
 //!   started. 1: the streaming thread alone. 0: 2 in a live pipeline, where a frame's
 //!   latency counts, and 1 in one that is not (a transcode, whose other threads use the
-//!   cores). On a machine with two shared cores, 2 measured from 27 % faster a 1080p
-//!   frame (RGBx) to 40 % slower (I420, generic model: a started half then waits for a
-//!   core the detection thread and others share), so it is not the default; where cores
-//!   are free it is the lower latency.
+//!   cores). On a machine with two shared cores, 2 measured 15–18 % faster a 1080p
+//!   RGBx frame, as fast to 7 % slower an I420 one (and in earlier runs up to 40 %
+//!   slower, I420 with the generic model: a started half then waits for a core the
+//!   detection thread and others share), so it is not the default; where cores are free
+//!   it is the lower latency.
 //! - `enrol` (off by default; with `identity=auto`): self-enrolment. While the generic
 //!   model tracks a person confidently, up to 60 varied frames of them are kept; their
 //!   AAM and component models are then trained on a low-priority thread and the new
