@@ -66,10 +66,10 @@ pub struct Span {
 /// The loops a span can take. `PORTABLE` runs everywhere. On x86-64 with AVX2,
 /// `ROWS` picks a group's neighbours out of row loads where its eight points lie on
 /// one source row (two for one-byte pixels) and reads them lane by lane where they do
-/// not, and `GATHER` reads every group's neighbours with gather instructions (a
-/// four-byte pixel with its right neighbour as one eight-byte element): no branch on
-/// the points, but gathers are slow on some CPUs, so [`vector_loop`] times the two
-/// once. All three write the same bytes.
+/// not, and `GATHER` reads them with gather instructions (a four-byte pixel with its
+/// right neighbour as one eight-byte element), but for four-byte pixels on one source
+/// row, which it picks out of row loads as `ROWS` does; gathers are slow on some CPUs,
+/// so [`vector_loop`] times the two once. All three write the same bytes.
 pub const PORTABLE: u8 = 0;
 pub const ROWS: u8 = 1;
 pub const GATHER: u8 = 2;
@@ -597,7 +597,12 @@ mod avx2 {
             }
             for (region, row) in regions.iter().zip(rows.iter_mut()) {
                 let base = region.data.as_ptr();
-                if LOOP == GATHER && ps == 4 {
+                // Four-byte pixels whose samples lie on one source row within sixteen
+                // pixels (the usual group, the warp being near the identity) are
+                // picked out of row loads, in either loop: cheaper here than the four
+                // gathers (a one-byte plane's single gather is not: measured slower).
+                let picked = ps == 4 && top == bottom && hi - lo <= 14;
+                if LOOP == GATHER && ps == 4 && !picked {
                     // Each sample's pixel with its right neighbour, eight bytes, gathered
                     // from its row and the row below: four gathers of four, not of eight.
                     let i = byte_index(ix, iy, stride, ps);
@@ -614,7 +619,7 @@ mod avx2 {
                     store4(row, first, n, &offsets, pixel_pairs4(pairs, wx, wy));
                     continue;
                 }
-                let (g00, g01, g10, g11) = if LOOP == GATHER {
+                let (g00, g01, g10, g11) = if LOOP == GATHER && !picked {
                     // Four bytes from each of the sample's top-left and bottom-left pixels
                     // (and, for wide pixels, from their right neighbours), gathered.
                     let i = byte_index(ix, iy, stride, ps);
@@ -655,7 +660,7 @@ mod avx2 {
                         let g01 = _mm256_blendv_epi8(r1, r2, lower);
                         (g00, g01, g00, g01)
                     }
-                } else if ps == 4 && top == bottom && hi - lo <= 14 {
+                } else if picked {
                     // Four-byte pixels from one source row pair, at most sixteen of each row:
                     // two 32-byte loads a row, each lane's pixel picked by a permute.
                     let at = base.add(top as usize * stride + 4 * lo as usize);
@@ -1060,6 +1065,13 @@ mod tests {
                 (m(w) / 3, m(h) - 2 * 65536 - 1000, 30000, 12000, 11),
                 (m(w) / 6, m(h) / 6 + 1000, 65536, 40000, 14),
                 (m(w) / 2, m(h) / 2, 20000, 60000, 11),
+                // Groups on one source row spread over fifteen pixels (the most a
+                // group's row load takes), sixteen and more (gathered).
+                (m(w) / 10 + 1000, m(h) / 3, 131072, 0, 8),
+                (m(w) / 10 + 33000, m(h) / 3 + 7, 131072, 0, 16),
+                (m(w) / 10, m(h) / 2, 163840, 0, 9),
+                (216269, m(h) / 2, 140435, 0, 8),
+                (m(w) * 9 / 10, m(h) / 2, -163840, 0, 12),
             ];
             for (x, y, dx, dy, count) in spans {
                 let span = Span {
