@@ -65,11 +65,12 @@ pub struct Span {
 
 /// The loops a span can take. `PORTABLE` runs everywhere. On x86-64 with AVX2,
 /// `ROWS` picks a group's neighbours out of row loads where its eight points lie on
-/// one source row (two for one-byte pixels) and reads them lane by lane where they do
-/// not, and `GATHER` reads them with gather instructions (a four-byte pixel with its
-/// right neighbour as one eight-byte element), but for four-byte pixels on one source
-/// row, which it picks out of row loads as `ROWS` does; gathers are slow on some CPUs,
-/// so [`vector_loop`] times the two once. All three write the same bytes.
+/// one source row (two for one-byte and four-byte pixels) and reads them lane by lane
+/// where they do not, and `GATHER` reads them with gather instructions (a four-byte
+/// pixel with its right neighbour as one eight-byte element), but for four-byte pixels
+/// on one or two source rows, which it picks out of row loads as `ROWS` does; gathers
+/// are slow on some CPUs, so [`vector_loop`] times the two once. All three write the
+/// same bytes.
 pub const PORTABLE: u8 = 0;
 pub const ROWS: u8 = 1;
 pub const GATHER: u8 = 2;
@@ -104,6 +105,7 @@ pub fn gathers_fast() -> bool {
 /// several alternating rounds: luma and four-byte pixels, spans of 5 to 45 pixels (a
 /// triangle's rows) of a map turned by up to ±0.2 rad and scaled by 1.02, so that
 /// some groups lie on one source row and others cross rows, as a face's warp has them.
+/// The gather loop reads luma from a paired copy, as the warp makes it for that loop.
 #[cfg(target_arch = "x86_64")]
 pub fn time_vector_loops() -> (std::time::Duration, std::time::Duration) {
     use std::time::{Duration, Instant};
@@ -121,6 +123,25 @@ pub fn time_vector_loops() -> (std::time::Duration, std::time::Duration) {
             stride,
             pixel_stride: ps,
             paired: false,
+        };
+        let mut pairs = vec![0u8; 2 * (SIDE + 1) * SIDE + PADDING];
+        if ps == 1 {
+            for (k, out) in pairs
+                .chunks_exact_mut(2 * (SIDE + 1))
+                .take(SIDE)
+                .enumerate()
+            {
+                let row = |k: usize| &data[k * stride..k * stride + SIDE];
+                pair_rows(row(k), row(k + 1), out);
+            }
+        }
+        let paired = Region {
+            data: &pairs,
+            width: SIDE,
+            height: SIDE,
+            stride: 2 * (SIDE + 1),
+            pixel_stride: 1,
+            paired: true,
         };
         let spans: Vec<Span> = (0..240)
             .map(|r| {
@@ -142,10 +163,11 @@ pub fn time_vector_loops() -> (std::time::Duration, std::time::Duration) {
             for (k, best) in best[p].iter_mut().enumerate() {
                 let start = Instant::now();
                 for span in &spans {
-                    let (regions, rows) = (std::slice::from_ref(&region), &mut [&mut row[..]]);
-                    // SAFETY: AVX2 is present (the caller asked `cpu::avx2`), the region
-                    // suits the vector loop (96 pixels a side, padded), and each span's
-                    // ends lie inside it and its row.
+                    let source = if ps == 1 && k == 1 { &paired } else { &region };
+                    let (regions, rows) = (std::slice::from_ref(source), &mut [&mut row[..]]);
+                    // SAFETY: AVX2 is present (the caller asked `cpu::avx2`), the regions
+                    // suit the vector loop (96 pixels a side, padded), and each span's
+                    // ends lie inside them and its row.
                     unsafe {
                         match (ps, k) {
                             (1, 0) => avx2::blend_span_avx2::<1, ROWS>(regions, rows, [0], span),
@@ -597,11 +619,12 @@ mod avx2 {
             }
             for (region, row) in regions.iter().zip(rows.iter_mut()) {
                 let base = region.data.as_ptr();
-                // Four-byte pixels whose samples lie on one source row within sixteen
-                // pixels (the usual group, the warp being near the identity) are
-                // picked out of row loads, in either loop: cheaper here than the four
-                // gathers (a one-byte plane's single gather is not: measured slower).
-                let picked = ps == 4 && top == bottom && hi - lo <= 14;
+                // Four-byte pixels whose samples lie on one or two source rows within
+                // sixteen pixels (the usual group, the warp being near the identity)
+                // are picked out of row loads, in either loop: cheaper here than the
+                // four gathers (a one-byte plane's single gather is not: measured
+                // slower).
+                let picked = ps == 4 && bottom - top <= 1 && hi - lo <= 14;
                 if LOOP == GATHER && ps == 4 && !picked {
                     // Each sample's pixel with its right neighbour, eight bytes, gathered
                     // from its row and the row below: four gathers of four, not of eight.
@@ -661,25 +684,33 @@ mod avx2 {
                         (g00, g01, g00, g01)
                     }
                 } else if picked {
-                    // Four-byte pixels from one source row pair, at most sixteen of each row:
-                    // two 32-byte loads a row, each lane's pixel picked by a permute.
+                    // Four-byte pixels from one or two source row pairs, at most sixteen
+                    // of each row: two 32-byte loads a row, each lane's pixel picked by a
+                    // permute; on two rows, the lanes whose sample lies on the lower one
+                    // take the rows one further down.
                     let at = base.add(top as usize * stride + 4 * lo as usize);
-                    let row0 = (
-                        _mm256_loadu_si256(at as *const __m256i),
-                        _mm256_loadu_si256(at.add(32) as *const __m256i),
-                    );
-                    let row1 = (
-                        _mm256_loadu_si256(at.add(stride) as *const __m256i),
-                        _mm256_loadu_si256(at.add(stride + 32) as *const __m256i),
-                    );
+                    let (row0, row1) = (sixteen4(at), sixteen4(at.add(stride)));
                     let rel = _mm256_sub_epi32(ix, _mm256_set1_epi32(lo));
                     let next = _mm256_add_epi32(rel, _mm256_set1_epi32(1));
-                    (
+                    let upper = (
                         pick16(row0, rel),
                         pick16(row1, rel),
                         pick16(row0, next),
                         pick16(row1, next),
-                    )
+                    );
+                    if top == bottom {
+                        upper
+                    } else {
+                        let row2 = sixteen4(at.add(2 * stride));
+                        let (below, below_next) = (pick16(row2, rel), pick16(row2, next));
+                        let lower = _mm256_cmpgt_epi32(iy, _mm256_set1_epi32(top));
+                        (
+                            _mm256_blendv_epi8(upper.0, upper.1, lower),
+                            _mm256_blendv_epi8(upper.1, below, lower),
+                            _mm256_blendv_epi8(upper.2, upper.3, lower),
+                            _mm256_blendv_epi8(upper.3, below_next, lower),
+                        )
+                    }
                 } else {
                     let [g00, g01, g10, g11] = lane_neighbours(base, ix, iy, stride, ps);
                     (g00, g01, g10, g11)
@@ -913,6 +944,18 @@ mod avx2 {
                 let keep = _mm256_andnot_si256(written, _mm256_maskload_epi32(dst, lanes));
                 _mm256_maskstore_epi32(dst, lanes, _mm256_or_si256(keep, value));
             }
+        }
+    }
+
+    /// Sixteen four-byte pixels from `at`, in two registers (a function, not a
+    /// closure: closures do not inherit the caller's AVX2).
+    #[inline(always)]
+    unsafe fn sixteen4(at: *const u8) -> (__m256i, __m256i) {
+        unsafe {
+            (
+                _mm256_loadu_si256(at as *const __m256i),
+                _mm256_loadu_si256(at.add(32) as *const __m256i),
+            )
         }
     }
 
