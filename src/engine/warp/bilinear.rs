@@ -28,7 +28,20 @@ pub struct Region<'a> {
     pub paired: bool,
 }
 
-impl Region<'_> {
+impl<'a> Region<'a> {
+    /// The paired region of `width × height` one-byte pixels in `data`, as
+    /// [`pair_region`] lays them.
+    fn paired_of(data: &'a [u8], width: usize, height: usize) -> Region<'a> {
+        Region {
+            data,
+            width,
+            height,
+            stride: 2 * (width + 1),
+            pixel_stride: 1,
+            paired: true,
+        }
+    }
+
     /// The bytes its rows take, without the padding.
     pub fn rows_len(&self) -> usize {
         self.stride * (self.height + !self.paired as usize)
@@ -48,6 +61,19 @@ pub fn pair_rows(upper: &[u8], lower: &[u8], out: &mut [u8]) {
         out[2 * n] = upper[n - 1];
         out[2 * n + 1] = lower[n - 1];
     }
+}
+
+/// The rows of a `w × h` one-byte region laid out plainly (rows `w + 1` bytes apart,
+/// with the extra row and column) paired, as a paired [`Region`] holds them, with the
+/// padding.
+fn pair_region(data: &[u8], w: usize, h: usize) -> Vec<u8> {
+    let stride = w + 1;
+    let mut out = vec![0u8; h * 2 * stride + PADDING];
+    for (y, row) in out.chunks_exact_mut(2 * stride).take(h).enumerate() {
+        let (upper, lower) = (&data[y * stride..][..w], &data[(y + 1) * stride..][..w]);
+        pair_rows(upper, lower, row);
+    }
+    out
 }
 
 /// One span: `count` destination pixels `out_stride` bytes apart from the start of `row`,
@@ -124,25 +150,12 @@ pub fn time_vector_loops() -> (std::time::Duration, std::time::Duration) {
             pixel_stride: ps,
             paired: false,
         };
-        let mut pairs = vec![0u8; 2 * (SIDE + 1) * SIDE + PADDING];
-        if ps == 1 {
-            for (k, out) in pairs
-                .chunks_exact_mut(2 * (SIDE + 1))
-                .take(SIDE)
-                .enumerate()
-            {
-                let row = |k: usize| &data[k * stride..k * stride + SIDE];
-                pair_rows(row(k), row(k + 1), out);
-            }
-        }
-        let paired = Region {
-            data: &pairs,
-            width: SIDE,
-            height: SIDE,
-            stride: 2 * (SIDE + 1),
-            pixel_stride: 1,
-            paired: true,
+        let pairs = if ps == 1 {
+            pair_region(&data, SIDE, SIDE)
+        } else {
+            Vec::new()
         };
+        let paired = Region::paired_of(&pairs, SIDE, SIDE);
         let spans: Vec<Span> = (0..240)
             .map(|r| {
                 let angle = ((r % 9) as f32 - 4.0) * 0.05;
@@ -989,18 +1002,6 @@ mod tests {
         }
     }
 
-    /// The rows of a `w × h` one-byte region (as [`region_of`] lays them) paired, with the
-    /// padding.
-    fn pair_region(data: &[u8], w: usize, h: usize) -> Vec<u8> {
-        let stride = w + 1;
-        let mut out = vec![0u8; h * 2 * stride + PADDING];
-        for (y, row) in out.chunks_exact_mut(2 * stride).take(h).enumerate() {
-            let (upper, lower) = (&data[y * stride..][..w], &data[(y + 1) * stride..][..w]);
-            pair_rows(upper, lower, row);
-        }
-        out
-    }
-
     /// A span that leaves the region or the row is not given to the vector loop: the
     /// portable loop's slice indexing stops it (a panic, not a read outside).
     #[test]
@@ -1165,15 +1166,8 @@ mod tests {
                     // One-byte pixels also from the copy with paired rows, every loop.
                     let mut from_pairs = Vec::new();
                     if ps == 1 {
-                        let paired = pair_region(&data, w, h);
-                        let paired = Region {
-                            data: &paired,
-                            width: w,
-                            height: h,
-                            stride: 2 * (w + 1),
-                            pixel_stride: 1,
-                            paired: true,
-                        };
+                        let pairs = pair_region(&data, w, h);
+                        let paired = Region::paired_of(&pairs, w, h);
                         for (name, k) in [("paired rows", 0), ("paired gather", 1)] {
                             let mut out = before.clone();
                             if k == 0 {
