@@ -150,12 +150,8 @@ pub fn time_vector_loops() -> (std::time::Duration, std::time::Duration) {
             pixel_stride: ps,
             paired: false,
         };
-        let pairs = if ps == 1 {
-            pair_region(&data, SIDE, SIDE)
-        } else {
-            Vec::new()
-        };
-        let paired = Region::paired_of(&pairs, SIDE, SIDE);
+        let pairs = (ps == 1).then(|| pair_region(&data, SIDE, SIDE));
+        let paired = pairs.as_deref().map(|d| Region::paired_of(d, SIDE, SIDE));
         let spans: Vec<Span> = (0..240)
             .map(|r| {
                 let angle = ((r % 9) as f32 - 4.0) * 0.05;
@@ -176,7 +172,10 @@ pub fn time_vector_loops() -> (std::time::Duration, std::time::Duration) {
             for (k, best) in best[p].iter_mut().enumerate() {
                 let start = Instant::now();
                 for span in &spans {
-                    let source = if ps == 1 && k == 1 { &paired } else { &region };
+                    let source = match &paired {
+                        Some(paired) if k == 1 => paired,
+                        _ => &region,
+                    };
                     let (regions, rows) = (std::slice::from_ref(source), &mut [&mut row[..]]);
                     // SAFETY: AVX2 is present (the caller asked `cpu::avx2`), the regions
                     // suit the vector loop (96 pixels a side, padded), and each span's
@@ -630,14 +629,13 @@ mod avx2 {
                 }
                 return;
             }
+            // Four-byte pixels whose samples lie on one or two source rows within
+            // sixteen pixels (the usual group, the warp being near the identity) are
+            // picked out of row loads, in either loop: cheaper here than the four
+            // gathers (a one-byte plane's single gather is not: measured slower).
+            let picked = ps == 4 && bottom - top <= 1 && hi - lo <= 14;
             for (region, row) in regions.iter().zip(rows.iter_mut()) {
                 let base = region.data.as_ptr();
-                // Four-byte pixels whose samples lie on one or two source rows within
-                // sixteen pixels (the usual group, the warp being near the identity)
-                // are picked out of row loads, in either loop: cheaper here than the
-                // four gathers (a one-byte plane's single gather is not: measured
-                // slower).
-                let picked = ps == 4 && bottom - top <= 1 && hi - lo <= 14;
                 if LOOP == GATHER && ps == 4 && !picked {
                     // Each sample's pixel with its right neighbour, eight bytes, gathered
                     // from its row and the row below: four gathers of four, not of eight.
