@@ -31,8 +31,10 @@ pub struct RegressionOptions {
     pub depth: u32,
     /// Feature points per stage.
     pub features: usize,
-    /// Random split candidates tried per node.
+    /// Random split candidates (pairs of feature points) tried per node.
     pub candidates: usize,
+    /// How each candidate's threshold is chosen.
+    pub thresholds: Thresholds,
     /// Starting shapes per training image (the mean, then other images' shapes).
     pub oversampling: usize,
     /// Fraction of a leaf's mean residual that the leaf stores (learning rate).
@@ -56,6 +58,7 @@ impl Default for RegressionOptions {
             depth: 4,
             features: 400,
             candidates: 20,
+            thresholds: Thresholds::Best,
             oversampling: 10,
             shrinkage: 0.1,
             locality: 0.1,
@@ -64,6 +67,16 @@ impl Default for RegressionOptions {
             seed: 0x5eed_face,
         }
     }
+}
+
+/// How a split candidate's threshold on its pair's grey-level difference is chosen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Thresholds {
+    /// Drawn uniform in ±64 grey levels with the pair (Kazemi & Sullivan).
+    Random,
+    /// The one that explains the most residual, for each pair drawn.
+    Best,
 }
 
 /// A split: go left when `grey[a] − grey[b] > threshold`. (Laid out as C does, so that
@@ -758,7 +771,8 @@ pub struct RegressionReport {
 
 /// Trains the cascade on `samples` (Kazemi & Sullivan's algorithm: greedy splits chosen
 /// among random candidates by the residual sum of squares they explain, leaves the mean
-/// residual scaled by the shrinkage). `progress` is called once per tree.
+/// residual scaled by the shrinkage; each candidate's threshold drawn with it or, with
+/// [`Thresholds::Best`], the best for its pair). `progress` is called once per tree.
 pub fn train(
     samples: &[RegressionSample],
     o: &RegressionOptions,
@@ -935,6 +949,178 @@ fn candidate(points: &[Vec2], width: f32, o: &RegressionOptions, rng: &mut Rng) 
     }
 }
 
+/// One level of a tree being grown: what choosing its nodes' splits reads.
+struct Level<'a> {
+    /// N × P grey levels at the feature points.
+    grey: &'a [f32],
+    /// N × K residuals.
+    residual: &'a [f32],
+    /// Each instance's node (breadth-first index).
+    node: &'a [u32],
+    /// The level's first node and its node count.
+    first: usize,
+    count: usize,
+    /// `c` candidate splits per node, node by node.
+    cands: &'a [Split],
+    c: usize,
+    p: usize,
+    k: usize,
+}
+
+impl Level<'_> {
+    /// Sums per instance, over every instance, into `width` accumulators: `add` adds
+    /// instance `i`'s share (its node `nd`, residual `r`, grey levels `g`) to `acc`.
+    fn accumulate(
+        &self,
+        width: usize,
+        add: impl Fn(&mut [f32], usize, &[f32], &[f32]) + Sync,
+    ) -> Vec<f32> {
+        let (k, p) = (self.k, self.p);
+        (0..self.node.len())
+            .into_par_iter()
+            .with_min_len(2048)
+            .fold(
+                || vec![0.0f32; width],
+                |mut acc, i| {
+                    let nd = self.node[i] as usize - self.first;
+                    let r = &self.residual[i * k..(i + 1) * k];
+                    let g = &self.grey[i * p..(i + 1) * p];
+                    add(&mut acc, nd, r, g);
+                    acc
+                },
+            )
+            .reduce(
+                || vec![0.0f32; width],
+                |mut a, b| {
+                    a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                    a
+                },
+            )
+    }
+
+    /// Each node's candidate, with its own threshold, that explains the most residual.
+    fn splits(&self, thresholds: Thresholds) -> Vec<Split> {
+        match thresholds {
+            Thresholds::Random => self.random_threshold_splits(),
+            Thresholds::Best => self.best_threshold_splits(),
+        }
+    }
+
+    /// The candidates as drawn: per node, residual sum and count; per candidate, its
+    /// left side's.
+    fn random_threshold_splits(&self) -> Vec<Split> {
+        let (count, c, k) = (self.count, self.c, self.k);
+        let acc = self.accumulate(count * (k + 1) * (1 + c), |acc, nd, r, g| {
+            let (tot, lsum) = acc.split_at_mut(count * (k + 1));
+            add_to(&mut tot[nd * (k + 1)..(nd + 1) * (k + 1)], r);
+            for j in 0..c {
+                let s = self.cands[nd * c + j];
+                if g[s.a as usize] - g[s.b as usize] > s.threshold {
+                    let at = (nd * c + j) * (k + 1);
+                    add_to(&mut lsum[at..at + k + 1], r);
+                }
+            }
+        });
+        let (tot, lsum) = acc.split_at(count * (k + 1));
+        (0..count)
+            .map(|nd| {
+                let t = &tot[nd * (k + 1)..(nd + 1) * (k + 1)];
+                let mut best = (f32::MIN, self.cands[nd * c]);
+                for j in 0..c {
+                    let at = (nd * c + j) * (k + 1);
+                    let score = split_score(&lsum[at..at + k + 1], t);
+                    if score > best.0 {
+                        best = (score, self.cands[nd * c + j]);
+                    }
+                }
+                best.1
+            })
+            .collect()
+    }
+
+    /// Each candidate pair's differences binned (`THRESHOLD_BINS` bins over ±128 grey
+    /// levels, the outer ones open), and its threshold the bin boundary that explains the
+    /// most residual.
+    fn best_threshold_splits(&self) -> Vec<Split> {
+        let (count, c, k) = (self.count, self.c, self.k);
+        let bins = THRESHOLD_BINS;
+        let step = 2.0 * THRESHOLD_RANGE / bins as f32;
+        let acc = self.accumulate(count * c * bins * (k + 1), |acc, nd, r, g| {
+            for j in 0..c {
+                let s = self.cands[nd * c + j];
+                let d = g[s.a as usize] - g[s.b as usize];
+                let b = ((d + THRESHOLD_RANGE) / step).clamp(0.0, (bins - 1) as f32) as usize;
+                let at = ((nd * c + j) * bins + b) * (k + 1);
+                add_to(&mut acc[at..at + k + 1], r);
+            }
+        });
+        let mut total = vec![0.0f32; k + 1];
+        let mut left = vec![0.0f32; k + 1];
+        (0..count)
+            .map(|nd| {
+                let mut best = (f32::MIN, self.cands[nd * c]);
+                for j in 0..c {
+                    let cand = &acc[(nd * c + j) * bins * (k + 1)..][..bins * (k + 1)];
+                    total.fill(0.0);
+                    for bin in cand.chunks_exact(k + 1) {
+                        total.iter_mut().zip(bin).for_each(|(t, v)| *t += v);
+                    }
+                    // Left is `difference > threshold`: the bins above the boundary.
+                    left.fill(0.0);
+                    for b in (1..bins).rev() {
+                        let bin = &cand[b * (k + 1)..(b + 1) * (k + 1)];
+                        left.iter_mut().zip(bin).for_each(|(t, v)| *t += v);
+                        let score = split_score(&left, &total);
+                        if score > best.0 {
+                            let threshold = b as f32 * step - THRESHOLD_RANGE;
+                            best = (
+                                score,
+                                Split {
+                                    threshold,
+                                    ..self.cands[nd * c + j]
+                                },
+                            );
+                        }
+                    }
+                }
+                best.1
+            })
+            .collect()
+    }
+}
+
+/// Best thresholds are looked for among bin boundaries `2 · THRESHOLD_RANGE /
+/// THRESHOLD_BINS` (4) grey levels apart.
+const THRESHOLD_BINS: usize = 64;
+const THRESHOLD_RANGE: f32 = 128.0;
+
+/// Adds a residual to a sum whose last entry counts.
+fn add_to(sum: &mut [f32], r: &[f32]) {
+    let (s, count) = sum.split_at_mut(r.len());
+    s.iter_mut().zip(r).for_each(|(t, v)| *t += v);
+    count[0] += 1.0;
+}
+
+/// What a split explains of a node's residual (its sum of squares less the two sides'):
+/// `|L|²/n_L + |T − L|²/n_R`, the sums `left` and `total` with their counts last.
+fn split_score(left: &[f32], total: &[f32]) -> f32 {
+    let k = left.len() - 1;
+    let (nl, nr) = (left[k], total[k] - left[k]);
+    let mut score = 0.0;
+    if nl > 0.0 {
+        score += left[..k].iter().map(|v| v * v).sum::<f32>() / nl;
+    }
+    if nr > 0.0 {
+        score += left[..k]
+            .iter()
+            .zip(&total[..k])
+            .map(|(a, b)| (b - a) * (b - a))
+            .sum::<f32>()
+            / nr;
+    }
+    score
+}
+
 /// Grows one tree on the residuals (N × K) from the grey levels (N × P), level by level,
 /// subtracts its leaves from the residuals, and returns its splits and leaves.
 #[allow(clippy::too_many_arguments)]
@@ -958,69 +1144,18 @@ fn fit_tree(
         let cands: Vec<Split> = (0..count * c)
             .map(|_| candidate(points, width, o, rng))
             .collect();
-        // Per node: residual sum and count; per candidate: the left side's.
-        let width_acc = count * k + count + count * c * k + count * c;
-        let acc = (0..n)
-            .into_par_iter()
-            .with_min_len(2048)
-            .fold(
-                || vec![0.0f32; width_acc],
-                |mut acc, i| {
-                    let nd = node[i] as usize - first;
-                    let r = &residual[i * k..(i + 1) * k];
-                    let g = &grey[i * p..(i + 1) * p];
-                    let (tot, rest) = acc.split_at_mut(count * k);
-                    let (cnt, rest) = rest.split_at_mut(count);
-                    let (lsum, lcnt) = rest.split_at_mut(count * c * k);
-                    for (t, v) in tot[nd * k..(nd + 1) * k].iter_mut().zip(r) {
-                        *t += v;
-                    }
-                    cnt[nd] += 1.0;
-                    for j in 0..c {
-                        let s = cands[nd * c + j];
-                        if g[s.a as usize] - g[s.b as usize] > s.threshold {
-                            let at = (nd * c + j) * k;
-                            for (t, v) in lsum[at..at + k].iter_mut().zip(r) {
-                                *t += v;
-                            }
-                            lcnt[nd * c + j] += 1.0;
-                        }
-                    }
-                    acc
-                },
-            )
-            .reduce(
-                || vec![0.0f32; width_acc],
-                |mut a, b| {
-                    a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
-                    a
-                },
-            );
-        let (tot, rest) = acc.split_at(count * k);
-        let (cnt, rest) = rest.split_at(count);
-        let (lsum, lcnt) = rest.split_at(count * c * k);
-        let mut chosen = Vec::with_capacity(count);
-        for nd in 0..count {
-            let t = &tot[nd * k..(nd + 1) * k];
-            let mut best = (f32::MIN, cands[nd * c]);
-            for j in 0..c {
-                let at = (nd * c + j) * k;
-                let l = &lsum[at..at + k];
-                let nl = lcnt[nd * c + j];
-                let nr = cnt[nd] - nl;
-                let mut score = 0.0;
-                if nl > 0.0 {
-                    score += l.iter().map(|v| v * v).sum::<f32>() / nl;
-                }
-                if nr > 0.0 {
-                    score += l.iter().zip(t).map(|(a, b)| (b - a) * (b - a)).sum::<f32>() / nr;
-                }
-                if score > best.0 {
-                    best = (score, cands[nd * c + j]);
-                }
-            }
-            chosen.push(best.1);
+        let chosen = Level {
+            grey,
+            residual,
+            node: &node,
+            first,
+            count,
+            cands: &cands,
+            c,
+            p,
+            k,
         }
+        .splits(o.thresholds);
         node.par_iter_mut().enumerate().for_each(|(i, nd)| {
             let s = chosen[*nd as usize - first];
             let g = &grey[i * p..(i + 1) * p];
@@ -1068,6 +1203,75 @@ fn fit_tree(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A best threshold finds a step in the residual that no drawn threshold hits: the
+    /// residual is +1 where the pair's difference is above 32 grey levels, −1 below; the
+    /// drawn thresholds (−50, 10, 60) split it impurely, the best one cleanly.
+    #[test]
+    fn a_best_threshold_splits_where_the_residual_steps() {
+        let mut rng = Rng(3);
+        let n = 500;
+        let mut grey = Vec::with_capacity(2 * n);
+        let mut residual = Vec::with_capacity(n);
+        for _ in 0..n {
+            // Differences in ±100, none within half a grey level of the step.
+            let mut d = rng.unit() * 200.0 - 100.0;
+            if (d - 32.0).abs() < 0.5 {
+                d += 1.0;
+            }
+            let base = 60.0 + rng.unit() * 100.0;
+            grey.extend([base + d, base]);
+            residual.push(if d > 32.0 { 1.0 } else { -1.0 });
+        }
+        let cands: Vec<Split> = [-50.0, 10.0, 60.0]
+            .into_iter()
+            .map(|threshold| Split {
+                a: 0,
+                b: 1,
+                threshold,
+            })
+            .collect();
+        let node = vec![0u32; n];
+        let level = Level {
+            grey: &grey,
+            residual: &residual,
+            node: &node,
+            first: 0,
+            count: 1,
+            cands: &cands,
+            c: cands.len(),
+            p: 2,
+            k: 1,
+        };
+        let purity = |s: Split| {
+            // The share of instances on the side of their sign's majority.
+            let (mut left, mut right) = ([0usize; 2], [0usize; 2]);
+            for (i, r) in residual.iter().enumerate() {
+                let d = grey[2 * i + s.a as usize] - grey[2 * i + s.b as usize];
+                let side = if d > s.threshold {
+                    &mut left
+                } else {
+                    &mut right
+                };
+                side[usize::from(*r > 0.0)] += 1;
+            }
+            (left[0].max(left[1]) + right[0].max(right[1])) as f64 / n as f64
+        };
+        let drawn = level.splits(Thresholds::Random)[0];
+        let best = level.splits(Thresholds::Best)[0];
+        assert_eq!(best.threshold, 32.0, "{best:?}");
+        assert_eq!(purity(best), 1.0);
+        assert!(purity(drawn) < 0.95, "{drawn:?}: {}", purity(drawn));
+        // The pair the other way round: the same step, mirrored.
+        let swapped: Vec<Split> = cands.iter().map(|s| Split { a: 1, b: 0, ..*s }).collect();
+        let best = Level {
+            cands: &swapped,
+            ..level
+        }
+        .splits(Thresholds::Best)[0];
+        assert_eq!(best.threshold, -32.0, "{best:?}");
+        assert_eq!(purity(best), 1.0);
+    }
 
     /// The vector sum of the leaves is the portable one, bit for bit (`cpu::loops` says
     /// whether this machine compared them).
