@@ -333,6 +333,11 @@ fn build_refuses_what_it_cannot_train() {
         ("stages = 1000000\ntrees = 1000000", "must be 1 to 50"),
         ("stages = 50\ntrees = 1000", "must be at most 20000 trees"),
         ("shrinkage = 0", "regression.shrinkage = 0 is out of range"),
+        (
+            "depth = 8\ncandidates = 40",
+            "regression.candidates × 2^(depth − 1) = 5120 is out of range: must be at most 2560",
+        ),
+        ("thresholds = \"median\"", "unknown variant `median`"),
     ] {
         let o = build(&format!("[options.regression]\n{options}"), "g*.png");
         assert_clean_failure(&o, says);

@@ -15,7 +15,9 @@ use super::model::{
     Aam, AppearanceLevel, Bundle, ComponentAsm, GENERIC, Identity, ShapeModel, level_scale,
 };
 use super::pca::{LinearModel, extend_orthonormal, pca};
-use super::regress::{RegressionOptions, RegressionReport, RegressionSample, ShapeRegressor};
+use super::regress::{
+    RegressionOptions, RegressionReport, RegressionSample, ShapeRegressor, Thresholds,
+};
 use super::scheme::{Component, Scheme};
 use super::shape::{Similarity, procrustes, to_vector};
 use super::warp::frame::{FrameError, ReferenceFrame};
@@ -220,6 +222,14 @@ fn check_regression(r: &RegressionOptions) -> Result<(), TrainError> {
         100,
         "must be 1 to 100",
     )?;
+    let binned = r.candidates << (r.depth - 1);
+    if r.thresholds == Thresholds::Best && binned > MAX_BINNED_CANDIDATES {
+        return bad(
+            "regression.candidates × 2^(depth − 1)",
+            binned.to_string(),
+            "must be at most 2560 with thresholds = \"best\" (each candidate of a tree's deepest level keeps 64 bins of residual sums); fewer candidates, a smaller depth, or thresholds = \"random\"",
+        );
+    }
     if r.stages * r.trees > MAX_REGRESSION_TREES {
         return bad(
             "regression.stages × trees",
@@ -257,6 +267,10 @@ fn check_regression(r: &RegressionOptions) -> Result<(), TrainError> {
     }
     Ok(())
 }
+
+/// Split candidates of a tree's deepest level at most, where best thresholds bin them:
+/// 64 bins of up to 137 sums each, some 90 MB (the default bundle's 16 × 20: 3 MB).
+const MAX_BINNED_CANDIDATES: usize = 2560;
 
 /// Trees and leaves of a regressor at most: the default bundle's 10 stages × 500 trees of
 /// depth 5 are 5000 trees, 160 000 leaves.
