@@ -5,12 +5,14 @@ mod common;
 
 use facecompose::engine::detect::{DETECTOR_MAX_SIDE, FaceBox, FaceDetector};
 use facecompose::engine::image::Pyramid;
-use facecompose::engine::regress::RegressionWorkspace;
+use facecompose::engine::regress::{ACQUIRE_STARTS, RegressionWorkspace};
 use facecompose::trainer::eval::normalized_error;
 use facecompose::trainer::manifest::read_sample;
 
 /// On faces68/test (every 5th image), the regressed shape from the detector's box is far
-/// nearer the landmarks than the mean shape laid on the box, and near enough for a fit.
+/// nearer the landmarks than the mean shape laid on the box, and near enough for a fit;
+/// an acquisition's starts (the boxes near it, then the box laid on their estimate) are
+/// nearer still, with no more failures.
 #[test]
 fn regressed_shapes_start_near_the_face() {
     let data = require_data!();
@@ -29,7 +31,7 @@ fn regressed_shapes_start_near_the_face() {
         .filter(|p| p.extension().is_some_and(|x| x == "jpg"))
         .collect();
     dir.sort();
-    let (mut from_box, mut regressed) = (Vec::new(), Vec::new());
+    let (mut from_box, mut regressed, mut acquired) = (Vec::new(), Vec::new(), Vec::new());
     for path in dir.iter().step_by(5) {
         let s = read_sample(&bundle.scheme, path, None, None).unwrap();
         let pyramid = Pyramid::new(s.image.to_gray(), 6);
@@ -42,19 +44,34 @@ fn regressed_shapes_start_near_the_face() {
         regressor.predict_into(&views, &pose, &mut ws, &mut shape);
         from_box.push(normalized_error(&bundle.scheme, &start, &s.shape));
         regressed.push(normalized_error(&bundle.scheme, &shape, &s.shape));
+        regressor.predict_from_box_into(&views, &pose, &ACQUIRE_STARTS, None, &mut ws, &mut shape);
+        acquired.push(normalized_error(&bundle.scheme, &shape, &s.shape));
     }
     let median = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
     let n = regressed.len();
-    let failures = regressed.iter().filter(|&&e| e > 0.10).count();
-    let (b, r) = (median(&mut from_box), median(&mut regressed));
-    println!("{n} faces: NME median from the box {b:.4}, regressed {r:.4}, {failures} over 0.10");
+    let over = |v: &[f64]| v.iter().filter(|&&e| e > 0.10).count();
+    let (failures, acquired_failures) = (over(&regressed), over(&acquired));
+    let (b, r, a) = (
+        median(&mut from_box),
+        median(&mut regressed),
+        median(&mut acquired),
+    );
+    println!(
+        "{n} faces: NME median from the box {b:.4}, regressed {r:.4} ({failures} over 0.10), \
+         acquired {a:.4} ({acquired_failures} over 0.10)"
+    );
     assert!(n >= 100, "{n} faces detected");
     assert!(
         r < 0.045 && r < 0.4 * b,
         "regressed median {r:.4}, box {b:.4}"
     );
     assert!(failures * 100 <= 7 * n, "{failures} of {n} over 0.10");
+    assert!(a < r, "acquired median {a:.4}, from the box alone {r:.4}");
+    assert!(
+        acquired_failures <= failures,
+        "acquired {acquired_failures} over 0.10, from the box alone {failures}"
+    );
 }

@@ -145,13 +145,43 @@ pub const BOX_STARTS: [(f64, f64, f64); 6] = [
     (0.0, 0.0, -0.04),
 ];
 
+/// Where [`ShapeRegressor::predict_from_box_into`] starts the cascade besides the box
+/// itself.
+#[derive(Clone, Copy, Debug)]
+pub struct Starts {
+    /// Boxes near the box: shift x, shift y (in the mean's widths), scale − 1.
+    pub near: &'static [(f64, f64, f64)],
+    /// Also from the box that lays the mean on the estimate so found, averaged with it:
+    /// the detector box's own error is then not in that start.
+    pub reboxed: bool,
+}
+
+/// A tracked frame's start: the box alone.
+pub const TRACK_STARTS: Starts = Starts {
+    near: &[],
+    reboxed: false,
+};
+
+/// An acquisition's starts: [`BOX_STARTS`], then the box laid on their average. On
+/// faces68/test with the default bundle, median NME 0.0318 and failures 0.7 %, against
+/// 0.0323 and 1.6 % from [`BOX_STARTS`] alone (one cascade more than their seven; the
+/// reboxed start alone, 0.0327 and 1.1 %: the two estimates' errors are in part
+/// independent).
+pub const ACQUIRE_STARTS: Starts = Starts {
+    near: &BOX_STARTS,
+    reboxed: true,
+};
+
 /// The boxes a drift check also starts from: the horizontal shifts of [`BOX_STARTS`].
 /// Three cascades, not seven: on the webcam clip and the talking face the checks'
 /// disagreement with a kept track stays as small (median 0.006 and 0.007, largest 0.025
 /// and 0.020 inter-ocular distances, against 0.006 and 0.030, 0.006 and 0.021 from all
 /// seven; from the box alone the webcam's largest was 0.048), far below a slid track's
 /// (`track::DRIFT_DISTANCE`, 0.08), at 3/7 of the cost on the frame that checks.
-pub const CHECK_STARTS: &[(f64, f64, f64)] = &[BOX_STARTS[0], BOX_STARTS[1]];
+pub const CHECK_STARTS: Starts = Starts {
+    near: &[BOX_STARTS[0], BOX_STARTS[1]],
+    reboxed: false,
+};
 
 /// A small deterministic generator (SplitMix64): training is reproducible.
 struct Rng(u64);
@@ -403,21 +433,46 @@ impl ShapeRegressor {
     }
 
     /// From a detector's box (its pose `pose`): [`ShapeRegressor::predict_symmetric_into`]
-    /// averaged over the box and the boxes near it that `starts` gives (shift x, shift y
-    /// in the mean's widths, scale − 1), whose errors differ where the box is off. With
-    /// [`BOX_STARTS`], on faces68/test, median NME 0.0337 against 0.0347 from the box
-    /// alone (failures 1.6 % both): seven cascades, for a face found, not every frame.
+    /// averaged over the box and the boxes near it that `starts` gives, whose errors
+    /// differ where the box is off (with [`BOX_STARTS`], on faces68/test, median NME
+    /// 0.0337 against 0.0347 from the box alone, failures 1.6 % both, with an earlier
+    /// bundle), then, where `starts.reboxed`, averaged with the cascade from the box laid
+    /// on that average ([`ACQUIRE_STARTS`]): eight cascades, for a face found, not every
+    /// frame.
     pub fn predict_from_box_into(
         &self,
         pyramid: &[ImageView],
         pose: &Similarity,
-        starts: &[(f64, f64, f64)],
+        starts: &Starts,
+        mirror: Option<&[usize]>,
+        ws: &mut RegressionWorkspace,
+        out: &mut Vec<Vec2>,
+    ) {
+        self.predict_near_box_into(pyramid, pose, starts.near, mirror, ws, out);
+        if starts.reboxed {
+            let reboxed = Similarity::align(&self.mean, out);
+            let mut start = std::mem::take(&mut ws.start);
+            self.predict_symmetric_into(pyramid, &reboxed, mirror, ws, &mut start);
+            for (o, p) in out.iter_mut().zip(&start) {
+                *o = 0.5 * (*o + *p);
+            }
+            ws.start = start;
+        }
+    }
+
+    /// [`ShapeRegressor::predict_symmetric_into`] averaged over the box `pose` and the
+    /// boxes near it that `near` gives (shift x, shift y in the mean's widths, scale − 1).
+    fn predict_near_box_into(
+        &self,
+        pyramid: &[ImageView],
+        pose: &Similarity,
+        near: &[(f64, f64, f64)],
         mirror: Option<&[usize]>,
         ws: &mut RegressionWorkspace,
         out: &mut Vec<Vec2>,
     ) {
         self.predict_symmetric_into(pyramid, pose, mirror, ws, out);
-        if starts.is_empty() {
+        if near.is_empty() {
             // The box alone (a tracked frame's start): nothing to average.
             return;
         }
@@ -426,7 +481,7 @@ impl ShapeRegressor {
         let (width, c) = ((hi - lo) as f64, super::shape::centroid(&self.mean));
         let (cx, cy) = (c.x as f64, c.y as f64);
         let mut start = std::mem::take(&mut ws.start);
-        for &(dx, dy, ds) in starts {
+        for &(dx, dy, ds) in near {
             // The box moved by (dx, dy) widths and scaled by 1 + ds about the mean's
             // center, in the box frame.
             let s = 1.0 + ds;
@@ -441,7 +496,7 @@ impl ShapeRegressor {
                 *o += *p;
             }
         }
-        let n = (1 + starts.len()) as f32;
+        let n = (1 + near.len()) as f32;
         for o in out.iter_mut() {
             *o /= n;
         }

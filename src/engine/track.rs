@@ -18,7 +18,9 @@ use super::detect::{BoxToPose, FaceBox};
 use super::fit::{Fit, FitOptions, FitWorkspace, Fitter};
 use super::image::{ImageView, OwnedImage, half_region_into};
 use super::model::{Bundle, GENERIC, TrackedIdentity};
-use super::regress::{BOX_STARTS, CHECK_STARTS, RegressionWorkspace, ShapeRegressor};
+use super::regress::{
+    ACQUIRE_STARTS, CHECK_STARTS, RegressionWorkspace, ShapeRegressor, Starts, TRACK_STARTS,
+};
 use super::shape::{Similarity, centroid, normalized_distance};
 
 /// Where the tracker is.
@@ -517,18 +519,13 @@ impl Tracker {
     /// mean on the last frame's shape, while tracking). False when the bundle has no
     /// regressor.
     fn regress(&mut self, frame: &ImageView, pose: &Similarity) -> bool {
-        self.regress_from(frame, pose, &[])
+        self.regress_from(frame, pose, &TRACK_STARTS)
     }
 
     /// As [`Tracker::regress`], the cascade also run from the boxes near `pose` that
-    /// `starts` gives (a detector box's: [`BOX_STARTS`] to acquire a face,
+    /// `starts` gives (a detector box's: [`ACQUIRE_STARTS`] to acquire a face,
     /// [`CHECK_STARTS`] to check a track), averaged.
-    fn regress_from(
-        &mut self,
-        frame: &ImageView,
-        pose: &Similarity,
-        starts: &[(f64, f64, f64)],
-    ) -> bool {
+    fn regress_from(&mut self, frame: &ImageView, pose: &Similarity, starts: &Starts) -> bool {
         let Some(r) = self.regressor.clone() else {
             return false;
         };
@@ -670,7 +667,7 @@ impl Tracker {
         // From the box and two shifted ones: fewer starts than an acquisition's, enough
         // to tell a slid track from a kept one (see `CHECK_STARTS`).
         if !self.regressor_tracks()
-            || !self.regress_from(frame, &p, CHECK_STARTS)
+            || !self.regress_from(frame, &p, &CHECK_STARTS)
             || self.regressed.len() != self.fit.shape.len()
         {
             return None;
@@ -719,7 +716,7 @@ impl Tracker {
         self.state = TrackState::Searching;
         self.disagreement = None;
         let pose = self.box_to_pose.pose(face);
-        let (start, options) = if self.regress_from(frame, &pose, &BOX_STARTS) {
+        let (start, options) = if self.regress_from(frame, &pose, &ACQUIRE_STARTS) {
             (Start::Regressed, self.options.acquire_regressed)
         } else {
             (Start::Pose(pose), self.options.acquire)

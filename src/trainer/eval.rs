@@ -8,7 +8,7 @@ use nalgebra::DVector;
 use serde::Serialize;
 
 use crate::engine::model::Aam;
-use crate::engine::regress::BOX_STARTS;
+use crate::engine::regress::ACQUIRE_STARTS;
 use crate::engine::scheme::Scheme;
 use crate::engine::shape::{Similarity, from_vector, normalized_distance, to_vector};
 
@@ -182,7 +182,7 @@ pub fn eval_images(
                             r.predict_from_box_into(
                                 &views,
                                 &pose,
-                                &BOX_STARTS,
+                                &ACQUIRE_STARTS,
                                 mirror,
                                 &mut ws,
                                 &mut shape,
