@@ -476,9 +476,12 @@ fn build_enrols_people_from_plain_photos() {
         .unwrap();
     let faces = data.join("faces68/train");
     let imm = data.join("imm");
+    // A small generic model, from 271 faces: from 91, its AAM fitted imm-01's photos at
+    // the edge of the loss threshold (one of six used, residual 0.39 against 0.4), where
+    // this test is about what enrolment reports, not how little a model may hold.
     let manifest = |enrol: &str| {
         format!(
-            "scheme = \"ibug68\"\n[options]\nframe_width = 48\n[options.regression]\nstages = 4\ntrees = 40\noversampling = 4\n[generic]\nimages = [\"{}/lfpw_image_00*.jpg\"]\n{enrol}",
+            "scheme = \"ibug68\"\n[options]\nframe_width = 48\n[options.regression]\nstages = 4\ntrees = 40\noversampling = 4\n[generic]\nimages = [\"{}/lfpw_image_0[0-2]*.jpg\"]\n{enrol}",
             faces.display()
         )
     };
