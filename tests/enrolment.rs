@@ -60,7 +60,7 @@ fn self_enrolment_tracks_a_person_the_bundle_does_not_know() {
         "the enrolled identity tracks to the end"
     );
     assert_eq!(enrolled.lost, 0);
-    // Measured: 0.0245 generic, 0.0248 enrolled (both bounded by the markups' different
+    // Measured: 0.0247 generic, 0.0246 enrolled (both bounded by the markups' different
     // landmark definitions, see the closing note of the enrolment work).
     assert!(
         enrolled.nme_mean <= generic.nme_mean + 0.003,
