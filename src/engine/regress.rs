@@ -450,7 +450,7 @@ impl ShapeRegressor {
     ) {
         self.predict_near_box_into(pyramid, pose, starts.near, mirror, ws, out);
         if starts.reboxed {
-            let reboxed = Similarity::align(&self.mean, out);
+            let reboxed = self.box_on(out);
             let mut start = std::mem::take(&mut ws.start);
             self.predict_symmetric_into(pyramid, &reboxed, mirror, ws, &mut start);
             for (o, p) in out.iter_mut().zip(&start) {
@@ -458,6 +458,12 @@ impl ShapeRegressor {
             }
             ws.start = start;
         }
+    }
+
+    /// The box frame that lays the mean on `shape` (image pixels): a start whose error
+    /// is the shape's, not a detector box's.
+    pub fn box_on(&self, shape: &[Vec2]) -> Similarity {
+        Similarity::align(&self.mean, shape)
     }
 
     /// [`ShapeRegressor::predict_symmetric_into`] averaged over the box `pose` and the

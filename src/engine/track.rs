@@ -548,7 +548,7 @@ impl Tracker {
         let mut start = std::mem::take(&mut self.last_moved);
         start.clear();
         start.extend(self.fit.shape.iter().map(|&p| p + self.velocity));
-        let pose = Similarity::align(&r.mean, &start);
+        let pose = r.box_on(&start);
         self.last_moved = start;
         Some(pose)
     }
