@@ -185,6 +185,35 @@ fn invalid_values_are_reported_with_where() {
     assert!(Bundle::from_bytes(&b.to_bytes()).is_err());
 }
 
+/// An identity's markup offset round trips; one of the wrong length, or larger than two
+/// markups of one face differ, is refused with the tensor's name.
+#[test]
+fn a_markup_offset_round_trips_and_is_bounded() {
+    let mut b = small_bundle();
+    let n = b.scheme.n_points;
+    b.identities[0].markup_offset = Some(
+        (0..n)
+            .map(|i| glam::Vec2::new(0.001 * i as f32, -0.002))
+            .collect(),
+    );
+    let bytes = b.to_bytes();
+    let back = Bundle::from_bytes(&bytes).unwrap();
+    assert_eq!(back, b);
+    assert_eq!(back.to_bytes(), bytes);
+    assert_eq!(back.identity("bob").unwrap().markup_offset, None);
+
+    let mut far = b.clone();
+    far.identities[0].markup_offset.as_mut().unwrap()[5].y = 0.9;
+    let e = Bundle::from_bytes(&far.to_bytes()).unwrap_err();
+    assert!(e.to_string().contains("markup_offset"), "{e}");
+    assert!(e.to_string().contains("0.900"), "{e}");
+
+    let mut short = b;
+    short.identities[0].markup_offset.as_mut().unwrap().pop();
+    let e = Bundle::from_bytes(&short.to_bytes()).unwrap_err();
+    assert!(e.to_string().contains("markup_offset"), "{e}");
+}
+
 /// The regression corpus: files that once broke, or that probe a limit.
 #[test]
 fn corrupt_corpus_gives_errors() {

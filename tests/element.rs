@@ -307,7 +307,20 @@ fn expected_synthesis(
         let (basis, _) = bundle.component_basis(donor, c);
         let phi = basis.map(|v| v as f64);
         let s_tr = tr.component(c).mean.map(|v| v as f64);
-        let s_new = centered(&pose_free(&pts(&donor.mean_shape)), c);
+        // The donor's mean in the generic model's markup (its offset out), free of pose,
+        // then in the tracked identity's (its offset in).
+        let offset =
+            |id: &facecompose::engine::model::Identity, sign: f64, shape: &mut [[f64; 2]]| {
+                for (p, d) in shape.iter_mut().zip(id.markup_offset.iter().flatten()) {
+                    p[0] += sign * d.x as f64;
+                    p[1] += sign * d.y as f64;
+                }
+            };
+        let mut generic = pts(&donor.mean_shape);
+        offset(donor, -1.0, &mut generic);
+        let mut free = pose_free(&generic);
+        offset(tr, 1.0, &mut free);
+        let s_new = centered(&free, c);
         let f = centered(&normalized, c);
         let dp = phi.transpose() * (f - s_tr);
         let new = s_new + &phi * dp;

@@ -139,3 +139,67 @@ fn a_new_person_starts_enrolment_again() {
     assert_eq!(enrolment.phase(), Phase::Collecting);
     assert!(enrolment.frames() > 0, "collecting the new person again");
 }
+
+/// The markup offset of an identity annotated in FGNet's points (converted) is where the
+/// two markups define points differently, measured on the talking face's frames: the
+/// brows' midline that the conversion takes lies below iBUG 68's upper edge of the brow,
+/// the lower lip's outer points lie above its border, and the eye corners, which both
+/// define alike, agree. The default bundle's `franck` carries this offset as its build
+/// measured it.
+#[test]
+fn a_converted_markup_is_measured_where_the_definitions_differ() {
+    use facecompose::engine::annotation::{fgnet_to_ibug68, read_pts};
+    use facecompose::engine::train::Sample;
+    use facecompose::trainer::enrol::{MARKUP_IMAGES, markup_offset};
+    let data = require_data!();
+    let bundle = common::default_bundle();
+    let tf = data.join("talking-face");
+    // The frames the build measures on: franck's 1000, every tenth.
+    let step = 1000usize.div_ceil(MARKUP_IMAGES);
+    let samples: Vec<Sample> = (0..1000)
+        .step_by(step)
+        .map(|i| {
+            let rgb = image::open(tf.join(format!("images/franck_{i:05}.jpg")))
+                .unwrap()
+                .to_rgb8();
+            let points = read_pts(&tf.join(format!("points/franck_{i:05}.pts")), false).unwrap();
+            Sample {
+                shape: fgnet_to_ibug68(&points).unwrap(),
+                image: OwnedImage::from_rgb(&rgb),
+            }
+        })
+        .collect();
+    let (offset, report) = markup_offset(&bundle, "franck", &samples).unwrap();
+    assert_eq!(report.used, report.looked_at, "{report:?}");
+    let iod = bundle.reference[36].distance(bundle.reference[45]);
+    let y = |i: usize| offset[i].y / iod;
+    for i in [19, 20, 23, 24] {
+        assert!(
+            y(i) > 0.03,
+            "brow point {i}: {:.3} inter-ocular distances",
+            y(i)
+        );
+    }
+    for i in 56..=58 {
+        assert!(y(i) < -0.02, "lower lip point {i}: {:.3}", y(i));
+    }
+    for i in [36, 39, 42, 45] {
+        let d = offset[i].length() / iod;
+        assert!(d < 0.03, "eye corner {i}: {d:.3}");
+    }
+    let stored = bundle
+        .identity("franck")
+        .unwrap()
+        .markup_offset
+        .as_ref()
+        .expect("the default bundle's franck has a markup offset");
+    let differ = stored
+        .iter()
+        .zip(&offset)
+        .map(|(a, b)| a.distance(*b))
+        .fold(0.0f32, f32::max);
+    assert!(
+        differ < 1e-4,
+        "the bundle's offset is {differ} from what its build measures: rebuild it"
+    );
+}

@@ -2,7 +2,7 @@
 
 mod common;
 
-use facecompose::engine::model::Bundle;
+use facecompose::engine::model::{Bundle, in_generic_markup};
 use facecompose::engine::retarget::{Donors, Retargeter};
 use facecompose::engine::scheme::Component;
 use facecompose::engine::shape::{Similarity, pose_free};
@@ -54,11 +54,16 @@ fn a_neutral_face_takes_the_donors_mean_shape() {
     let mut r = Retargeter::new(&b, "franck", &donors).unwrap();
     let mut out = Vec::new();
     r.retarget(&tracked, true, &mut out);
-    let mean = pose_free(
+    // The donor's mean free of pose, in franck's markup (his brows and lips where his
+    // converted points put them).
+    let mut mean = pose_free(
         &ein.mean_shape,
         b.scheme.mirror.as_ref().unwrap(),
         &b.reference,
     );
+    for (p, d) in mean.iter_mut().zip(franck.markup_offset.iter().flatten()) {
+        *p += *d;
+    }
     let e = Similarity::align(&mean, &out).apply_all(&mean);
     let err = e
         .iter()
@@ -82,6 +87,67 @@ fn a_neutral_face_takes_the_donors_mean_shape() {
     );
 }
 
+/// A donor annotated in another markup composes as the same face annotated in the
+/// generic model's: its markup offset is no geometry. And where the tracked identity has
+/// a markup of its own, a donor's geometry comes in it: the tracked identity's neutral
+/// face takes the donor's mean moved by that offset.
+#[test]
+fn a_markup_is_not_geometry() {
+    let mut b = bundle();
+    let n = b.scheme.n_points;
+    // Brows half a brow lower, the lower lip higher: as FGNet's points lie against iBUG's.
+    let offset: Vec<glam::Vec2> = (0..n)
+        .map(|i| match i {
+            17..=26 => glam::Vec2::new(0.0, 0.012),
+            55..=59 => glam::Vec2::new(0.0, -0.008),
+            _ => glam::Vec2::ZERO,
+        })
+        .collect();
+    let mut other = b.identity("einstein").unwrap().clone();
+    other.name = "einstein-other-markup".into();
+    for (p, d) in other.mean_shape.iter_mut().zip(&offset) {
+        *p += *d;
+    }
+    other.markup_offset = Some(offset.clone());
+    b.identities.push(other);
+    let franck = b.identity("franck").unwrap().clone();
+    let q = Similarity::new(100.0, 0.05, 200.0, 150.0);
+    let tracked = q.apply_all(&franck.mean_shape);
+    let run = |b: &Bundle, donor: &str| {
+        let donors: Donors = Component::ALL.map(|_| Some(donor.to_string()));
+        let mut r = Retargeter::new(b, "franck", &donors).unwrap();
+        let mut out = Vec::new();
+        r.retarget(&tracked, true, &mut out);
+        out
+    };
+    let plain = run(&b, "einstein");
+    let err = max_distance(&plain, &run(&b, "einstein-other-markup"));
+    assert!(err < 1e-3, "the markup moved the face by {err} px");
+    // Franck in a markup offset from the one he has by `offset`: his neutral face
+    // takes Einstein's mean moved by it.
+    let k = b
+        .identities
+        .iter()
+        .position(|i| i.name == "franck")
+        .unwrap();
+    let own = b.identities[k]
+        .markup_offset
+        .clone()
+        .unwrap_or(vec![glam::Vec2::ZERO; n]);
+    b.identities[k].markup_offset = Some(own.iter().zip(&offset).map(|(a, d)| *a + *d).collect());
+    let moved = run(&b, "einstein");
+    let scale = q.scale() as f32;
+    for (i, d) in offset.iter().enumerate() {
+        // The offset in pixels on this face, less the drift of its component's center
+        // (each component is placed by the bare face, which takes its own offset).
+        let got = (moved[i] - plain[i]) / scale;
+        assert!(
+            (got.y - d.y).abs() < 0.004 && (got.y * d.y >= 0.0 || d.y == 0.0),
+            "point {i}: moved {got:?} for an offset {d:?}"
+        );
+    }
+}
+
 fn max_distance(a: &[glam::Vec2], b: &[glam::Vec2]) -> f32 {
     a.iter()
         .zip(b)
@@ -91,15 +157,17 @@ fn max_distance(a: &[glam::Vec2], b: &[glam::Vec2]) -> f32 {
 
 /// Tracked by the generic model, a person's own geometry must not reach the donor: after
 /// the neutral is estimated from the person's first frames, their neutral face takes the
-/// donor's mean, as it does when the person's own model tracks.
+/// donor's mean, as it does when the person's own model tracks. (A person in the generic
+/// model's markup, landmarked by it: the IMM people were.)
 #[test]
 fn generic_tracking_estimates_the_neutral_online() {
     let b = bundle();
-    let franck = b.identity("franck").unwrap();
+    let person = b.identity("imm-09").unwrap();
+    assert!(person.markup_offset.is_none());
     let q = Similarity::new(150.0, -0.05, 320.0, 240.0);
-    let neutral = q.apply_all(&franck.mean_shape);
+    let neutral = q.apply_all(&person.mean_shape);
     let donors: Donors = Component::ALL.map(|_| Some("takeo".to_string()));
-    let mut own = Retargeter::new(&b, "franck", &donors).unwrap();
+    let mut own = Retargeter::new(&b, "imm-09", &donors).unwrap();
     let mut expected = Vec::new();
     own.retarget(&neutral, true, &mut expected);
 
@@ -310,19 +378,22 @@ fn the_plausibility_bound_keeps_compositions_faces() {
     let mut r = Retargeter::new(&b, "franck", &mild).unwrap();
     r.retarget(&tracked, false, &mut out);
     assert_eq!(r.kept(), 1.0);
-    assert!(p.distance2(&out) <= p.limit());
+    // The bound measures in the generic model's markup (franck's offset out).
+    let generic = |shape: &[glam::Vec2]| {
+        in_generic_markup(shape, franck.markup_offset.as_deref(), &b.reference)
+    };
+    assert!(p.distance2(&generic(&out)) <= p.limit());
     let wild = donors(WILD_MIX);
     let mut r = Retargeter::new(&b, "franck", &wild).unwrap();
     r.retarget(&tracked, false, &mut out);
     let kept = r.kept();
-    let d2 = p.distance2(&out);
-    // franck's own mean (FGNet markup, converted) is beyond the generic model's bound:
-    // his compositions may go as far as his own shape, no farther.
-    let bound = p.limit().max(p.distance2(&tracked));
+    let d2 = p.distance2(&generic(&out));
+    // A tracked shape beyond the bound: its compositions may go as far as it, no farther.
+    let d2_tracked = p.distance2(&generic(&tracked));
+    let bound = p.limit().max(d2_tracked);
     eprintln!(
-        "wild mix: kept {kept:.3} of the move, D² {d2:.1} (bound {:.1}, tracked {:.1})",
+        "wild mix: kept {kept:.3} of the move, D² {d2:.1} (bound {:.1}, tracked {d2_tracked:.1})",
         p.limit(),
-        p.distance2(&tracked)
     );
     assert!(kept < 1.0 && kept > 0.0);
     assert!(

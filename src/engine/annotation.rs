@@ -33,6 +33,13 @@ impl AnnotationFormat {
         }
     }
 
+    /// Whether the points are converted from another markup (whose definitions of some
+    /// points differ from the scheme's: an identity annotated so is given a markup
+    /// offset when a bundle is built).
+    pub fn is_converted(self) -> bool {
+        self == AnnotationFormat::Fgnet68
+    }
+
     pub const ALL: [AnnotationFormat; 4] = [
         AnnotationFormat::Pts,
         AnnotationFormat::Asf,

@@ -16,6 +16,7 @@
 //! | `P.appearance.N.{mean,basis,eigenvalues}` | F32 | pixels, M × pixels, M (AAM only) |
 //! | `P.COMPONENT.mean` | F32 | n × 2 |
 //! | `P.COMPONENT.{basis,eigenvalues}` | F32 | k × 2n, k (where the identity has its own) |
+//! | `P.markup_offset` | F32 | L × 2 (an identity annotated in another markup) |
 //!
 //! The header's `facecompose` metadata entry is JSON: format name and version, scheme,
 //! point count, components, frame scale, pyramid levels, identity names and image
@@ -53,6 +54,11 @@ const MAX_HEADER_BYTES: u64 = 4 << 20;
 const MAX_IDENTITIES: usize = 4096;
 /// Tolerance on `BᵀB = I` for stored bases (f32 storage).
 const ORTHONORMAL_TOLERANCE: f32 = 1e-3;
+/// The largest markup offset of a point read, in normalized units: about one
+/// inter-ocular distance (0.197 in the default bundle's frame), where two markups of one
+/// face differ by a fraction of a feature (the talking face's FGNet points at most 0.26
+/// inter-ocular distances from the generic model's).
+const MAX_MARKUP_OFFSET: f32 = 0.2;
 
 /// Why a bundle could not be read: where in the file, and what.
 #[derive(Clone, Debug, PartialEq)]
@@ -231,6 +237,9 @@ fn add_regressor(t: &mut BTreeMap<String, Tensor>, r: &ShapeRegressor) {
 
 fn add_identity(t: &mut BTreeMap<String, Tensor>, p: &str, id: &Identity) {
     t.insert(format!("{p}.mean_shape"), points_tensor(&id.mean_shape));
+    if let Some(offset) = &id.markup_offset {
+        t.insert(format!("{p}.markup_offset"), points_tensor(offset));
+    }
     t.insert(
         format!("{p}.mean_texture"),
         f32_tensor(
@@ -785,6 +794,23 @@ impl<'a> Reader<'a> {
                 basis,
             });
         }
+        let offset_name = format!("{p}.markup_offset");
+        let markup_offset = if self.st.tensor(&offset_name).is_ok() {
+            let offset = self.points(&offset_name, l)?;
+            // A markup differs by a fraction of a feature's size, not by a face.
+            if let Some(q) = offset.iter().find(|q| q.length() > MAX_MARKUP_OFFSET) {
+                return fail(
+                    offset_name,
+                    format!(
+                        "a point's offset of {:.3} normalized units is more than a markup's {MAX_MARKUP_OFFSET}",
+                        q.length()
+                    ),
+                );
+            }
+            Some(offset)
+        } else {
+            None
+        };
         Ok(Identity {
             name: h_name.to_string(),
             images,
@@ -793,6 +819,7 @@ impl<'a> Reader<'a> {
             mean_texture,
             aam,
             components,
+            markup_offset,
         })
     }
 

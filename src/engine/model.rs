@@ -8,6 +8,7 @@ use super::detect::BoxToPose;
 use super::mesh::Mesh;
 use super::pca::LinearModel;
 use super::scheme::{Component, Scheme};
+use super::shape::Similarity;
 use super::warp::frame::ReferenceFrame;
 
 /// The shape model of an AAM: the PDM `S0, S1..Sm` (eq. 3) in the normalized frame and
@@ -66,12 +67,34 @@ pub struct Identity {
     pub aam: Option<Aam>,
     /// In [`Component::ALL`] order.
     pub components: Vec<ComponentAsm>,
+    /// Where this identity's landmarks are defined apart from the generic model's, for
+    /// an identity annotated in another markup (points converted from FGNet's): the
+    /// mean of its annotated shapes less the generic model's landmarks of the same
+    /// images, per point, in the normalized frame. `None`: the generic model's markup
+    /// (annotated in the scheme's own, or landmarked by the generic model).
+    pub markup_offset: Option<Vec<Vec2>>,
 }
 
 impl Identity {
     pub fn component(&self, c: Component) -> &ComponentAsm {
         &self.components[c.index()]
     }
+}
+
+/// `shape` (image pixels, in the markup of an identity whose markup offset is `offset`,
+/// [`Identity::markup_offset`]) in the generic model's markup: less the offset, laid on
+/// the image by the similarity that lays `reference` on `shape`.
+pub fn in_generic_markup(shape: &[Vec2], offset: Option<&[Vec2]>, reference: &[Vec2]) -> Vec<Vec2> {
+    let Some(offset) = offset.filter(|o| o.len() == shape.len()) else {
+        return shape.to_vec();
+    };
+    let q = Similarity::align(reference, shape);
+    let origin = q.apply(Vec2::ZERO);
+    shape
+        .iter()
+        .zip(offset)
+        .map(|(&p, &d)| p - (q.apply(d) - origin))
+        .collect()
 }
 
 /// The name under which the generic, person-independent identity is stored.

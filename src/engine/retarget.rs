@@ -17,6 +17,14 @@
 //! ([`NeutralEstimate`]), so that the person's identity does not leak into what the
 //! donor receives.
 //!
+//! Donors and the tracked identity may be annotated in different markups (the default
+//! bundle's `franck` in FGNet's points converted, whose brows lie on the brow's midline
+//! where iBUG 68 puts them on its upper edge): each identity's markup offset from the
+//! generic model ([`Identity::markup_offset`]) takes `S^new_φ,0` into the tracked
+//! identity's markup, and the plausibility bound measures in the generic model's.
+//!
+//! [`Identity::markup_offset`]: super::model::Identity::markup_offset
+//!
 //! A component whose donor is the tracked identity itself keeps its tracked geometry:
 //! eq. 8 with `new = tr` would only project the tracked component onto the tracked
 //! model's own eigen-shapes, moving it by that model's residual (sub-pixel noise, not
@@ -138,6 +146,11 @@ pub struct Retargeter {
     tracked_mean: Option<Vec<f32>>,
     neutral: NeutralEstimate,
     donors: [Option<DonorComponent>; 5],
+    /// The tracked identity's markup offset ([`Identity::markup_offset`]), which the
+    /// plausibility bound takes out: it measures in the generic model's markup.
+    ///
+    /// [`Identity::markup_offset`]: super::model::Identity::markup_offset
+    markup: Option<Vec<Vec2>>,
     strength: Strength,
     /// The bound that keeps the synthesized shape a face (`None`: the bundle's generic
     /// identity has no shape model), and the share of the move it kept last frame.
@@ -149,6 +162,14 @@ pub struct Retargeter {
     centers: [Vec2; 5],
     synthesized: Vec<Vec2>,
     coefficients: Vec<f32>,
+}
+
+/// Adds `sign` times a markup offset (normalized frame; `None`: the generic model's
+/// markup, nothing to add) to `shape`, point by point.
+fn add_markup_offset(shape: &mut [Vec2], offset: Option<&[Vec2]>, sign: f32) {
+    for (p, d) in shape.iter_mut().zip(offset.unwrap_or(&[])) {
+        *p += sign * *d;
+    }
 }
 
 /// Number of values of component `c` in a row (bare face: jaw plus four centers).
@@ -180,6 +201,8 @@ impl Retargeter {
                 .flat_map(|&c| tracked_id.component(c).mean.iter().copied())
                 .collect::<Vec<f32>>()
         });
+        // The tracked identity's markup offset (`None`: the generic model's markup).
+        let markup = tracked_id.markup_offset.clone();
         let mut built: [Option<DonorComponent>; 5] = Default::default();
         for c in Component::ALL {
             let Some(name) = donors[c.index()]
@@ -197,17 +220,32 @@ impl Retargeter {
                 )
             })?;
             let (basis, _) = bundle.component_basis(donor, c);
-            // `S^new_φ,0` from the donor's mean shape free of head pose (where the scheme
-            // says how points mirror): a photo's turned head does not come with it.
-            let mean: Vec<f32> = match scheme.mirror.as_deref() {
+            // `S^new_φ,0` from the donor's mean shape in the generic model's markup (its
+            // markup offset out), free of head pose where the scheme says how points
+            // mirror (a photo's turned head does not come with it), then in the tracked
+            // identity's markup: a brow or lip point that two markups define at different
+            // places is no change of geometry.
+            let (tracked_offset, donor_offset) =
+                (markup.as_deref(), donor.markup_offset.as_deref());
+            let mut mean = vec![0.0; component_values(&scheme, c)];
+            match scheme.mirror.as_deref() {
                 Some(mirror) if donor.mean_shape.len() == scheme.n_points => {
-                    let free = pose_free(&donor.mean_shape, mirror, &bundle.reference);
-                    let mut v = vec![0.0; component_values(&scheme, c)];
-                    centered_component_into(&scheme, &free, c, &mut v);
-                    v
+                    let mut shape = donor.mean_shape.clone();
+                    add_markup_offset(&mut shape, donor_offset, -1.0);
+                    let mut free = pose_free(&shape, mirror, &bundle.reference);
+                    add_markup_offset(&mut free, tracked_offset, 1.0);
+                    centered_component_into(&scheme, &free, c, &mut mean);
                 }
-                _ => donor.component(c).mean.iter().copied().collect(),
-            };
+                _ => {
+                    let mut offset = vec![Vec2::ZERO; scheme.n_points];
+                    add_markup_offset(&mut offset, tracked_offset, 1.0);
+                    add_markup_offset(&mut offset, donor_offset, -1.0);
+                    centered_component_into(&scheme, &offset, c, &mut mean);
+                    let own = &donor.component(c).mean;
+                    mean = own.iter().zip(&mean).map(|(o, m)| o + m).collect();
+                    mean.extend(own.iter().skip(mean.len()));
+                }
+            }
             if mean.len() != component_values(&scheme, c) || basis.nrows() != mean.len() {
                 return Err(format!(
                     "donor '{name}' has a {} model of {} values, the scheme needs {}",
@@ -233,6 +271,7 @@ impl Retargeter {
             tracked_mean,
             neutral: NeutralEstimate::new(row, NEUTRAL_FRAMES),
             donors: built,
+            markup,
             strength: Strength::default(),
             plausibility: Plausibility::new(bundle),
             kept: 1.0,
@@ -363,10 +402,17 @@ impl Retargeter {
         }
         // A mix of far-apart donors may leave the space of faces: back toward the
         // tracked shape until it is within the bound.
+        // (The generic model's markup, where the bound was measured: the tracked
+        // identity's markup offset out, then back in.)
+        let markup = self.markup.as_deref();
+        add_markup_offset(&mut self.normalized, markup, -1.0);
+        add_markup_offset(&mut self.synthesized, markup, -1.0);
         self.kept = match &mut self.plausibility {
             Some(p) => p.bound(&self.normalized, &mut self.synthesized),
             None => 1.0,
         };
+        add_markup_offset(&mut self.normalized, markup, 1.0);
+        add_markup_offset(&mut self.synthesized, markup, 1.0);
         out.extend(self.synthesized.iter().map(|&p| q.apply(p)));
     }
 

@@ -499,6 +499,7 @@ fn train_identity(
             mean_texture,
             aam,
             components,
+            markup_offset: None,
         },
         report,
     ))

@@ -929,6 +929,7 @@ impl BaseTransformImpl for FaceCompose {
             meta.add_param(
                 gst::Structure::builder("facecompose")
                     .field("id", f.id)
+                    .field("identity", f.track.identity())
                     .field("landmarks", points_array(f.track.shape()))
                     .field("synthesized", points_array(f.track.synthesized()))
                     .field("pulled", f.track.pulled())

@@ -82,6 +82,7 @@
 //! Every buffer carries one `GstVideoRegionOfInterestMeta` of type `face` per tracked
 //! face, its `id` the face's (stable over its track; a face found anew gets a new one),
 //! its rectangle the region the warp may touch, and its `facecompose` parameter `id`,
+//! `identity` (who tracks the face: the landmarks are in that identity's markup),
 //! `landmarks` and `synthesized` (flat arrays of x, y in frame pixels), `pulled` (points
 //! fold prevention pulled back) and `kept` (the share of the composition the plausibility
 //! bound kept). The element posts a `facecompose` element message when the tracked

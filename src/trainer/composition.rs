@@ -22,7 +22,7 @@ use crate::engine::annotation::read_pts;
 use crate::engine::compose::Compositor;
 use crate::engine::detect::{DETECTOR_MAX_SIDE, FaceBox, FaceDetector};
 use crate::engine::image::{ImageView, OwnedImage};
-use crate::engine::model::{Bundle, GENERIC};
+use crate::engine::model::{Bundle, GENERIC, in_generic_markup};
 use crate::engine::plausibility::Plausibility;
 use crate::engine::scheme::Component;
 use crate::engine::shape::normalized_distance;
@@ -262,10 +262,20 @@ pub fn eval_composition(
         let shapes = meta.as_ref().and_then(|m| {
             let t = meta_points(m, "landmarks");
             let s = meta_points(m, "synthesized");
-            (t.len() == n_points && s.len() == n_points)
-                .then(|| (t, s, m.get::<f64>("kept").unwrap_or(1.0)))
+            let offset = m
+                .get::<&str>("identity")
+                .ok()
+                .and_then(|name| bundle.identity(name))
+                .and_then(|id| id.markup_offset.as_deref());
+            (t.len() == n_points && s.len() == n_points).then(|| {
+                let generic = (
+                    in_generic_markup(&t, offset, &bundle.reference),
+                    in_generic_markup(&s, offset, &bundle.reference),
+                );
+                (t, s, generic, m.get::<f64>("kept").unwrap_or(1.0))
+            })
         });
-        let Some((tracked, synthesized, k)) = shapes else {
+        let Some((tracked, synthesized, (tracked_g, synthesized_g), k)) = shapes else {
             last = None;
             return true;
         };
@@ -274,10 +284,10 @@ pub fn eval_composition(
         if k < 1.0 {
             bounded += 1;
         }
-        if f64::from(plausibility.distance2(&tracked)) > bound {
+        if f64::from(plausibility.distance2(&tracked_g)) > bound {
             t_beyond += 1;
         }
-        if f64::from(plausibility.distance2(&synthesized)) > bound {
+        if f64::from(plausibility.distance2(&synthesized_g)) > bound {
             s_beyond += 1;
         }
         let iod = tracked[eyes.0].distance(tracked[eyes.1]).max(1e-6) as f64;
@@ -293,11 +303,11 @@ pub fn eval_composition(
                         / idx.len().max(1) as f64
                         / iod
                 };
-                retrack_parts[c.index()].0 += d(&i, &tracked);
-                retrack_parts[c.index()].1 += d(&o, &synthesized);
+                retrack_parts[c.index()].0 += d(&i, &tracked_g);
+                retrack_parts[c.index()].1 += d(&o, &synthesized_g);
             }
-            retrack_in.push(normalized_distance(&i, &tracked, eyes));
-            retrack_out.push(normalized_distance(&o, &synthesized, eyes));
+            retrack_in.push(normalized_distance(&i, &tracked_g, eyes));
+            retrack_out.push(normalized_distance(&o, &synthesized_g, eyes));
         }
         for c in Component::ALL {
             let idx = bundle.scheme.points(c);

@@ -113,6 +113,88 @@ fn landmark(
     Ok((fit.shape.clone(), fit.residual))
 }
 
+/// An annotated identity's images that its markup offset is measured on, at most
+/// (evenly spaced over them).
+pub const MARKUP_IMAGES: usize = 100;
+
+/// The fewest images landmarked by the generic model that a markup offset is measured
+/// from.
+pub const MIN_MARKUP_IMAGES: usize = 10;
+
+/// What [`markup_offset`] measured.
+#[derive(Clone, Debug, Serialize)]
+pub struct MarkupReport {
+    pub name: String,
+    /// Images looked at, and landmarked by the generic model.
+    pub looked_at: usize,
+    pub used: usize,
+    /// The mean and the largest of the points' offsets, in inter-ocular distances (of
+    /// the reference shape), and the point with the largest.
+    pub mean: f32,
+    pub largest: f32,
+    pub largest_point: usize,
+}
+
+/// The markup offset of an identity annotated in another markup
+/// ([`Identity::markup_offset`](crate::engine::model::Identity::markup_offset)): for up
+/// to [`MARKUP_IMAGES`] of its `samples`, evenly spaced, the annotated shape less the
+/// generic model's landmarks of the same image (a fresh track, as `enrol` landmarks a
+/// photo), both laid in the normalized frame by the similarity that lays the annotated
+/// shape on the reference, averaged per point. Each image's landmarking error averages
+/// out over the images; what the two markups define differently does not.
+pub fn markup_offset(
+    bundle: &Bundle,
+    name: &str,
+    samples: &[Sample],
+) -> Result<(Vec<Vec2>, MarkupReport), String> {
+    let n = bundle.scheme.n_points;
+    let mut tracker = Tracker::new(bundle, GENERIC, TrackerOptions::default())?;
+    let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
+    let step = samples.len().div_ceil(MARKUP_IMAGES).max(1);
+    let mut sum = vec![glam::DVec2::ZERO; n];
+    let (mut looked_at, mut used) = (0, 0);
+    for s in samples.iter().step_by(step) {
+        looked_at += 1;
+        if s.shape.len() != n {
+            continue;
+        }
+        let Ok((landmarks, _)) = landmark(bundle, &mut tracker, &mut detector, &s.image.to_gray())
+        else {
+            continue;
+        };
+        let (annotated, to_frame) = normalize(&s.shape, &bundle.reference);
+        for ((acc, a), l) in sum.iter_mut().zip(&annotated).zip(&landmarks) {
+            *acc += (*a - to_frame.apply(*l)).as_dvec2();
+        }
+        used += 1;
+    }
+    if used < MIN_MARKUP_IMAGES {
+        return Err(format!(
+            "identity '{name}' is annotated in another markup, but the generic model landmarked {used} of the {looked_at} images looked at, fewer than the {MIN_MARKUP_IMAGES} its offset is measured from"
+        ));
+    }
+    let offset: Vec<Vec2> = sum.iter().map(|s| (*s / used as f64).as_vec2()).collect();
+    let (e0, e1) = bundle.scheme.outer_eye_corners;
+    let iod = bundle.reference[e0]
+        .distance(bundle.reference[e1])
+        .max(1e-6);
+    let lengths: Vec<f32> = offset.iter().map(|d| d.length() / iod).collect();
+    let (largest_point, largest) = lengths
+        .iter()
+        .copied()
+        .enumerate()
+        .fold((0, 0.0f32), |m, (i, v)| if v > m.1 { (i, v) } else { m });
+    let report = MarkupReport {
+        name: name.to_string(),
+        looked_at,
+        used,
+        mean: lengths.iter().sum::<f32>() / n.max(1) as f32,
+        largest,
+        largest_point,
+    };
+    Ok((offset, report))
+}
+
 /// Picks up to `k` of `shapes` (aligned into one frame) that are the most varied:
 /// farthest-point sampling from the first.
 fn most_varied(shapes: &[Vec<Vec2>], k: usize) -> Vec<usize> {

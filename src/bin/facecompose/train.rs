@@ -8,7 +8,8 @@ use anyhow::{Context, Result, bail};
 use serde_json::json;
 
 use facecompose::engine::model::Bundle;
-use facecompose::engine::train::{IdentitySamples, Progress, train};
+use facecompose::engine::train::{IdentitySamples, Progress, Sample, train};
+use facecompose::trainer::enrol::{MARKUP_IMAGES, markup_offset};
 use facecompose::trainer::manifest::{Skipped, expand_patterns, read_manifest, read_set};
 
 use super::progress::Bars;
@@ -91,6 +92,7 @@ pub(crate) fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool)
         None => None,
     };
     let mut identities = Vec::new();
+    let mut converted: Vec<(usize, Vec<Sample>)> = Vec::new();
     for id in &loaded.manifest.identities {
         let (samples, k) = read_set(&loaded, &id.set, strict, &bars)?;
         skipped.extend(k);
@@ -100,6 +102,20 @@ pub(crate) fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool)
                 manifest.display(),
                 id.name
             );
+        }
+        // An identity annotated in another markup: the images its markup offset is
+        // measured on once the generic model is trained.
+        if id.set.annotation.is_some_and(|a| a.is_converted()) {
+            let step = samples.len().div_ceil(MARKUP_IMAGES).max(1);
+            let kept: Vec<Sample> = samples
+                .iter()
+                .step_by(step)
+                .map(|s| Sample {
+                    shape: s.shape.clone(),
+                    image: s.image.clone(),
+                })
+                .collect();
+            converted.push((identities.len(), kept));
         }
         identities.push(IdentitySamples {
             name: id.name.clone(),
@@ -115,6 +131,15 @@ pub(crate) fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool)
         &loaded.manifest.options,
         &bars,
     )?;
+    let mut markups = Vec::new();
+    for (k, samples) in &converted {
+        let name = bundle.identities[*k].name.clone();
+        bars.stage(&format!("measuring {name}'s markup"), samples.len() as u64);
+        let (offset, r) = markup_offset(&bundle, &name, samples)
+            .map_err(|why| anyhow::anyhow!("{}: {why}", manifest.display()))?;
+        bundle.identities[*k].markup_offset = Some(offset);
+        markups.push(r);
+    }
     let mut enrolled = Vec::new();
     for e in &loaded.manifest.enrolled {
         use facecompose::trainer::enrol::{Enrol, enrol};
@@ -148,6 +173,7 @@ pub(crate) fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool)
         "reference_frame": {"width": frame.width, "height": frame.height, "pixels": frame.len(), "levels": bundle.levels},
         "generic": report.generic,
         "identities": report.identities,
+        "markup_offsets": markups,
         "enrolled": enrolled.iter().map(|r| json!({"name": r.name, "looked_at": r.looked_at, "usable": r.usable, "used": r.used, "verdicts": r.verdicts})).collect::<Vec<_>>(),
         "seconds": seconds,
         "file_bytes": size,
@@ -169,6 +195,12 @@ pub(crate) fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool)
     );
     for s in &skipped {
         println!("  skipped {}: {}", s.image.display(), s.reason);
+    }
+    for r in &markups {
+        println!(
+            "'{}' annotated in another markup: offset from the generic model's landmarks on {} of {} images, mean {:.3}, largest {:.3} (point {}) inter-ocular distances",
+            r.name, r.used, r.looked_at, r.mean, r.largest, r.largest_point
+        );
     }
     for r in &enrolled {
         println!(
