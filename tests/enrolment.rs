@@ -150,12 +150,12 @@ fn a_new_person_starts_enrolment_again() {
 fn a_converted_markup_is_measured_where_the_definitions_differ() {
     use facecompose::engine::annotation::{fgnet_to_ibug68, read_pts};
     use facecompose::engine::train::Sample;
-    use facecompose::trainer::enrol::{MARKUP_IMAGES, markup_offset};
+    use facecompose::trainer::enrol::{markup_offset, markup_step};
     let data = require_data!();
     let bundle = common::default_bundle();
     let tf = data.join("talking-face");
     // The frames the build measures on: franck's 1000, every tenth.
-    let step = 1000usize.div_ceil(MARKUP_IMAGES);
+    let step = markup_step(1000);
     let samples: Vec<Sample> = (0..1000)
         .step_by(step)
         .map(|i| {

@@ -237,13 +237,19 @@ impl Retargeter {
                     centered_component_into(&scheme, &free, c, &mut mean);
                 }
                 _ => {
+                    // The donor's own component mean, moved by the offsets' component
+                    // (a component is linear in its points).
                     let mut offset = vec![Vec2::ZERO; scheme.n_points];
                     add_markup_offset(&mut offset, tracked_offset, 1.0);
                     add_markup_offset(&mut offset, donor_offset, -1.0);
                     centered_component_into(&scheme, &offset, c, &mut mean);
                     let own = &donor.component(c).mean;
-                    mean = own.iter().zip(&mean).map(|(o, m)| o + m).collect();
-                    mean.extend(own.iter().skip(mean.len()));
+                    if own.len() == mean.len() {
+                        mean.iter_mut().zip(own.iter()).for_each(|(m, o)| *m += o);
+                    } else {
+                        // (Refused below, with its length.)
+                        mean = own.iter().copied().collect();
+                    }
                 }
             }
             if mean.len() != component_values(&scheme, c) || basis.nrows() != mean.len() {

@@ -117,6 +117,12 @@ fn landmark(
 /// (evenly spaced over them).
 pub const MARKUP_IMAGES: usize = 100;
 
+/// Every how many of `n` images the markup offset is measured on: at most
+/// [`MARKUP_IMAGES`] of them, evenly spaced.
+pub fn markup_step(n: usize) -> usize {
+    n.div_ceil(MARKUP_IMAGES).max(1)
+}
+
 /// The fewest images landmarked by the generic model that a markup offset is measured
 /// from.
 pub const MIN_MARKUP_IMAGES: usize = 10;
@@ -150,7 +156,7 @@ pub fn markup_offset(
     let n = bundle.scheme.n_points;
     let mut tracker = Tracker::new(bundle, GENERIC, TrackerOptions::default())?;
     let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
-    let step = samples.len().div_ceil(MARKUP_IMAGES).max(1);
+    let step = markup_step(samples.len());
     let mut sum = vec![glam::DVec2::ZERO; n];
     let (mut looked_at, mut used) = (0, 0);
     for s in samples.iter().step_by(step) {

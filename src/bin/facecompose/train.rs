@@ -9,7 +9,7 @@ use serde_json::json;
 
 use facecompose::engine::model::Bundle;
 use facecompose::engine::train::{IdentitySamples, Progress, Sample, train};
-use facecompose::trainer::enrol::{MARKUP_IMAGES, markup_offset};
+use facecompose::trainer::enrol::{markup_offset, markup_step};
 use facecompose::trainer::manifest::{Skipped, expand_patterns, read_manifest, read_set};
 
 use super::progress::Bars;
@@ -106,15 +106,8 @@ pub(crate) fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool)
         // An identity annotated in another markup: the images its markup offset is
         // measured on once the generic model is trained.
         if id.set.annotation.is_some_and(|a| a.is_converted()) {
-            let step = samples.len().div_ceil(MARKUP_IMAGES).max(1);
-            let kept: Vec<Sample> = samples
-                .iter()
-                .step_by(step)
-                .map(|s| Sample {
-                    shape: s.shape.clone(),
-                    image: s.image.clone(),
-                })
-                .collect();
+            let step = markup_step(samples.len());
+            let kept: Vec<Sample> = samples.iter().step_by(step).cloned().collect();
             converted.push((identities.len(), kept));
         }
         identities.push(IdentitySamples {
