@@ -1010,6 +1010,13 @@ fn candidate(points: &[Vec2], width: f32, o: &RegressionOptions, rng: &mut Rng) 
     }
 }
 
+/// The pieces a level's sums are split into (at most; each at least
+/// `ACCUMULATE_MIN_PIECE` instances): a fixed number, so that a bundle is the same bytes
+/// on any machine, enough for a few cores; each holds its own accumulators (up to 6 MB
+/// at the deepest level with best thresholds).
+const ACCUMULATE_PIECES: usize = 8;
+const ACCUMULATE_MIN_PIECE: usize = 2048;
+
 /// One level of a tree being grown: what choosing its nodes' splits reads.
 struct Level<'a> {
     /// N × P grey levels at the feature points.
@@ -1037,26 +1044,31 @@ impl Level<'_> {
         add: impl Fn(&mut [f32], usize, &[f32], &[f32]) + Sync,
     ) -> Vec<f32> {
         let (k, p) = (self.k, self.p);
-        (0..self.node.len())
+        let n = self.node.len();
+        // Fixed pieces, whatever the threads, added in order: the sums' last bits do not
+        // depend on how the work was shared out.
+        let pieces = ACCUMULATE_PIECES
+            .min(n.div_ceil(ACCUMULATE_MIN_PIECE))
+            .max(1);
+        let partial: Vec<Vec<f32>> = (0..pieces)
             .into_par_iter()
-            .with_min_len(2048)
-            .fold(
-                || vec![0.0f32; width],
-                |mut acc, i| {
+            .map(|j| {
+                let mut acc = vec![0.0f32; width];
+                for i in j * n / pieces..(j + 1) * n / pieces {
                     let nd = self.node[i] as usize - self.first;
                     let r = &self.residual[i * k..(i + 1) * k];
                     let g = &self.grey[i * p..(i + 1) * p];
                     add(&mut acc, nd, r, g);
-                    acc
-                },
-            )
-            .reduce(
-                || vec![0.0f32; width],
-                |mut a, b| {
-                    a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
-                    a
-                },
-            )
+                }
+                acc
+            })
+            .collect();
+        let mut partial = partial.into_iter();
+        let mut total = partial.next().unwrap_or_else(|| vec![0.0f32; width]);
+        for piece in partial {
+            total.iter_mut().zip(&piece).for_each(|(x, y)| *x += y);
+        }
+        total
     }
 
     /// Each node's candidate, with its own threshold, that explains the most residual.
@@ -1332,6 +1344,61 @@ mod tests {
         .splits(Thresholds::Best)[0];
         assert_eq!(best.threshold, -32.0, "{best:?}");
         assert_eq!(purity(best), 1.0);
+    }
+
+    /// A level's sums are the same bits on one thread and on three: the split scores
+    /// compare them, and a near tie must not fall with the threads' timing (a bundle
+    /// built twice is the same bundle).
+    #[test]
+    fn a_level_sums_the_same_on_any_number_of_threads() {
+        let mut rng = Rng(13);
+        let (n, p, k, count) = (20_000usize, 6usize, 9usize, 4usize);
+        let grey: Vec<f32> = (0..n * p).map(|_| rng.unit() * 255.0).collect();
+        // Residuals of mixed magnitudes, whose sums depend on the order of the additions.
+        let residual: Vec<f32> = (0..n * k)
+            .map(|_| (rng.unit() - 0.5) * 10f32.powi(rng.below(5) as i32 - 2))
+            .collect();
+        let node: Vec<u32> = (0..n).map(|_| 3 + rng.below(count) as u32).collect();
+        let cands: Vec<Split> = (0..count * 3)
+            .map(|_| {
+                candidate(
+                    &[Vec2::ZERO, Vec2::X, Vec2::Y, Vec2::ONE],
+                    1.0,
+                    &RegressionOptions::default(),
+                    &mut rng,
+                )
+            })
+            .collect();
+        let level = Level {
+            grey: &grey,
+            residual: &residual,
+            node: &node,
+            first: 3,
+            count,
+            cands: &cands,
+            c: 3,
+            p,
+            k,
+        };
+        let sums = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("pool");
+            pool.install(|| {
+                let sums = level.accumulate(count * k, |acc, nd, r, _| {
+                    add_to(&mut acc[nd * k..(nd + 1) * k], &r[..k - 1]);
+                });
+                let splits = level.splits(Thresholds::Best);
+                (sums.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), splits)
+            })
+        };
+        let (one, splits_one) = sums(1);
+        for threads in [2, 3] {
+            let (many, splits_many) = sums(threads);
+            assert_eq!(one, many, "{threads} threads");
+            assert_eq!(splits_one, splits_many, "{threads} threads");
+        }
     }
 
     /// The vector sum of the leaves is the portable one, bit for bit (`cpu::loops` says
