@@ -344,6 +344,42 @@ fn expected_synthesis(
             out[scheme.points(*f)[k]] = [c[0] + p[0], c[1] + p[1]];
         }
     }
+    // The upper bridge as the tracked face places it: the top in the frame of the eyes'
+    // inner corners, the ridge in the frame of the line from the top to the tip.
+    let frame_of = |origin: [f64; 2], axis: [f64; 2], p: [f64; 2]| {
+        let (d, l2) = (
+            [p[0] - origin[0], p[1] - origin[1]],
+            axis[0] * axis[0] + axis[1] * axis[1],
+        );
+        [
+            (d[0] * axis[0] + d[1] * axis[1]) / l2,
+            (d[1] * axis[0] - d[0] * axis[1]) / l2,
+        ]
+    };
+    let from_frame = |origin: [f64; 2], axis: [f64; 2], c: [f64; 2]| {
+        [
+            origin[0] + c[0] * axis[0] - c[1] * axis[1],
+            origin[1] + c[0] * axis[1] + c[1] * axis[0],
+        ]
+    };
+    let bridge = scheme.bridge.as_ref().unwrap();
+    let (r, l) = bridge.inner_eye_corners;
+    let corners = |s: &[[f64; 2]]| {
+        (
+            [(s[r][0] + s[l][0]) / 2.0, (s[r][1] + s[l][1]) / 2.0],
+            [s[l][0] - s[r][0], s[l][1] - s[r][1]],
+        )
+    };
+    let ((mt, at), (ms, as_)) = (corners(&normalized), corners(&out));
+    out[bridge.top] = from_frame(ms, as_, frame_of(mt, at, normalized[bridge.top]));
+    let line = |s: &[[f64; 2]]| {
+        let (t, e) = (s[bridge.top], s[bridge.tip]);
+        (t, [e[0] - t[0], e[1] - t[1]])
+    };
+    let ((tt, lt), (ts, ls)) = (line(&normalized), line(&out));
+    for &i in &bridge.ridge {
+        out[i] = from_frame(ts, ls, frame_of(tt, lt, normalized[i]));
+    }
     out.iter().flat_map(|p| apply(&q, *p)).collect()
 }
 

@@ -148,6 +148,64 @@ fn a_markup_is_not_geometry() {
     }
 }
 
+/// The upper nose bridge has no texture of its own: a nose donor's bridge top and ridge
+/// are not taken (the composition is the same whatever they are, its nose's center
+/// kept), and they follow the eyes' inner corners where the eye donors move them.
+#[test]
+fn the_bridge_follows_the_eyes() {
+    let mut b = bundle();
+    let bridge = b.scheme.bridge.clone().unwrap();
+    let mut other = b.identity("long-nose").unwrap().clone();
+    other.name = "long-nose-other-bridge".into();
+    // The top higher and the lower ridge point lower by as much (0.1 inter-ocular
+    // distances): the nose's center stays.
+    other.mean_shape[bridge.top].y -= 0.02;
+    other.mean_shape[bridge.ridge[1]].y += 0.02;
+    b.identities.push(other);
+    let franck = b.identity("franck").unwrap().clone();
+    let q = Similarity::new(100.0, 0.1, 200.0, 150.0);
+    let tracked = q.apply_all(&franck.mean_shape);
+    let run = |donors: [&str; 5]| {
+        let donors: Donors = donors.map(|d| (!d.is_empty()).then(|| d.to_string()));
+        let mut r = Retargeter::new(&b, "franck", &donors).unwrap();
+        let mut out = Vec::new();
+        r.retarget(&tracked, true, &mut out);
+        out
+    };
+    let plain = run(["", "", "long-nose", "", ""]);
+    let other = run(["", "", "long-nose-other-bridge", "", ""]);
+    let err = max_distance(&plain, &other);
+    // Not exact: the donor's mean is laid pose-free by a least-squares fit of all its points.
+    assert!(err < 0.05, "the donor's bridge moved the face by {err} px");
+    // The nose's other points are the donor's: its tip moved.
+    assert!(plain[bridge.tip].distance(tracked[bridge.tip]) > 1.0);
+    // Eyes from a donor, the tracked nose: the top keeps its place against the inner
+    // corners, the ridge its fractions of the way to the tip.
+    let out = run(["big-eyes", "big-eyes", "", "", ""]);
+    let (r, l) = bridge.inner_eye_corners;
+    let in_frame = |s: &[glam::Vec2], origin: glam::Vec2, axis: glam::Vec2, i: usize| {
+        let d = s[i] - origin;
+        glam::Vec2::new(d.dot(axis), axis.perp_dot(d)) / axis.length_squared()
+    };
+    let corners = |s: &[glam::Vec2]| ((s[r] + s[l]) / 2.0, s[l] - s[r]);
+    let ((mt, at), (ms, as_)) = (corners(&tracked), corners(&out));
+    let (top_t, top_s) = (
+        in_frame(&tracked, mt, at, bridge.top),
+        in_frame(&out, ms, as_, bridge.top),
+    );
+    assert!(top_t.distance(top_s) < 1e-4, "{top_t} against {top_s}");
+    assert!(
+        out[bridge.top].distance(tracked[bridge.top]) > 0.2,
+        "the eye donor moves the inner corners, and the top with them"
+    );
+    for &i in &bridge.ridge {
+        let line = |s: &[glam::Vec2]| (s[bridge.top], s[bridge.tip] - s[bridge.top]);
+        let ((ot, lt), (os, ls)) = (line(&tracked), line(&out));
+        let (a, c) = (in_frame(&tracked, ot, lt, i), in_frame(&out, os, ls, i));
+        assert!(a.distance(c) < 1e-4, "ridge point {i}: {a} against {c}");
+    }
+}
+
 fn max_distance(a: &[glam::Vec2], b: &[glam::Vec2]) -> f32 {
     a.iter()
         .zip(b)
@@ -353,9 +411,9 @@ fn a_turned_donor_composes_without_skew() {
 const WILD_MIX: [&str; 5] = [
     "big-eyes",
     "einstein",
-    "long-nose",
+    "wide-nose",
     "wide-mouth",
-    "round-face",
+    "long-face",
 ];
 
 fn donors(names: [&str; 5]) -> Donors {
@@ -380,7 +438,12 @@ fn the_plausibility_bound_keeps_compositions_faces() {
     assert_eq!(r.kept(), 1.0);
     // The bound measures in the generic model's markup (franck's offset out).
     let generic = |shape: &[glam::Vec2]| {
-        in_generic_markup(shape, franck.markup_offset.as_deref(), &b.reference)
+        in_generic_markup(
+            shape,
+            &tracked,
+            franck.markup_offset.as_deref(),
+            &b.reference,
+        )
     };
     assert!(p.distance2(&generic(&out)) <= p.limit());
     let wild = donors(WILD_MIX);
@@ -442,9 +505,13 @@ fn strength_exaggerates_within_the_bound() {
         component: [1.0; 5],
     });
     r.retarget(&tracked, false, &mut out);
-    let bound = p.limit().max(p.distance2(&tracked));
+    // The bound measures in the generic model's markup (franck's offset out).
+    let offset = b.identity("franck").unwrap().markup_offset.as_deref();
+    let generic = |shape: &[glam::Vec2]| in_generic_markup(shape, &tracked, offset, &b.reference);
+    let bound = p.limit().max(p.distance2(&generic(&tracked)));
     assert!(r.kept() < 1.0);
-    assert!(p.distance2(&out) <= bound * 1.01);
+    let d2 = p.distance2(&generic(&out));
+    assert!(d2 <= bound * 1.01, "D² {d2}, bound {bound}");
 }
 
 /// The asymmetry that `build` reports: nothing for a symmetric face, whatever its roll

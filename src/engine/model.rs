@@ -83,12 +83,19 @@ impl Identity {
 
 /// `shape` (image pixels, in the markup of an identity whose markup offset is `offset`,
 /// [`Identity::markup_offset`]) in the generic model's markup: less the offset, laid on
-/// the image by the similarity that lays `reference` on `shape`.
-pub fn in_generic_markup(shape: &[Vec2], offset: Option<&[Vec2]>, reference: &[Vec2]) -> Vec<Vec2> {
+/// the image by the similarity that lays `reference` on `tracked` (the tracked shape,
+/// whose frame the retargeter's normalized frame is; `shape` itself, or a shape
+/// synthesized from it).
+pub fn in_generic_markup(
+    shape: &[Vec2],
+    tracked: &[Vec2],
+    offset: Option<&[Vec2]>,
+    reference: &[Vec2],
+) -> Vec<Vec2> {
     let Some(offset) = offset.filter(|o| o.len() == shape.len()) else {
         return shape.to_vec();
     };
-    let q = Similarity::align(reference, shape);
+    let q = Similarity::align(reference, tracked);
     let origin = q.apply(Vec2::ZERO);
     shape
         .iter()

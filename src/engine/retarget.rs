@@ -17,6 +17,12 @@
 //! ([`NeutralEstimate`]), so that the person's identity does not leak into what the
 //! donor receives.
 //!
+//! One departure from eq. 8: the upper nose bridge (the scheme's [`Bridge`]: iBUG 68's
+//! 27–29, on smooth skin between the eyes) is not taken from the nose donor but placed
+//! as the tracked face places it against the synthesized eyes and nose tip. A landmark
+//! there is where its face's eyes put it; moved with another person's nose it only
+//! stretches the skin between the brows.
+//!
 //! Donors and the tracked identity may be annotated in different markups (the default
 //! bundle's `franck` in FGNet's points converted, whose brows lie on the brow's midline
 //! where iBUG 68 puts them on its upper edge): each identity's markup offset from the
@@ -36,7 +42,7 @@ use nalgebra::DMatrix;
 use super::component::centered_component_into;
 use super::model::{Bundle, GENERIC};
 use super::plausibility::Plausibility;
-use super::scheme::{Component, Scheme};
+use super::scheme::{Bridge, Component, Scheme};
 use super::shape::{Similarity, pose_free};
 
 /// A donor's model of one component: its mean (centered) and eigen-shapes.
@@ -169,6 +175,33 @@ pub struct Retargeter {
 fn add_markup_offset(shape: &mut [Vec2], offset: Option<&[Vec2]>, sign: f32) {
     for (p, d) in shape.iter_mut().zip(offset.unwrap_or(&[])) {
         *p += sign * *d;
+    }
+}
+
+/// The upper nose bridge of `synthesized` placed as the tracked face places it: the top
+/// where the tracked top is relative to the eyes' inner corners (taken by the similarity
+/// of the tracked corners onto the synthesized ones), and each ridge point at its tracked
+/// fraction of the way from the top to the tip, and its tracked distance across that
+/// line, in proportion to the synthesized line. These points lie on smooth skin and the
+/// nose donor's are where its face's eyes put them; taken with the nose onto another
+/// person's eyes, a higher top stretches the skin between the brows into a light band
+/// that the donor's face does not have.
+fn place_bridge(bridge: &Bridge, tracked: &[Vec2], synthesized: &mut [Vec2]) {
+    let (r, l) = bridge.inner_eye_corners;
+    let corners = Similarity::align(&[tracked[r], tracked[l]], &[synthesized[r], synthesized[l]]);
+    let top = corners.apply(tracked[bridge.top]);
+    let line = tracked[bridge.tip] - tracked[bridge.top];
+    let length2 = line.length_squared();
+    let new_line = synthesized[bridge.tip] - top;
+    synthesized[bridge.top] = top;
+    if length2 <= f32::MIN_POSITIVE {
+        return;
+    }
+    for &i in &bridge.ridge {
+        let v = tracked[i] - tracked[bridge.top];
+        // v = along · line + across · line⊥
+        let (along, across) = (v.dot(line) / length2, line.perp_dot(v) / length2);
+        synthesized[i] = top + along * new_line + across * new_line.perp();
     }
 }
 
@@ -405,6 +438,9 @@ impl Retargeter {
                 let new = Vec2::new(self.row[fo + 2 * k], self.row[fo + 2 * k + 1]);
                 self.synthesized[i] = center + own.lerp(new, wf);
             }
+        }
+        if let Some(bridge) = &self.scheme.bridge {
+            place_bridge(bridge, &self.normalized, &mut self.synthesized);
         }
         // A mix of far-apart donors may leave the space of faces: back toward the
         // tracked shape until it is within the bound.

@@ -64,6 +64,22 @@ pub struct Scheme {
     /// The point each point becomes when the face is flipped left to right (`None`:
     /// not known for this scheme; training then does not add mirrored images).
     pub mirror: Option<Vec<usize>>,
+    /// The nose bridge's points that the eyes and the nose tip place (`None`: the
+    /// scheme has none; its nose is retargeted as a whole).
+    pub bridge: Option<Bridge>,
+}
+
+/// The upper nose bridge: points on smooth skin, with no texture of their own, that a
+/// face's other features place. The top lies between the eyes' inner corners, the
+/// ridge points on the line from it down to the nose tip.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Bridge {
+    pub top: usize,
+    /// From the top down.
+    pub ridge: Vec<usize>,
+    pub tip: usize,
+    /// The inner corner of the subject's right eye, then of the left eye.
+    pub inner_eye_corners: (usize, usize),
 }
 
 fn range(a: usize, b: usize) -> Vec<usize> {
@@ -114,6 +130,12 @@ impl Scheme {
             ],
             outer_eye_corners: (36, 45),
             mirror: Some(ibug68_mirror()),
+            bridge: Some(Bridge {
+                top: 27,
+                ridge: vec![28, 29],
+                tip: 30,
+                inner_eye_corners: (39, 42),
+            }),
         }
     }
 
@@ -132,6 +154,7 @@ impl Scheme {
             ],
             outer_eye_corners: (21, 13),
             mirror: None,
+            bridge: None,
         }
     }
 

@@ -29,6 +29,8 @@
 //! - `identity`: whose AAM tracks: an identity of the bundle, `generic`, or `auto`.
 //! - `left-eye`, `right-eye`, `nose`, `mouth`, `bare-face`: the donor of each component
 //!   (an identity of the bundle; empty: the tracked person's own). `donor` sets all five.
+//!   The upper nose bridge, smooth skin between the eyes, keeps its tracked place against
+//!   the eyes' inner corners and the nose tip, wherever their donors put them.
 //! - `strength`, and `left-eye-strength` … `bare-face-strength`: blend of tracked (0) and
 //!   synthesized (1) geometry, overall and per component, from −1 (away from the donor)
 //!   to 2 (the difference exaggerated). Whatever the strength, a composition beyond the

@@ -269,8 +269,8 @@ pub fn eval_composition(
                 .and_then(|id| id.markup_offset.as_deref());
             (t.len() == n_points && s.len() == n_points).then(|| {
                 let generic = (
-                    in_generic_markup(&t, offset, &bundle.reference),
-                    in_generic_markup(&s, offset, &bundle.reference),
+                    in_generic_markup(&t, &t, offset, &bundle.reference),
+                    in_generic_markup(&s, &t, offset, &bundle.reference),
                 );
                 (t, s, generic, m.get::<f64>("kept").unwrap_or(1.0))
             })
