@@ -741,6 +741,8 @@ fn eval_composition_measures_the_drawing() {
     assert!(moves(&own).iter().all(|&m| m < 1e-3), "{:?}", moves(&own));
     assert!(f(&own, "retrack_excess").abs() < 0.005);
     assert!((f(&own, "flicker_output") - f(&own, "flicker_input")).abs() < 0.05);
+    // Nothing moved, nothing resampled: the input's detail, exactly.
+    assert_eq!(f(&own, "sharpness"), 1.0);
     let default = eval(&[]);
     eprintln!("default: {default}");
     let m = moves(&default);
@@ -749,6 +751,10 @@ fn eval_composition_measures_the_drawing() {
     assert!(f(&default, "synthesized_beyond") <= f(&default, "tracked_beyond") + 0.01);
     assert!(f(&default, "seam_ring").abs() <= 0.5);
     assert!(f(&default, "flicker_output") <= f(&default, "flicker_input") * 1.1);
+    // The bilinear resampling smooths the moved face's finest detail (0.54 of the
+    // input's Laplacian energy on this clip), not more.
+    let sharpness = f(&default, "sharpness");
+    assert!(sharpness > 0.5 && sharpness < 1.0, "sharpness {sharpness}");
     // `--set` goes through the property API: a bad one is an error naming the choices.
     assert_clean_failure(
         &run(&[

@@ -11,7 +11,9 @@
 //! - how far each component moved toward its donor (inter-ocular distances);
 //! - frame-to-frame flicker over the face, output against input (grey levels);
 //! - seams: the excess of the output's gradient over the input's in a band along the
-//!   anchor ring (the warp's border) and along the face's outline (jaw and brows).
+//!   anchor ring (the warp's border) and along the face's outline (jaw and brows);
+//! - sharpness: the output's fine detail over the inner face against the input's (the
+//!   warp resamples every pixel it moves).
 
 use std::path::Path;
 
@@ -74,6 +76,10 @@ pub struct CompositionReport {
     /// within the bands along the anchor ring and along the face's outline.
     pub seam_ring: f64,
     pub seam_outline: f64,
+    /// The output's Laplacian energy over the inner face (the box of the brows, eyes,
+    /// nose and mouth) against the input's, summed over the tracked frames: 1 where the
+    /// warp keeps the input's fine detail, less where its resampling smooths it.
+    pub sharpness: f64,
 }
 
 /// The 99th percentile of `D²` over the annotated faces (`.pts`) in `dir`.
@@ -159,6 +165,37 @@ fn band_gradients(
         }
     }
     (sa, sb, n)
+}
+
+/// The energy of the 5-point Laplacian of `a` and of `b` over the box of `points`
+/// (within the frame, one pixel in).
+fn laplacian_energy(a: &OwnedImage, b: &OwnedImage, points: &[Vec2]) -> (f64, f64) {
+    let (w, h) = (a.width(), a.height());
+    if w < 3 || h < 3 || points.is_empty() {
+        return (0.0, 0.0);
+    }
+    let (lo, hi) = points.iter().fold((Vec2::MAX, Vec2::MIN), |(lo, hi), p| {
+        (lo.min(*p), hi.max(*p))
+    });
+    let x = |v: f32| (v.max(1.0) as usize).min(w - 2);
+    let y = |v: f32| (v.max(1.0) as usize).min(h - 2);
+    let energy = |img: &OwnedImage| {
+        let d = img.data();
+        let mut e = 0.0f64;
+        for yy in y(lo.y)..=y(hi.y) {
+            for xx in x(lo.x)..=x(hi.x) {
+                let i = yy * w + xx;
+                let l = 4.0 * d[i] as f64
+                    - d[i - 1] as f64
+                    - d[i + 1] as f64
+                    - d[i - w] as f64
+                    - d[i + w] as f64;
+                e += l * l;
+            }
+        }
+        e
+    };
+    (energy(a), energy(b))
 }
 
 /// Mean absolute difference of `a` and `b` over the box of `shape` (clamped).
@@ -251,6 +288,11 @@ pub fn eval_composition(
     let mut ring = (0.0, 0.0, 0usize);
     let mut outline = (0.0, 0.0, 0usize);
     let mut last: Option<(OwnedImage, OwnedImage)> = None;
+    let mut detail = (0.0f64, 0.0f64);
+    let inner: Vec<usize> = Component::FEATURES
+        .iter()
+        .flat_map(|&c| bundle.scheme.points(c).iter().copied())
+        .collect();
     let mut failure = None;
     let outline_points: Vec<usize> = (0..17).chain((17..27).rev()).collect();
     let frames = for_each_pair(video, "GRAY8", &props, |_, a, b| {
@@ -344,6 +386,10 @@ pub fn eval_composition(
             &mut outline,
             band_gradients(&input.view(), &output.view(), &outline_shape, true),
         );
+        let inner_points: Vec<Vec2> = inner.iter().map(|&i| tracked[i]).collect();
+        let (di, dout) = laplacian_energy(&input, &output, &inner_points);
+        detail.0 += di;
+        detail.1 += dout;
         last = Some((input, output));
         true
     })?;
@@ -391,5 +437,10 @@ pub fn eval_composition(
         flicker_output: mean(&flicker_out),
         seam_ring: excess(ring),
         seam_outline: excess(outline),
+        sharpness: if detail.0 > 0.0 {
+            detail.1 / detail.0
+        } else {
+            1.0
+        },
     })
 }

@@ -473,6 +473,10 @@ pub(crate) fn run(what: Eval) -> Result<()> {
                 "  flicker over the face: input {:.2}, output {:.2} grey levels; seams (gradient excess): ring {:+.2}, face outline {:+.2}",
                 r.flicker_input, r.flicker_output, r.seam_ring, r.seam_outline
             );
+            println!(
+                "  sharpness over the inner face (output's Laplacian energy against the input's): {:.3}",
+                r.sharpness
+            );
             Ok(())
         }
         Eval::Shape {
