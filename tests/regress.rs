@@ -9,10 +9,11 @@ use facecompose::engine::regress::{ACQUIRE_STARTS, RegressionWorkspace};
 use facecompose::trainer::eval::normalized_error;
 use facecompose::trainer::manifest::read_sample;
 
-/// On faces68/test (every 5th image), the regressed shape from the detector's box is far
-/// nearer the landmarks than the mean shape laid on the box, and near enough for a fit;
-/// an acquisition's starts (the boxes near it, then the box laid on their estimate) are
-/// nearer still, with no more failures.
+/// On faces68/test, the regressed shape from the detector's box is far nearer the
+/// landmarks than the mean shape laid on the box, and near enough for a fit; an
+/// acquisition's starts (the boxes near it, then the box laid on their estimate) are
+/// nearer still, with no more failures. (Every image: on a fifth of them, one face at
+/// the failure threshold, 0.0998 from the box alone and 0.137 acquired, decided it.)
 #[test]
 fn regressed_shapes_start_near_the_face() {
     let data = require_data!();
@@ -32,7 +33,7 @@ fn regressed_shapes_start_near_the_face() {
         .collect();
     dir.sort();
     let (mut from_box, mut regressed, mut acquired) = (Vec::new(), Vec::new(), Vec::new());
-    for path in dir.iter().step_by(5) {
+    for path in &dir {
         let s = read_sample(&bundle.scheme, path, None, None).unwrap();
         let pyramid = Pyramid::new(s.image.to_gray(), 6);
         let views: Vec<_> = pyramid.octaves.iter().map(|o| o.view()).collect();
@@ -63,7 +64,7 @@ fn regressed_shapes_start_near_the_face() {
         "{n} faces: NME median from the box {b:.4}, regressed {r:.4} ({failures} over 0.10), \
          acquired {a:.4} ({acquired_failures} over 0.10)"
     );
-    assert!(n >= 100, "{n} faces detected");
+    assert!(n >= 500, "{n} faces detected");
     assert!(
         r < 0.045 && r < 0.4 * b,
         "regressed median {r:.4}, box {b:.4}"
