@@ -193,11 +193,7 @@ fn a_converted_markup_is_measured_where_the_definitions_differ() {
         .markup_offset
         .as_ref()
         .expect("the default bundle's franck has a markup offset");
-    let differ = stored
-        .iter()
-        .zip(&offset)
-        .map(|(a, b)| a.distance(*b))
-        .fold(0.0f32, f32::max);
+    let differ = common::max_distance(stored, &offset);
     assert!(
         differ < 1e-4,
         "the bundle's offset is {differ} from what its build measures: rebuild it"

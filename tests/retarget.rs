@@ -7,6 +7,8 @@ use facecompose::engine::retarget::{Donors, Retargeter};
 use facecompose::engine::scheme::Component;
 use facecompose::engine::shape::{Similarity, pose_free};
 
+use common::max_distance;
+
 fn bundle() -> Bundle {
     Bundle::from_bytes(include_bytes!("../models/default.fcb")).unwrap()
 }
@@ -20,20 +22,12 @@ fn no_donor_leaves_the_shape_alone() {
     let mut r = Retargeter::new(&b, "franck", &Donors::default()).unwrap();
     let mut out = Vec::new();
     r.retarget(&tracked, true, &mut out);
-    let err = tracked
-        .iter()
-        .zip(&out)
-        .map(|(a, b)| a.distance(*b))
-        .fold(0.0f32, f32::max);
+    let err = max_distance(&tracked, &out);
     assert!(err < 1e-3, "max {err}");
     let donors: Donors = Component::ALL.map(|_| Some("franck".to_string()));
     let mut r = Retargeter::new(&b, "franck", &donors).unwrap();
     r.retarget(&tracked, true, &mut out);
-    let err = tracked
-        .iter()
-        .zip(&out)
-        .map(|(a, b)| a.distance(*b))
-        .fold(0.0f32, f32::max);
+    let err = max_distance(&tracked, &out);
     assert!(
         err < 1e-3,
         "the tracked identity as its own donor keeps the shape: {err} px"
@@ -65,22 +59,14 @@ fn a_neutral_face_takes_the_donors_mean_shape() {
         *p += *d;
     }
     let e = Similarity::align(&mean, &out).apply_all(&mean);
-    let err = e
-        .iter()
-        .zip(&out)
-        .map(|(a, b)| a.distance(*b))
-        .fold(0.0f32, f32::max);
+    let err = max_distance(&e, &out);
     // Not exact: a component's mean is the mean of its centered points, which is not
     // the centered mean shape's component when the similarity varies across photos.
     assert!(
         err < 0.25,
         "largest distance to the donor's mean {err} px on a 100 px face"
     );
-    let moved = tracked
-        .iter()
-        .zip(&out)
-        .map(|(a, b)| a.distance(*b))
-        .fold(0.0f32, f32::max);
+    let moved = max_distance(&tracked, &out);
     assert!(
         moved > 2.0,
         "the donor's geometry differs visibly: {moved} px"
@@ -204,13 +190,6 @@ fn the_bridge_follows_the_eyes() {
         let (a, c) = (in_frame(&tracked, ot, lt, i), in_frame(&out, os, ls, i));
         assert!(a.distance(c) < 1e-4, "ridge point {i}: {a} against {c}");
     }
-}
-
-fn max_distance(a: &[glam::Vec2], b: &[glam::Vec2]) -> f32 {
-    a.iter()
-        .zip(b)
-        .map(|(p, q)| p.distance(*q))
-        .fold(0.0, f32::max)
 }
 
 /// Tracked by the generic model, a person's own geometry must not reach the donor: after
@@ -416,6 +395,17 @@ const WILD_MIX: [&str; 5] = [
     "long-face",
 ];
 
+/// `shape`, composed for a face `tracked` by `franck`, in the generic model's markup
+/// (his offset out), where the plausibility bound measures.
+fn in_generic_markup_of_franck(
+    b: &Bundle,
+    tracked: &[glam::Vec2],
+    shape: &[glam::Vec2],
+) -> Vec<glam::Vec2> {
+    let offset = b.identity("franck").unwrap().markup_offset.as_deref();
+    in_generic_markup(shape, tracked, offset, &b.reference)
+}
+
 fn donors(names: [&str; 5]) -> Donors {
     names.map(|d| Some(d.to_string()))
 }
@@ -437,14 +427,7 @@ fn the_plausibility_bound_keeps_compositions_faces() {
     r.retarget(&tracked, false, &mut out);
     assert_eq!(r.kept(), 1.0);
     // The bound measures in the generic model's markup (franck's offset out).
-    let generic = |shape: &[glam::Vec2]| {
-        in_generic_markup(
-            shape,
-            &tracked,
-            franck.markup_offset.as_deref(),
-            &b.reference,
-        )
-    };
+    let generic = |shape: &[glam::Vec2]| in_generic_markup_of_franck(&b, &tracked, shape);
     assert!(p.distance2(&generic(&out)) <= p.limit());
     let wild = donors(WILD_MIX);
     let mut r = Retargeter::new(&b, "franck", &wild).unwrap();
@@ -506,8 +489,7 @@ fn strength_exaggerates_within_the_bound() {
     });
     r.retarget(&tracked, false, &mut out);
     // The bound measures in the generic model's markup (franck's offset out).
-    let offset = b.identity("franck").unwrap().markup_offset.as_deref();
-    let generic = |shape: &[glam::Vec2]| in_generic_markup(shape, &tracked, offset, &b.reference);
+    let generic = |shape: &[glam::Vec2]| in_generic_markup_of_franck(&b, &tracked, shape);
     let bound = p.limit().max(p.distance2(&generic(&tracked)));
     assert!(r.kept() < 1.0);
     let d2 = p.distance2(&generic(&out));

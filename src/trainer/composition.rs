@@ -174,16 +174,16 @@ fn laplacian_energy(a: &OwnedImage, b: &OwnedImage, points: &[Vec2]) -> (f64, f6
     if w < 3 || h < 3 || points.is_empty() {
         return (0.0, 0.0);
     }
-    let (lo, hi) = points.iter().fold((Vec2::MAX, Vec2::MIN), |(lo, hi), p| {
-        (lo.min(*p), hi.max(*p))
-    });
+    let face = FaceBox::of_points(points);
     let x = |v: f32| (v.max(1.0) as usize).min(w - 2);
     let y = |v: f32| (v.max(1.0) as usize).min(h - 2);
+    let (x0, x1) = (x(face.x), x(face.x + face.width));
+    let (y0, y1) = (y(face.y), y(face.y + face.height));
     let energy = |img: &OwnedImage| {
         let d = img.data();
         let mut e = 0.0f64;
-        for yy in y(lo.y)..=y(hi.y) {
-            for xx in x(lo.x)..=x(hi.x) {
+        for yy in y0..=y1 {
+            for xx in x0..=x1 {
                 let i = yy * w + xx;
                 let l = 4.0 * d[i] as f64
                     - d[i - 1] as f64

@@ -9,6 +9,14 @@ use facecompose::engine::model::Bundle;
 use facecompose::engine::train::Sample;
 use glam::Vec2;
 
+/// The largest distance between corresponding points of `a` and `b`.
+pub fn max_distance(a: &[Vec2], b: &[Vec2]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| p.distance(*q))
+        .fold(0.0, f32::max)
+}
+
 /// `$FACECOMPOSE_DATA`, else `../shared/data` beside the crate, if it exists.
 pub fn data_dir() -> Option<PathBuf> {
     let dir = std::env::var_os("FACECOMPOSE_DATA")
