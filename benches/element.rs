@@ -25,7 +25,7 @@ fn faces_of(b: &gst::BufferRef) -> usize {
 }
 
 /// Times `frames` (in ping-pong order, so that the motion stays continuous) through a
-/// facecompose with `identity`, counting only frames whose output and the one before
+/// facecompose with `properties` (name and value, as gst-launch-1.0 takes them), counting only frames whose output and the one before
 /// have `faces` tracked faces; after a lost face, frames are pushed untimed until it is
 /// found again.
 fn bench_frames(
@@ -33,14 +33,14 @@ fn bench_frames(
     name: &str,
     caps: &gst::Caps,
     frames: &[gst::Buffer],
-    identity: &str,
-    threads: u32,
+    properties: &[(&str, &str)],
     faces: usize,
 ) {
     let mut harness = Harness::new("facecompose");
     let element = harness.element().expect("element");
-    element.set_property("identity", identity);
-    element.set_property("threads", threads);
+    for (name, value) in properties {
+        element.set_property_from_str(name, value);
+    }
     harness.play();
     harness.set_src_caps(caps.clone());
     // Each frame pushed gets the next frame time, as in a stream (the ping-pong order
@@ -128,11 +128,17 @@ fn bench(c: &mut Criterion) {
             );
             for identity in ["franck", "generic"] {
                 let name = format!("{w}x{h} {format} {identity}");
-                bench_frames(&mut group, &name, &caps, &frames, identity, 1, 1);
+                let one = [("identity", identity), ("threads", "1")];
+                bench_frames(&mut group, &name, &caps, &frames, &one, 1);
                 if w == 1920 {
                     // The same with the helper thread: its gain, or its cost.
-                    let name = format!("{name} threads=2");
-                    bench_frames(&mut group, &name, &caps, &frames, identity, 2, 1);
+                    let two = [("identity", identity), ("threads", "2")];
+                    let name_two = format!("{name} threads=2");
+                    bench_frames(&mut group, &name_two, &caps, &frames, &two, 1);
+                    // The same with bilinear samples: what the sharp resampling costs.
+                    let bilinear = [one[0], one[1], ("resampling", "bilinear")];
+                    let name_bilinear = format!("{name} resampling=bilinear");
+                    bench_frames(&mut group, &name_bilinear, &caps, &frames, &bilinear, 1);
                 }
             }
         }
@@ -140,7 +146,8 @@ fn bench(c: &mut Criterion) {
     for n in [1, 2, 4] {
         let (caps, frames) = common::capture(&common::faces_grid(&data, n), 0, 100);
         let name = format!("640x480 I420 {n} faces");
-        bench_frames(&mut group, &name, &caps, &frames, "auto", 1, n);
+        let auto = [("identity", "auto"), ("threads", "1")];
+        bench_frames(&mut group, &name, &caps, &frames, &auto, n);
     }
     group.finish();
 }

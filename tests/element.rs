@@ -1316,6 +1316,8 @@ fn every_writable_property_reads_back() {
             .to_value()
         } else if name == "overlay" {
             facecompose::facecompose::Overlay::Mesh.to_value()
+        } else if name == "resampling" {
+            facecompose::facecompose::Resampling::Bilinear.to_value()
         } else {
             panic!("no test value for property {name}");
         };

@@ -16,8 +16,8 @@ use glam::Vec2;
 use super::displacement::{Lattice, anchor_ring};
 use super::mesh::{Mesh, MeshError, signed_area2};
 use super::shape::Similarity;
-use super::warp::Plane;
-use super::warp::region::{RegionWarp, STILL};
+use super::warp::region::{RegionWarp, STILL, WarpOptions};
+use super::warp::{Plane, Resampling};
 
 /// Anchor points in the ring around the face.
 pub const RING_POINTS: usize = 20;
@@ -44,8 +44,9 @@ pub struct Compositor {
     pull: Vec<f32>,
     /// The warp's buffers.
     warp: RegionWarp,
-    /// Whether a warp's rows are shared with the helper thread.
-    parallel: bool,
+    /// Whether a warp's rows are shared with the helper thread, and how it samples
+    /// between pixels.
+    options: WarpOptions,
 }
 
 impl Compositor {
@@ -68,14 +69,19 @@ impl Compositor {
             target: Vec::with_capacity(all.len()),
             pull: Vec::with_capacity(all.len()),
             warp: RegionWarp::default(),
-            parallel: false,
+            options: WarpOptions::default(),
         })
     }
 
     /// Whether a warp's lower rows go to the helper thread while the caller does the
     /// upper ones (the same bytes either way).
     pub fn set_parallel(&mut self, parallel: bool) {
-        self.parallel = parallel;
+        self.options.parallel = parallel;
+    }
+
+    /// How the warp samples between pixels.
+    pub fn set_resampling(&mut self, resampling: Resampling) {
+        self.options.resampling = resampling;
     }
 
     /// The render mesh (face points, then the ring's, then the lattice's).
@@ -227,7 +233,7 @@ impl Compositor {
         let mut warp = std::mem::take(&mut self.warp);
         let moving = |w, h| self.moving_region(w, h);
         let (triangles, source, target) = (&self.mesh.triangles, &self.source, &self.target);
-        warp.warp(triangles, source, target, moving, planes, self.parallel);
+        warp.warp(triangles, source, target, moving, planes, self.options);
         self.warp = warp;
     }
 

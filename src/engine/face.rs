@@ -19,7 +19,7 @@ use super::model::{Bundle, TrackedIdentity, quoted};
 use super::retarget::{Donors, Retargeter, Strength};
 use super::scheme::Component;
 use super::track::{Smoothing, TrackState, Tracker, TrackerOptions};
-use super::warp::Plane;
+use super::warp::{Plane, Resampling};
 
 /// What a face track is made for: the tracked identity and the donors.
 #[derive(Clone, Debug, PartialEq)]
@@ -46,6 +46,8 @@ pub struct FaceTuning {
     /// Whether the helper thread takes half of the warp and of the pyramid's reductions
     /// (`super::parallel`).
     pub parallel: bool,
+    /// How the composition's warp samples between pixels.
+    pub resampling: Resampling,
 }
 
 impl FaceTuning {
@@ -152,6 +154,7 @@ impl FaceTrack {
         let mut compositor = Compositor::new(&bundle.reference)
             .map_err(|e| format!("the bundle's reference shape cannot be meshed: {e}"))?;
         compositor.set_parallel(tuning.parallel);
+        compositor.set_resampling(tuning.resampling);
         let n = bundle.scheme.n_points;
         Ok(FaceTrack {
             bundle,
@@ -239,6 +242,7 @@ impl FaceTrack {
                 r.set_strength(tuning.strength());
             }
             self.compositor.set_parallel(tuning.parallel);
+            self.compositor.set_resampling(tuning.resampling);
             self.tuning = *tuning;
         }
         let wants = self.tuning.enrol && TrackedIdentity::parse(&self.names.identity).is_auto();

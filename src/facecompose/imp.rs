@@ -13,9 +13,9 @@ use gst_base::subclass::prelude::*;
 use gst_video::prelude::*;
 use gst_video::subclass::prelude::*;
 
-use super::Overlay;
 use super::detection::DetectionWorker;
 use super::planes::{self, Luma, PlaneLayout};
+use super::{Overlay, Resampling};
 use crate::engine::compose;
 use crate::engine::detect::FaceBox;
 use crate::engine::enrolment::{ENROL_BY_DEFAULT, EnrolmentEvent, Phase};
@@ -123,6 +123,7 @@ impl Default for Settings {
                     smoothing: DEFAULT_SMOOTHING,
                     enrol: ENROL_BY_DEFAULT,
                     parallel: false,
+                    resampling: Resampling::default().into(),
                 },
                 threads: DEFAULT_THREADS,
                 overlay: Overlay::None,
@@ -283,6 +284,11 @@ impl ObjectImpl for FaceCompose {
                 glib::ParamSpecEnum::builder_with_default("overlay", Overlay::None)
                     .nick("Overlay")
                     .blurb("What to draw over the output, for tuning")
+                    .mutable_playing()
+                    .build(),
+                glib::ParamSpecEnum::builder_with_default("resampling", Resampling::default())
+                    .nick("Resampling")
+                    .blurb("How the warp samples the frame between its pixels: sharp keeps the face's fine detail (subsampled chroma planes bilinear), bilinear softens it and costs less")
                     .mutable_playing()
                     .build(),
                 glib::ParamSpecBoolean::builder("post-messages")
@@ -461,6 +467,10 @@ impl ObjectImpl for FaceCompose {
                     match name {
                         "strength" => t.face.strength = value.get().unwrap_or(DEFAULT_STRENGTH),
                         "overlay" => t.overlay = value.get().unwrap_or_default(),
+                        "resampling" => {
+                            let r: Resampling = value.get().unwrap_or_default();
+                            t.face.resampling = r.into();
+                        }
                         "post-messages" => t.post_messages = value.get().unwrap_or(false),
                         "detection-interval" => {
                             t.detection_interval_ms =
@@ -510,6 +520,7 @@ impl ObjectImpl for FaceCompose {
             "identity" => s.names.face.identity.to_value(),
             "strength" => s.tuning.face.strength.to_value(),
             "overlay" => s.tuning.overlay.to_value(),
+            "resampling" => Resampling::from(s.tuning.face.resampling).to_value(),
             "post-messages" => s.tuning.post_messages.to_value(),
             "detection-interval" => s.tuning.detection_interval_ms.to_value(),
             "redetection-interval" => s.tuning.redetection_interval_ms.to_value(),

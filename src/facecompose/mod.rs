@@ -129,8 +129,43 @@ pub enum Overlay {
     Mesh = 3,
 }
 
+/// How the `resampling` property has the warp sample between pixels.
+#[derive(Debug, Eq, PartialEq, Ord, PartialOrd, Hash, Clone, Copy, glib::Enum, Default)]
+#[repr(u32)]
+#[enum_type(name = "GstFaceComposeResampling")]
+pub enum Resampling {
+    #[default]
+    #[enum_value(
+        name = "Shifted linear: the warped face keeps the frame's fine detail",
+        nick = "sharp"
+    )]
+    Sharp = 0,
+    #[enum_value(name = "Bilinear: softer between pixels, cheaper", nick = "bilinear")]
+    Bilinear = 1,
+}
+
+impl From<Resampling> for crate::engine::warp::Resampling {
+    fn from(r: Resampling) -> Self {
+        match r {
+            Resampling::Sharp => Self::Sharp,
+            Resampling::Bilinear => Self::Bilinear,
+        }
+    }
+}
+
+impl From<crate::engine::warp::Resampling> for Resampling {
+    fn from(r: crate::engine::warp::Resampling) -> Self {
+        use crate::engine::warp::Resampling as Engine;
+        match r {
+            Engine::Sharp => Self::Sharp,
+            Engine::Bilinear => Self::Bilinear,
+        }
+    }
+}
+
 pub fn register(plugin: &gst::Plugin) -> Result<(), glib::BoolError> {
     Overlay::static_type().mark_as_plugin_api(gst::PluginAPIFlags::empty());
+    Resampling::static_type().mark_as_plugin_api(gst::PluginAPIFlags::empty());
     gst::Element::register(
         Some(plugin),
         "facecompose",

@@ -183,6 +183,7 @@ pub fn face_tuning() -> facecompose::engine::face::FaceTuning {
         smoothing: 3.0,
         enrol: false,
         parallel: true,
+        resampling: Default::default(),
     }
 }
 

@@ -10,10 +10,12 @@
 //! - `region`: a frame region warped onto itself in place (the composition), in row
 //!   spans whose fixed-point bilinear samples are `bilinear`'s, portable and AVX2 with
 //!   the same bytes, optionally on two threads; onto [`Plane`]s of any layout and
-//!   subsampling.
+//!   subsampling. Sampled sharp ([`Resampling`]), the region is first filtered by
+//!   `prefilter`.
 
 pub(crate) mod bilinear;
 pub mod frame;
+pub(crate) mod prefilter;
 pub(crate) mod region;
 pub(crate) mod sampling;
 
@@ -21,6 +23,19 @@ use glam::Vec2;
 
 use super::image::{ImageView, ImageViewMut};
 use super::mesh::{Mesh, signed_area2};
+
+/// How the composition's warp samples the frame between its pixels.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Resampling {
+    /// Shifted linear interpolation (`prefilter`): the warped face keeps the frame's
+    /// fine detail. Planes subsampled in either direction (a YUV format's chroma),
+    /// whose softening does not show, are sampled bilinearly.
+    #[default]
+    Sharp,
+    /// Bilinear samples of the frame's pixels: softer where a sample falls between
+    /// pixels, and cheaper.
+    Bilinear,
+}
 
 /// One plane of a frame, borrowed mutably: `channels` samples at byte offsets
 /// `offsets[..channels]` inside each pixel, pixels `pixel_stride` bytes apart, rows

@@ -1,7 +1,8 @@
 //! A frame region warped onto itself between two shapes of one mesh, in place: the
 //! composition's warp (paper Sec. III-C). Each plane's region is copied once (the
-//! source), and every triangle that moves is drawn in row spans of fixed-point bilinear
-//! samples ([`super::bilinear`]). On one thread this goes a band of rows at a time: the
+//! source; [`Resampling::Sharp`], filtered into coefficients by [`super::prefilter`]),
+//! and every triangle that moves is drawn in row spans of fixed-point bilinear samples
+//! ([`super::bilinear`]). On one thread this goes a band of rows at a time: the
 //! rows a band may read copied, then the band drawn, while both are in the cache (a
 //! sample lies no further above or below its pixel than a moving corner does). With
 //! `parallel`, every row is copied first, and the lower half of the rows is copied and
@@ -9,11 +10,12 @@
 
 use glam::Vec2;
 
-use super::Plane;
 use super::bilinear::{
     GATHER, PADDING, PORTABLE, ROWS, Region, Span, blend, blend_span_with, gathers_fast, pair_rows,
     vector_loop, vector_usable,
 };
+use super::prefilter::{Rows, SHIFT, Source};
+use super::{Plane, Resampling};
 use crate::engine::mesh::signed_area2;
 use crate::engine::parallel;
 
@@ -30,6 +32,15 @@ pub struct RegionWarp {
     moving: Vec<[u32; 3]>,
     /// The region copies a warp reads, one per plane warped together.
     scratch: [Vec<u8>; 2],
+    /// The copies' filter rows, one per plane and half of the rows.
+    filters: [[Rows; 2]; 2],
+}
+
+/// How a region warp goes: on one thread or two (the same bytes), and how it samples.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct WarpOptions {
+    pub parallel: bool,
+    pub resampling: Resampling,
 }
 
 /// Bytes of a region copy's rows that one step of a warp on one thread copies and then
@@ -39,7 +50,7 @@ const BAND_BYTES: usize = 96 << 10;
 impl RegionWarp {
     /// Warps `planes` (one or two, of one geometry, each valid) in place from `source`
     /// to `target` (frame pixels, corners of `triangles`): every pixel inside a
-    /// triangle that moves takes the bilinear sample at its point in the source
+    /// triangle that moves takes the sample (`resampling`) at its point in the source
     /// triangle. `moving(frame width, frame height)` is the frame box (exclusive ends)
     /// that those triangles read and write.
     pub fn warp(
@@ -49,7 +60,10 @@ impl RegionWarp {
         target: &[Vec2],
         moving: impl Fn(usize, usize) -> (usize, usize, usize, usize),
         planes: &mut [&mut Plane],
-        parallel: bool,
+        WarpOptions {
+            parallel,
+            resampling,
+        }: WarpOptions,
     ) {
         let Some(plane) = planes.first() else {
             return;
@@ -75,6 +89,7 @@ impl RegionWarp {
             plane_target,
             moving,
             scratch,
+            filters,
         } = self;
         plane_source.clear();
         plane_source.extend(source.iter().map(|&p| plane.to_plane(p) - origin));
@@ -107,6 +122,13 @@ impl RegionWarp {
         if moving.is_empty() {
             return;
         }
+        // Sharp: the copies hold coefficients, sampled at the shift (see `prefilter`).
+        let filtered = resampling == Resampling::Sharp && plane.log2_sub == (0, 0);
+        if filtered {
+            plane_source
+                .iter_mut()
+                .for_each(|p| *p += Vec2::splat(SHIFT));
+        }
         let channels = plane.channels;
         // The sources: a copy of each plane's region, with its last column and row
         // repeated once (the bilinear neighbours of the edge pixels), and the sampler's
@@ -116,6 +138,7 @@ impl RegionWarp {
         let paired = ps == 1 && channels == 1 && gathers_fast();
         let layout = CopyLayout {
             paired,
+            filtered,
             row: if paired { 2 * (bw + 1) } else { (bw + 1) * ps },
             rows: if paired { bh } else { bh + 1 },
             x0: px0,
@@ -126,6 +149,14 @@ impl RegionWarp {
         };
         let (row, rows) = (layout.row, layout.rows);
         let n = planes.len();
+        if filtered {
+            // Both halves' filters grown now, not on the first frame whose face is large
+            // enough to split.
+            let halves = if parallel { 2 } else { 1 };
+            for rows in filters[..halves].iter_mut().flat_map(|f| &mut f[..n]) {
+                rows.reserve((bw + 1) * ps);
+            }
+        }
         for scratch in &mut scratch[..n] {
             // (Of the same length as on the last frame, no byte is written here; grown,
             // with room for the face to come nearer.)
@@ -157,10 +188,11 @@ impl RegionWarp {
                 (*u, *l) = scratch[..rows * row].split_at_mut(split * row);
             }
             let shared = &*planes;
+            let [upper_filters, lower_filters] = filters;
             parallel::join(
                 true,
-                || layout.copy(shared, &mut upper[..n], 0),
-                || layout.copy(shared, &mut lower[..n], split),
+                || layout.copy(shared, &mut upper[..n], 0, upper_filters),
+                || layout.copy(shared, &mut lower[..n], split, lower_filters),
             );
             let mut upper: [&mut [u8]; 2] = [&mut [], &mut []];
             let mut lower: [&mut [u8]; 2] = [&mut [], &mut []];
@@ -196,7 +228,7 @@ impl RegionWarp {
                 for (d, scratch) in dst.iter_mut().zip(&mut scratch[..n]) {
                     *d = &mut scratch[copied * row..need * row];
                 }
-                layout.copy(planes, &mut dst[..n], copied);
+                layout.copy(planes, &mut dst[..n], copied, &mut filters[0]);
                 copied = need;
             }
             let mut outs: [&mut [u8]; 2] = [&mut [], &mut []];
@@ -220,12 +252,13 @@ fn corners(points: &[Vec2], tri: &[u32; 3]) -> Option<[Vec2; 3]> {
 }
 
 /// How a warp copies a plane's region (see [`RegionWarp::warp`]): `rows` rows of `row`
-/// bytes, copy row `k` from the region's row `k` of `width` pixels of `pixel_stride`
-/// bytes from frame column `x0` and row `y0` (clamped to row `y1 − 1`), its last pixel
-/// repeated; `paired`, interleaved with the region's row `k + 1`. The region has rows
-/// `y0..y1`.
+/// bytes, copy row `k` the region's row `k` of `width` pixels of `pixel_stride` bytes
+/// from frame column `x0` and row `y0` (clamped to row `y1 − 1`) and one pixel more
+/// (its last pixel repeated; `filtered`, their coefficients, see [`super::prefilter`]);
+/// `paired`, interleaved with the region's row `k + 1`. The region has rows `y0..y1`.
 struct CopyLayout {
     paired: bool,
+    filtered: bool,
     row: usize,
     rows: usize,
     x0: usize,
@@ -249,23 +282,52 @@ impl CopyLayout {
     }
 
     /// Copy rows `first..` into `dst` (one per plane, each holding whole rows from row
-    /// `first` on).
-    fn copy(&self, planes: &[&mut Plane], dst: &mut [&mut [u8]], first: usize) {
+    /// `first` on), `filtered` through `filters` (one per plane). Reads the planes' rows
+    /// from `y0 + first` down (and columns from `x0` right; filtered, three more of each
+    /// than it writes).
+    fn copy(
+        &self,
+        planes: &[&mut Plane],
+        dst: &mut [&mut [u8]],
+        first: usize,
+        filters: &mut [Rows],
+    ) {
         let (bw, ps) = (self.width, self.pixel_stride);
-        for (plane, dst) in planes.iter().zip(dst.iter_mut()) {
-            let at = |k: usize| {
-                let s = (self.y0 + first + k).min(self.y1 - 1) * plane.stride + self.x0 * ps;
-                &plane.data[s..s + bw * ps]
+        let pixels = bw + 1;
+        for ((plane, dst), rows) in planes.iter().zip(dst.iter_mut()).zip(filters.iter_mut()) {
+            if !self.filtered {
+                let at = |k: usize| {
+                    let s = (self.y0 + first + k).min(self.y1 - 1) * plane.stride + self.x0 * ps;
+                    &plane.data[s..s + bw * ps]
+                };
+                for (k, d) in dst.chunks_exact_mut(self.row).enumerate() {
+                    if self.paired {
+                        pair_rows(at(k), at(k + 1), d);
+                        continue;
+                    }
+                    let (pixels, last) = d.split_at_mut(bw * ps);
+                    let source = at(k);
+                    pixels.copy_from_slice(source);
+                    last.copy_from_slice(&source[(bw - 1) * ps..]);
+                }
+                continue;
+            }
+            let source = Source {
+                data: plane.data,
+                width: plane.width,
+                height: plane.height,
+                stride: plane.stride,
+                pixel_stride: ps,
             };
+            rows.start(&source, pixels);
+            let at = |k: usize| (self.y0 + first + k).min(self.y1 - 1);
             for (k, d) in dst.chunks_exact_mut(self.row).enumerate() {
                 if self.paired {
-                    pair_rows(at(k), at(k + 1), d);
-                    continue;
+                    let (upper, lower) = rows.pair(&source, self.x0, at(k), at(k + 1));
+                    pair_rows(upper, lower, d);
+                } else {
+                    rows.filtered(&source, self.x0, at(k), &mut d[..pixels * ps]);
                 }
-                let (pixels, last) = d.split_at_mut(bw * ps);
-                let source = at(k);
-                pixels.copy_from_slice(source);
-                last.copy_from_slice(&source[(bw - 1) * ps..]);
             }
         }
     }
@@ -622,13 +684,16 @@ mod tests {
         let target = inner_moved(&source, 4, |i, j| {
             Vec2::new(3.3 * i as f32 - 5.0, 2.7 * j as f32 - 4.1)
         });
-        for (ps, channels) in [(1usize, 1usize), (4, 3), (4, 4), (3, 3), (2, 2)] {
+        let layouts = [(1usize, 1usize), (4, 3), (4, 4), (3, 3), (2, 2)];
+        for ((ps, channels), filtered) in layouts.into_iter().flat_map(|l| [(l, false), (l, true)])
+        {
             let frame: Vec<u8> = (0..w * h * ps).map(|i| (i * 37 % 253) as u8).collect();
             let mut plane_data = frame.clone();
             let plane = packed(&mut plane_data, (w, h), ps, channels);
             let paired = ps == 1 && gathers_fast();
             let layout = CopyLayout {
                 paired,
+                filtered,
                 row: if paired { 2 * (w + 1) } else { (w + 1) * ps },
                 rows: if paired { h } else { h + 1 },
                 x0: 0,
@@ -642,6 +707,7 @@ mod tests {
                 &[&mut { plane }],
                 &mut [&mut copy[..layout.rows * layout.row]],
                 0,
+                &mut [Rows::default()],
             );
             let regions = [layout.region(&copy)];
             let job = Job {
@@ -703,7 +769,11 @@ mod tests {
             let dy = if j % 2 == 0 { 150.0 } else { -130.0 };
             Vec2::new(9.0 * i as f32 - 18.0, dy)
         });
-        for (ps, channels) in [(1usize, 1usize), (4, 3)] {
+        let resamplings = [Resampling::Sharp, Resampling::Bilinear];
+        for ((ps, channels), resampling) in [(1usize, 1usize), (4, 3)]
+            .into_iter()
+            .flat_map(|l| resamplings.map(|r| (l, r)))
+        {
             let frame: Vec<u8> = (0..w * h * ps).map(|i| (i * 31 % 251) as u8).collect();
             let mut outputs = Vec::new();
             for parallel in [false, true] {
@@ -716,14 +786,100 @@ mod tests {
                     &target,
                     |fw, fh| (0, 0, fw, fh),
                     &mut [&mut plane],
-                    parallel,
+                    WarpOptions {
+                        parallel,
+                        resampling,
+                    },
                 );
                 outputs.push(data);
             }
-            assert_ne!(outputs[0], frame, "{ps}-byte pixels: the warp moves pixels");
+            let what = format!("{ps}-byte pixels, {resampling:?}");
+            assert_ne!(outputs[0], frame, "{what}: the warp moves pixels");
             assert!(
                 outputs[0] == outputs[1],
-                "{ps}-byte pixels: band by band differs from all rows first"
+                "{what}: band by band differs from all rows first"
+            );
+        }
+    }
+
+    /// A warp that moves a textured picture by fractions of a pixel keeps its fine
+    /// detail when sharp (the Laplacian's energy over the moved part against the
+    /// picture's), where bilinear samples lose much of it; a whole-pixel move is exact
+    /// both ways.
+    #[test]
+    fn a_sharp_warp_keeps_the_detail_that_a_bilinear_one_loses() {
+        let (w, h) = (160usize, 160usize);
+        let n = 8;
+        let (source, triangles) = grid(w as f32 - 1.0, h as f32 - 1.0, n as u32);
+        let texture: Vec<u8> = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                let v = 128.0
+                    + 30.0 * (0.9 * x + 0.3 * y).sin()
+                    + 20.0 * (2.1 * x - 1.3 * y).sin()
+                    + 15.0 * (0.5 * x + 2.4 * y).sin();
+                v.round().clamp(0.0, 255.0) as u8
+            })
+            .collect();
+        let laplacian_energy = |p: &[u8]| {
+            let at = |x: usize, y: usize| p[y * w + x] as f64;
+            let mut e = 0.0;
+            for y in 40..120 {
+                for x in 40..120 {
+                    let l =
+                        4.0 * at(x, y) - at(x - 1, y) - at(x + 1, y) - at(x, y - 1) - at(x, y + 1);
+                    e += l * l;
+                }
+            }
+            e
+        };
+        let warped = |by: &dyn Fn(usize, usize) -> Vec2, resampling| {
+            let target = inner_moved(&source, n, by);
+            let mut data = texture.clone();
+            let mut plane = Plane::grey(&mut data, w, h);
+            let mut warp = RegionWarp::default();
+            let moving = |fw, fh| (0, 0, fw, fh);
+            warp.warp(
+                &triangles,
+                &source,
+                &target,
+                moving,
+                &mut [&mut plane],
+                WarpOptions {
+                    parallel: false,
+                    resampling,
+                },
+            );
+            data
+        };
+        // Fractions of a pixel that change over the picture, as a face's do.
+        let fractions = |i: usize, j: usize| Vec2::new(0.13 * i as f32, 0.11 * j as f32 + 0.05);
+        let input = laplacian_energy(&texture);
+        let kept = |r| laplacian_energy(&warped(&fractions, r)) / input;
+        let (sharp, bilinear) = (kept(Resampling::Sharp), kept(Resampling::Bilinear));
+        // (Measured: 0.82 and 0.23; its highest frequencies, near the pixels', are
+        // where bilinear samples lose the most.)
+        assert!(sharp > 0.7, "sharp keeps {sharp:.3} of the detail");
+        assert!(bilinear < 0.4, "bilinear keeps {bilinear:.3}");
+        // Two whole pixels right, one down: the picture moved, inside; to the byte with
+        // bilinear samples, and sharp within what the four taps leave (where the
+        // coefficients of a contrast near the whole range of a byte overshoot it, they
+        // are clamped, and a pixel moves further from its value).
+        for (r, most, mean) in [(Resampling::Sharp, 1, 0.2), (Resampling::Bilinear, 0, 0.0)] {
+            let moved = warped(&|_, _| Vec2::new(2.0, 1.0), r);
+            let (mut worst, mut sum) = (0, 0.0);
+            for y in 30..130 {
+                for x in 30..130 {
+                    let (got, want) =
+                        (moved[y * w + x] as i32, texture[(y - 1) * w + x - 2] as i32);
+                    worst = worst.max((got - want).abs());
+                    sum += (got - want).abs() as f64;
+                }
+            }
+            assert!(
+                worst <= most && sum / 1e4 <= mean,
+                "{r:?}: {worst} grey levels off, {:.2} on average",
+                sum / 1e4
             );
         }
     }
