@@ -1285,6 +1285,63 @@ fn self_enrolment_in_a_pipeline() {
     assert!(frames.len() > *at + KEEP + 100, "the clip went on");
 }
 
+/// `resampling`: the default sharp warp keeps the face's fine detail where bilinear
+/// samples soften it. Talking-face frames through the element as I420 with the default
+/// donors, both ways; over the face box of the frames both runs track, the output's
+/// Laplacian energy of the luma against the input's (measured: 0.98 sharp, 0.82
+/// bilinear, the box holding parts of the face that do not move; `eval composition`
+/// measures 0.93 and 0.54 over the whole clip's inner face).
+#[test]
+fn the_sharp_resampling_keeps_the_faces_detail() {
+    let data = require_data!();
+    let (caps, buffers) = common::decode(&common::talking_face(&data), "format=I420", 1000, 60);
+    let info = gst_video::VideoInfo::from_caps(&caps).unwrap();
+    let stride = info.stride()[0] as usize;
+    let laplacian = |b: &gst::Buffer, (x, y, w, h): (u32, u32, u32, u32)| {
+        let m = b.map_readable().unwrap();
+        let at = |x: usize, y: usize| m[y * stride + x] as f64;
+        let mut e = 0.0;
+        for y in y as usize + 1..(y + h) as usize - 1 {
+            for x in x as usize + 1..(x + w) as usize - 1 {
+                let l = 4.0 * at(x, y) - at(x - 1, y) - at(x + 1, y) - at(x, y - 1) - at(x, y + 1);
+                e += l * l;
+            }
+        }
+        e
+    };
+    let runs: Vec<Vec<_>> = ["sharp", "bilinear"]
+        .iter()
+        .map(|r| {
+            let mut h = harness(&[("resampling", r)]);
+            h.set_src_caps(caps.clone());
+            pump(&mut h, &buffers)
+        })
+        .collect();
+    let (mut input, mut kept) = (0.0, [0.0; 2]);
+    let mut frames = 0;
+    for (k, (i, sharp)) in runs[0].iter().enumerate() {
+        let bilinear = &runs[1][k].1;
+        let (Some((rect, _)), Some(_)) = (face_meta(sharp), face_meta(bilinear)) else {
+            continue;
+        };
+        frames += 1;
+        input += laplacian(i, rect);
+        kept[0] += laplacian(sharp, rect);
+        kept[1] += laplacian(bilinear, rect);
+    }
+    assert!(frames >= 50, "{frames} of 60 frames tracked both ways");
+    let [sharp, bilinear] = kept.map(|e| e / input);
+    eprintln!("detail kept over the face box: sharp {sharp:.3}, bilinear {bilinear:.3}");
+    assert!(
+        (0.9..1.1).contains(&sharp),
+        "sharp keeps {sharp:.3} of the detail"
+    );
+    assert!(
+        bilinear < sharp - 0.1,
+        "bilinear keeps {bilinear:.3}, sharp {sharp:.3}"
+    );
+}
+
 /// Every writable property reads back what was set (a setter without its case would
 /// silently keep the default).
 #[test]

@@ -16,6 +16,8 @@
 //! out of the copy. Integer arithmetic throughout, so that every loop and thread split
 //! gives the same bytes.
 
+use super::Plane;
+
 /// `τ = (3 − √3) / 6`: the shift with the smallest interpolation error for the linear
 /// kernel; with it `τ (1 − τ) = 1/6`, and the interpolation's gain, averaged over where
 /// a sample falls between pixels, is 1 at every frequency.
@@ -32,17 +34,6 @@ const SLOTS: usize = 8;
 /// A slot's length is a multiple of this (the vector loops' block).
 const SLOT_ALIGN: usize = 32;
 
-/// One plane's samples: `width × height` pixels of `pixel_stride` bytes, rows `stride`
-/// bytes apart.
-#[derive(Clone, Copy)]
-pub struct Source<'a> {
-    pub data: &'a [u8],
-    pub width: usize,
-    pub height: usize,
-    pub stride: usize,
-    pub pixel_stride: usize,
-}
-
 /// Rows of a plane filtered along `x` ([`Rows::filtered`] filters them along `y`), kept
 /// for the next rows: each plane row is filtered along `x` once per copy.
 #[derive(Clone, Debug, Default)]
@@ -58,14 +49,21 @@ pub struct Rows {
     /// holds two, and each row goes into two copy rows).
     pair: [Vec<u8>; 2],
     pair_held: [usize; 2],
+    /// Whether the AVX2 loops run (they lay the rows filtered along `x` out their own
+    /// way, so both directions take them or neither).
+    vector: bool,
 }
 
 impl Rows {
     /// Ready for rows of `pixels` pixels of `source`; keeps its buffers (no allocation
     /// once they have been that long, see [`Rows::reserve`]).
-    pub fn start(&mut self, source: &Source, pixels: usize) {
+    pub fn start(&mut self, source: &Plane, pixels: usize) {
         self.bytes = pixels * source.pixel_stride;
         self.len = self.reserve(self.bytes);
+        #[cfg(target_arch = "x86_64")]
+        {
+            self.vector = crate::engine::cpu::avx2() && source.pixel_stride <= avx2::PIXEL_STRIDE;
+        }
         self.held = [usize::MAX; SLOTS];
         self.pair_held = [usize::MAX; 2];
     }
@@ -85,7 +83,7 @@ impl Rows {
     /// coefficients of plane row `y` from column `x0` on: the filter along `x`, then
     /// along `y`, over the plane's pixels (its last row and column repeated beyond its
     /// edge). One `x0` between two starts.
-    pub fn filtered(&mut self, source: &Source, x0: usize, y: usize, out: &mut [u8]) {
+    pub fn filtered(&mut self, source: &Plane, x0: usize, y: usize, out: &mut [u8]) {
         let rows: [usize; 4] = std::array::from_fn(|t| (y + t).min(source.height - 1));
         for &r in &rows {
             self.along_x(source, x0, r);
@@ -93,8 +91,8 @@ impl Rows {
         let (len, slot_len) = (self.bytes.min(out.len()), self.len);
         let rows = rows.map(|r| &self.values[r % SLOTS * slot_len..][..slot_len]);
         #[cfg(target_arch = "x86_64")]
-        if crate::engine::cpu::avx2() {
-            // SAFETY: the CPU has AVX2.
+        if self.vector {
+            // SAFETY: the CPU has AVX2 (`start` checked).
             unsafe { avx2::along_y(rows, &mut out[..len]) };
             return;
         }
@@ -106,7 +104,7 @@ impl Rows {
     /// one, and is not filtered again).
     pub fn pair(
         &mut self,
-        source: &Source,
+        source: &Plane,
         x0: usize,
         upper: usize,
         lower: usize,
@@ -118,7 +116,7 @@ impl Rows {
 
     /// Which of the pair's rows holds plane row `y`, filtered into the one that does not
     /// hold `keep` where neither does.
-    fn held_pair(&mut self, source: &Source, x0: usize, y: usize, keep: usize) -> usize {
+    fn held_pair(&mut self, source: &Plane, x0: usize, y: usize, keep: usize) -> usize {
         if let Some(i) = self.pair_held.iter().position(|&r| r == y) {
             return i;
         }
@@ -131,7 +129,7 @@ impl Rows {
     }
 
     /// Plane row `y` filtered along `x` into its slot, unless it is there.
-    fn along_x(&mut self, source: &Source, x0: usize, y: usize) {
+    fn along_x(&mut self, source: &Plane, x0: usize, y: usize) {
         let slot = y % SLOTS;
         if self.held[slot] == y {
             return;
@@ -139,8 +137,8 @@ impl Rows {
         self.held[slot] = y;
         let out = &mut self.values[slot * self.len..][..self.len];
         #[cfg(target_arch = "x86_64")]
-        if crate::engine::cpu::avx2() {
-            // SAFETY: the CPU has AVX2.
+        if self.vector {
+            // SAFETY: the CPU has AVX2 (`start` checked).
             unsafe { avx2::along_x(source, x0, y, out) };
             return;
         }
@@ -150,7 +148,7 @@ impl Rows {
 
 /// Plane row `y` of `source` from column `x0` on, filtered along `x`, into `out`.
 #[inline(always)]
-fn along_x(source: &Source, x0: usize, y: usize, out: &mut [i16]) {
+fn along_x(source: &Plane, x0: usize, y: usize, out: &mut [i16]) {
     let ps = source.pixel_stride;
     let line = &source.data[y * source.stride..][..source.width * ps];
     // The pixels whose taps all lie inside the row, a tap at a time over the row (the
@@ -214,11 +212,13 @@ fn along_y([a, b, c, d]: [&[i16]; 4], out: &mut [u8]) {
 /// then 8–15 and 24–31), which the final pack puts back in order.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{SUM_BITS, Source, TAPS, WIDE_TAPS};
+    use super::{Plane, SUM_BITS, TAPS, WIDE_TAPS};
     use std::arch::x86_64::*;
 
     /// Bytes a block filters.
     pub const BLOCK: usize = 32;
+    /// The widest pixel [`along_x`] takes.
+    pub const PIXEL_STRIDE: usize = 4;
 
     /// [`super::along_x`] into `out` (a multiple of [`BLOCK`] long, blocks laid out as
     /// the module says).
@@ -226,7 +226,7 @@ mod avx2 {
     /// # Safety
     /// The CPU has AVX2.
     #[target_feature(enable = "avx2")]
-    pub unsafe fn along_x(source: &Source, x0: usize, y: usize, out: &mut [i16]) {
+    pub unsafe fn along_x(source: &Plane, x0: usize, y: usize, out: &mut [i16]) {
         let ps = source.pixel_stride;
         let line = &source.data[y * source.stride..][..source.width * ps];
         let start = x0 * ps;
@@ -237,7 +237,7 @@ mod avx2 {
             let b = k * BLOCK;
             // The block's bytes and their three taps to the right: read in place where
             // they lie inside the row, else from a copy with the last pixel repeated.
-            let mut tail = [0u8; BLOCK + 3 * 4];
+            let mut tail = [0u8; BLOCK + 3 * PIXEL_STRIDE];
             let at = if start + b + 3 * ps + BLOCK <= line.len() {
                 line[start + b..].as_ptr()
             } else {
@@ -355,18 +355,22 @@ mod tests {
     #[test]
     fn filtered_rows_are_the_separable_filter_to_the_planes_edges() {
         let (w, h, ps) = (37usize, 23usize, 2usize);
-        let data: Vec<u8> = (0..w * h * ps)
+        let mut data: Vec<u8> = (0..w * h * ps)
             .map(|i| ((i * 97 + i / 7 * 13) % 256) as u8)
             .collect();
-        let source = Source {
-            data: &data,
+        let pixels = data.clone();
+        let source = Plane {
+            data: &mut data,
             width: w,
             height: h,
             stride: w * ps,
             pixel_stride: ps,
+            offsets: [0, 1, 2, 3],
+            channels: ps,
+            log2_sub: (0, 0),
         };
         let at = |x: usize, y: usize, b: usize| {
-            data[y.min(h - 1) * w * ps + x.min(w - 1) * ps + b] as i64
+            pixels[y.min(h - 1) * w * ps + x.min(w - 1) * ps + b] as i64
         };
         let x0 = 5;
         let pixels = w - x0;
@@ -418,13 +422,8 @@ mod tests {
                 (128.0 + 60.0 * (x * 0.9).sin() * (y * 0.7).cos()).round() as u8
             })
             .collect();
-        let source = Source {
-            data: &smooth,
-            width: w,
-            height: h,
-            stride: w,
-            pixel_stride: 1,
-        };
+        let mut data = smooth.clone();
+        let source = Plane::grey(&mut data, w, h);
         let mut rows = Rows::default();
         rows.start(&source, w);
         let mut c = vec![vec![0u8; w]; h];

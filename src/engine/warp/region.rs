@@ -14,7 +14,7 @@ use super::bilinear::{
     GATHER, PADDING, PORTABLE, ROWS, Region, Span, blend, blend_span_with, gathers_fast, pair_rows,
     vector_loop, vector_usable,
 };
-use super::prefilter::{Rows, SHIFT, Source};
+use super::prefilter::{Rows, SHIFT};
 use super::{Plane, Resampling};
 use crate::engine::mesh::signed_area2;
 use crate::engine::parallel;
@@ -312,21 +312,15 @@ impl CopyLayout {
                 }
                 continue;
             }
-            let source = Source {
-                data: plane.data,
-                width: plane.width,
-                height: plane.height,
-                stride: plane.stride,
-                pixel_stride: ps,
-            };
-            rows.start(&source, pixels);
+            let source: &Plane = plane;
+            rows.start(source, pixels);
             let at = |k: usize| (self.y0 + first + k).min(self.y1 - 1);
             for (k, d) in dst.chunks_exact_mut(self.row).enumerate() {
                 if self.paired {
-                    let (upper, lower) = rows.pair(&source, self.x0, at(k), at(k + 1));
+                    let (upper, lower) = rows.pair(source, self.x0, at(k), at(k + 1));
                     pair_rows(upper, lower, d);
                 } else {
-                    rows.filtered(&source, self.x0, at(k), &mut d[..pixels * ps]);
+                    rows.filtered(source, self.x0, at(k), &mut d[..pixels * ps]);
                 }
             }
         }
