@@ -25,9 +25,9 @@ fn faces_of(b: &gst::BufferRef) -> usize {
 }
 
 /// Times `frames` (in ping-pong order, so that the motion stays continuous) through a
-/// facecompose with `properties` (name and value, as gst-launch-1.0 takes them), counting only frames whose output and the one before
-/// have `faces` tracked faces; after a lost face, frames are pushed untimed until it is
-/// found again.
+/// facecompose with `properties` (name and value, as gst-launch-1.0 takes them),
+/// counting only frames whose output and the one before have `faces` tracked faces;
+/// after a lost face, frames are pushed untimed until it is found again.
 fn bench_frames(
     group: &mut BenchmarkGroup<WallTime>,
     name: &str,

@@ -31,8 +31,8 @@ const BITS: u32 = 6;
 
 /// Slots of [`Rows`]: a paired row needs five plane rows.
 const SLOTS: usize = 8;
-/// A slot's length is a multiple of this (the vector loops' block).
-const SLOT_ALIGN: usize = 32;
+/// Bytes the vector loops filter at a time; a slot's length is a multiple of it.
+const BLOCK: usize = 32;
 
 /// Rows of a plane filtered along `x` ([`Rows::filtered`] filters them along `y`), kept
 /// for the next rows: each plane row is filtered along `x` once per copy.
@@ -71,7 +71,7 @@ impl Rows {
     /// Grows the buffers for rows of `bytes` bytes, with room for a face that comes
     /// nearer; returns a slot's length.
     pub fn reserve(&mut self, bytes: usize) -> usize {
-        let len = bytes.next_multiple_of(SLOT_ALIGN);
+        let len = bytes.next_multiple_of(BLOCK);
         grow(&mut self.values, SLOTS * len);
         for row in &mut self.pair {
             grow(row, len);
@@ -212,11 +212,9 @@ fn along_y([a, b, c, d]: [&[i16]; 4], out: &mut [u8]) {
 /// then 8–15 and 24–31), which the final pack puts back in order.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{Plane, SUM_BITS, TAPS, WIDE_TAPS};
+    use super::{BLOCK, Plane, SUM_BITS, TAPS, WIDE_TAPS};
     use std::arch::x86_64::*;
 
-    /// Bytes a block filters.
-    pub const BLOCK: usize = 32;
     /// The widest pixel [`along_x`] takes.
     pub const PIXEL_STRIDE: usize = 4;
 

@@ -131,7 +131,8 @@ impl RegionWarp {
         }
         let channels = plane.channels;
         // The sources: a copy of each plane's region, with its last column and row
-        // repeated once (the bilinear neighbours of the edge pixels), and the sampler's
+        // repeated once (the bilinear neighbours of the edge pixels; filtered, the
+        // coefficients of the next column and of the last row again), and the sampler's
         // padding. Where the gather loop reads one-byte pixels, each row of the copy
         // holds the row below too, interleaved (`paired`: one read a sample; the other
         // loops read such a copy one sample at a time).
@@ -294,10 +295,12 @@ impl CopyLayout {
     ) {
         let (bw, ps) = (self.width, self.pixel_stride);
         let pixels = bw + 1;
+        // The frame row of copy row `k`.
+        let row_of = |k: usize| (self.y0 + first + k).min(self.y1 - 1);
         for ((plane, dst), rows) in planes.iter().zip(dst.iter_mut()).zip(filters.iter_mut()) {
             if !self.filtered {
                 let at = |k: usize| {
-                    let s = (self.y0 + first + k).min(self.y1 - 1) * plane.stride + self.x0 * ps;
+                    let s = row_of(k) * plane.stride + self.x0 * ps;
                     &plane.data[s..s + bw * ps]
                 };
                 for (k, d) in dst.chunks_exact_mut(self.row).enumerate() {
@@ -312,15 +315,13 @@ impl CopyLayout {
                 }
                 continue;
             }
-            let source: &Plane = plane;
-            rows.start(source, pixels);
-            let at = |k: usize| (self.y0 + first + k).min(self.y1 - 1);
+            rows.start(plane, pixels);
             for (k, d) in dst.chunks_exact_mut(self.row).enumerate() {
                 if self.paired {
-                    let (upper, lower) = rows.pair(source, self.x0, at(k), at(k + 1));
+                    let (upper, lower) = rows.pair(plane, self.x0, row_of(k), row_of(k + 1));
                     pair_rows(upper, lower, d);
                 } else {
-                    rows.filtered(source, self.x0, at(k), &mut d[..pixels * ps]);
+                    rows.filtered(plane, self.x0, row_of(k), &mut d[..pixels * ps]);
                 }
             }
         }
