@@ -68,6 +68,29 @@ fn self_enrolment_tracks_a_person_the_bundle_does_not_know() {
         enrolled.nme_mean,
         generic.nme_mean
     );
+    // Both figures are mostly the markups' difference, which the per-point offsets
+    // show: FGNet's lower lip border lies above iBUG 68's (point 57 is off by about
+    // 0.04 inter-ocular distances downward on every frame). Without the offsets, the
+    // enrolled model is at least as precise as the generic one (measured: 0.0144
+    // both, against 0.0248 with the offsets; the regressor's cascade is the track of
+    // both, the enrolled AAM scores it).
+    assert_eq!(enrolled.points.len(), 11, "FGNet scores eleven points");
+    let lip = enrolled.points.iter().find(|p| p.index == 57).unwrap();
+    assert!(
+        lip.offset[1] > 0.025 && lip.offset[1] > 0.7 * lip.error,
+        "the lower lip's bias: {lip:?}"
+    );
+    eprintln!(
+        "without each point's mean offset: generic {:.4}, self-enrolled {:.4}",
+        generic.nme_unbiased_mean, enrolled.nme_unbiased_mean
+    );
+    assert!(enrolled.nme_unbiased_mean < 0.8 * enrolled.nme_mean);
+    assert!(
+        enrolled.nme_unbiased_mean <= generic.nme_unbiased_mean + 0.001,
+        "enrolled {:.4} against generic {:.4} without the offsets",
+        enrolled.nme_unbiased_mean,
+        generic.nme_unbiased_mean
+    );
 }
 
 #[test]

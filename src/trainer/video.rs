@@ -133,6 +133,15 @@ pub struct VideoReport {
     pub nme_windows: Vec<(u64, f64)>,
     /// The largest of `nme_windows`.
     pub nme_worst_window: f64,
+    /// Each scored point over the scored tracked frames, in inter-ocular distances:
+    /// its index in the tracked shape, its mean error, and its mean offset from the
+    /// truth (x, y). An offset near its error is a bias: where the two markups place a
+    /// point differently, or where the tracker is consistently off.
+    pub points: Vec<PointError>,
+    /// Mean NME with each point's mean offset (`points`) taken out first: what is left
+    /// when a constant difference of markup between the tracker and the truth is not
+    /// counted (the tracker's precision about its own markup).
+    pub nme_unbiased_mean: f64,
     /// Self-enrolment (`--enrol on`): the persons enrolled.
     pub enrolments: Vec<EnrolmentRecord>,
     /// Drift checks (detections of the tracked face compared with the track) with the
@@ -148,6 +157,14 @@ pub struct VideoReport {
     /// Normalized fit residual over the tracked frames.
     pub residual_median: f64,
     pub residual_max: f64,
+}
+
+/// One scored point's figures in [`VideoReport::points`].
+#[derive(Clone, Debug, Serialize)]
+pub struct PointError {
+    pub index: usize,
+    pub error: f64,
+    pub offset: [f64; 2],
 }
 
 /// A person enrolled during `eval video`.
@@ -362,6 +379,10 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
     let mut last_check: Option<f64> = None;
     let mut disagreements = Vec::new();
     let mut errors = Vec::new();
+    // Per scored point: summed error and offset (inter-ocular distances), frames; and
+    // each scored frame's offsets, for the figure without the mean offsets.
+    let mut per_point: BTreeMap<usize, (f64, [f64; 2], usize)> = BTreeMap::new();
+    let mut offsets: Vec<Vec<(usize, [f64; 2])>> = Vec::new();
     let mut residuals = Vec::new();
     let (mut lost, mut losses, mut scored) = (0, 0, 0);
     let mut busy = 0.0f64;
@@ -440,12 +461,25 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
                     return;
                 }
                 let shape = tracker.shape();
-
-                let sum: f32 = t.points.iter().map(|(i, p)| shape[*i].distance(*p)).sum();
-                errors.push((
-                    index,
-                    (sum / t.points.len() as f32 / t.iod.max(1e-6)) as f64,
-                ));
+                let iod = t.iod.max(1e-6) as f64;
+                let mut sum = 0.0;
+                let mut frame = Vec::with_capacity(t.points.len());
+                for &(i, p) in &t.points {
+                    let d = shape[i] - p;
+                    let (e, d) = (
+                        d.length() as f64 / iod,
+                        [d.x as f64 / iod, d.y as f64 / iod],
+                    );
+                    sum += e;
+                    let a = per_point.entry(i).or_default();
+                    a.0 += e;
+                    a.1[0] += d[0];
+                    a.1[1] += d[1];
+                    a.2 += 1;
+                    frame.push((i, d));
+                }
+                offsets.push(frame);
+                errors.push((index, sum / t.points.len() as f64));
             }
             Err(e) => failure = failure.take().or(Some(e)),
         }
@@ -458,6 +492,33 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
     let r = summarize(&residuals);
     let d = summarize(&disagreements);
     let nme_windows = windows(&errors);
+    let points: Vec<PointError> = per_point
+        .into_iter()
+        .map(|(index, (e, d, n))| {
+            let n = n as f64;
+            PointError {
+                index,
+                error: e / n,
+                offset: [d[0] / n, d[1] / n],
+            }
+        })
+        .collect();
+    let unbiased: Vec<f64> = offsets
+        .iter()
+        .map(|frame| {
+            let sum: f64 = frame
+                .iter()
+                .map(|(i, d)| {
+                    let b = points
+                        .iter()
+                        .find(|p| p.index == *i)
+                        .map_or([0.0; 2], |p| p.offset);
+                    (d[0] - b[0]).hypot(d[1] - b[1])
+                })
+                .sum();
+            sum / frame.len().max(1) as f64
+        })
+        .collect();
     Ok(VideoReport {
         residual_median: r.nme_median,
         residual_max: r.nme_max,
@@ -473,6 +534,8 @@ pub fn eval_video(bundle: &Bundle, o: &VideoEval) -> Result<VideoReport, String>
         disagreement_median: d.nme_median,
         disagreement_max: d.nme_max,
         nme_worst_window: nme_windows.iter().map(|w| w.1).fold(f64::NAN, f64::max),
+        points,
+        nme_unbiased_mean: summarize(&unbiased).nme_mean,
         enrolments,
         nme_windows,
         frames_per_second: if busy > 0.0 {

@@ -161,6 +161,27 @@ fn eval_video(
         windows.join(" "),
         r.nme_worst_window
     );
+    println!(
+        "  NME mean with each point's mean offset taken out: {:.4}",
+        r.nme_unbiased_mean
+    );
+    if r.points.len() <= 20 {
+        // A markup with few scored points: where the error is a bias.
+        let points: Vec<String> = r
+            .points
+            .iter()
+            .map(|p| {
+                format!(
+                    "{} {:.3} ({:+.3}, {:+.3})",
+                    p.index, p.error, p.offset[0], p.offset[1]
+                )
+            })
+            .collect();
+        println!(
+            "  per point (index: mean error (mean offset x, y)): {}",
+            points.join(", ")
+        );
+    }
     for e in &r.enrolments {
         println!(
             "  enrolled '{}' from {} frames: training started at frame {}, {:.1} s, tracked with it from frame {}",
