@@ -77,6 +77,9 @@ fn bench_frames(
         .collect();
     let mut next = 0usize;
     let mut last = found;
+    // Every timed frame's time, for the median: a frame that another process delays
+    // moves criterion's mean estimate, not the median.
+    let mut times: Vec<Duration> = Vec::new();
     group.bench_function(name, |b| {
         b.iter_custom(|iterations| {
             let mut total = Duration::ZERO;
@@ -95,6 +98,7 @@ fn bench_frames(
                 if last == faces && now == faces {
                     total += spent;
                     timed += 1;
+                    times.push(spent);
                 } else {
                     untimed += 1;
                     std::thread::sleep(Duration::from_millis(20));
@@ -104,7 +108,21 @@ fn bench_frames(
             total
         })
     });
-    eprintln!("{name}: {last} faces tracked at the end");
+    if times.is_empty() {
+        // Filtered out: criterion ran nothing.
+        return;
+    }
+    times.sort();
+    let at = |q: f64| {
+        let i = ((times.len() as f64 * q) as usize).min(times.len().saturating_sub(1));
+        times.get(i).map_or(f64::NAN, |t| t.as_secs_f64() * 1e3)
+    };
+    eprintln!(
+        "{name}: {last} faces tracked at the end; per timed frame median {:.3} ms, p90 {:.3} ms ({} frames, criterion's warm-up too)",
+        at(0.5),
+        at(0.9),
+        times.len()
+    );
 }
 
 fn bench(c: &mut Criterion) {
