@@ -163,6 +163,100 @@ fn a_new_person_starts_enrolment_again() {
     assert!(enrolment.frames() > 0, "collecting the new person again");
 }
 
+/// A different person in front of the camera, with no long loss of the track between
+/// (a cut from the webcam clip to the talking face, whose person the bundle does not
+/// know here): the enrolled person's model loses to the generic one on the new face, the
+/// enrolment starts again and enrols the new person under a new name.
+#[test]
+fn a_different_face_starts_enrolment_again() {
+    use gst::prelude::*;
+    let data = require_data!();
+    common::init_gst();
+    // The cut at frame 750 (30 s), both clips as 400×300 frames, encoded as a user's
+    // recording would be.
+    let clip = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("different-face.webm");
+    let launch = format!(
+        "concat name=c ! videoconvert ! vp8enc deadline=1 target-bitrate=2000000 ! webmmux ! \
+         filesink location=\"{}\" \
+         filesrc location=\"{}\" ! decodebin ! identity eos-after=750 ! videoscale ! \
+         video/x-raw,width=400,height=300 ! c. \
+         filesrc location=\"{}\" ! decodebin ! identity eos-after=1500 ! \
+         videoscale add-borders=true ! video/x-raw,width=400,height=300,pixel-aspect-ratio=1/1 ! c.",
+        clip.display(),
+        data.join("clips/webcam-talking-head.webm").display(),
+        common::talking_face(&data).display()
+    );
+    let pipeline = gst::parse::launch(&launch).unwrap();
+    pipeline.set_state(gst::State::Playing).unwrap();
+    let bus = pipeline.bus().unwrap();
+    let done = bus.timed_pop_filtered(
+        gst::ClockTime::from_seconds(120),
+        &[gst::MessageType::Eos, gst::MessageType::Error],
+    );
+    pipeline.set_state(gst::State::Null).unwrap();
+    assert!(
+        matches!(
+            done.as_ref().map(|m| m.view()),
+            Some(gst::MessageView::Eos(_))
+        ),
+        "the cut clip is written: {done:?}"
+    );
+
+    let mut bundle = common::default_bundle();
+    bundle.identities.retain(|i| i.name != "franck");
+    let mut tracker = Tracker::new(&bundle, "auto", TrackerOptions::default()).unwrap();
+    let mut enrolment = Enrolment::new(Arc::new(bundle.clone()), EnrolmentOptions::default())
+        .expect("the enrolment thread starts");
+    let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
+    let mut enrolled: Vec<(u64, String)> = Vec::new();
+    let mut new_person_at = Vec::new();
+    decode_grey(&clip, FrameNumbering::Decode, |n, view, time| {
+        let boxes = tracker.needs_detection().then(|| detector.detect(view));
+        tracker.step(view, time, boxes.as_deref());
+        let event = match enrolment.observe(&tracker, view, time) {
+            Some(EnrolmentEvent::Training { .. }) => enrolment.wait(),
+            e => e,
+        };
+        match event {
+            Some(EnrolmentEvent::Enrolled(done)) => {
+                tracker.adopt(&done.name, done.fitter.clone());
+                enrolled.push((n, done.name));
+            }
+            Some(EnrolmentEvent::NewPerson) => {
+                tracker.forget();
+                new_person_at.push(n);
+            }
+            Some(EnrolmentEvent::Failed(e)) => panic!("training failed: {e}"),
+            _ => {}
+        }
+        if let Some((_, name)) = enrolled.first().filter(|(at, _)| n < 750 && n > *at) {
+            assert_eq!(tracker.identity(), name, "frame {n}, the first person");
+        }
+    })
+    .unwrap();
+    eprintln!("enrolled {enrolled:?}, new person at {new_person_at:?}");
+    assert_eq!(enrolled.len(), 2, "both persons enrolled: {enrolled:?}");
+    assert!(
+        enrolled[0].0 < 750,
+        "the first person enrolled at {}",
+        enrolled[0].0
+    );
+    // Measured: frame 826, the new face tracked by the generic model from frame 776.
+    assert_eq!(new_person_at.len(), 1, "{new_person_at:?}");
+    assert!(
+        (750..900).contains(&new_person_at[0]),
+        "new person at frame {}",
+        new_person_at[0]
+    );
+    assert!(enrolled[1].0 > new_person_at[0]);
+    assert_ne!(enrolled[1].1, enrolled[0].1, "a new name");
+    assert_eq!(
+        tracker.identity(),
+        enrolled[1].1,
+        "the second person tracks to the end"
+    );
+}
+
 /// The markup offset of an identity annotated in FGNet's points (converted) is where the
 /// two markups define points differently, measured on the talking face's frames: the
 /// brows' midline that the conversion takes lies below iBUG 68's upper edge of the brow,

@@ -71,8 +71,9 @@ pub struct EnrolmentOptions {
     pub min_variety: f32,
     /// A frame is kept only if the tracker's confidence is at least this.
     pub min_confidence: f32,
-    /// A track lost for this many seconds is taken to be a new person: what was
-    /// collected or enrolled is forgotten.
+    /// A track lost for this many seconds, or tracked this long by another model than
+    /// the enrolled person's, is taken to be a new person: what was collected or
+    /// enrolled is forgotten.
     pub new_person_after: f64,
 }
 
@@ -123,8 +124,11 @@ pub enum EnrolmentEvent {
     Enrolled(Enrolled),
     /// Training failed (the collection starts again).
     Failed(String),
-    /// The track was lost for [`EnrolmentOptions::new_person_after`]: the caller drops the
-    /// enrolled identity ([`Tracker::forget`]); collection starts again.
+    /// The track was lost for [`EnrolmentOptions::new_person_after`], or another model
+    /// than the enrolled person's tracked the face that long (a different face, which
+    /// the person's own AAM fitted worse than the generic model or a bundle identity
+    /// when it was found): the caller drops the enrolled identity
+    /// ([`Tracker::forget`]); collection starts again.
     NewPerson,
 }
 
@@ -180,6 +184,8 @@ pub struct Enrolment {
     candidate: Vec<Vec2>,
     last_kept: Option<f64>,
     lost_since: Option<f64>,
+    /// Since when another model than the adopted enrolled person's tracks the face.
+    other_since: Option<f64>,
     /// Seconds tracked since the collection started, and the last tracked frame's time.
     collecting_for: f64,
     last_tracked: Option<f64>,
@@ -224,6 +230,7 @@ impl Enrolment {
             count: 0,
             last_kept: None,
             lost_since: None,
+            other_since: None,
             collecting_for: 0.0,
             last_tracked: None,
             enrolled: 0,
@@ -265,6 +272,7 @@ impl Enrolment {
         self.count = 0;
         self.last_kept = None;
         self.lost_since = None;
+        self.other_since = None;
         self.collecting_for = 0.0;
         self.last_tracked = None;
     }
@@ -296,6 +304,21 @@ impl Enrolment {
             return None;
         }
         self.lost_since = None;
+        if self.phase == Phase::Enrolled {
+            // The track was lost and found again with another model: the tracker's
+            // models compete on a found face, and the enrolled person's own wins on
+            // them (on the webcam clip its residual is half the generic model's).
+            let (adopted, tracks) = tracker.enrolled();
+            if adopted && !tracks {
+                let since = *self.other_since.get_or_insert(time);
+                if time - since >= self.options.new_person_after {
+                    self.restart();
+                    return Some(EnrolmentEvent::NewPerson);
+                }
+            } else {
+                self.other_since = None;
+            }
+        }
         if self.phase != Phase::Collecting || tracker.identity() != GENERIC {
             return None;
         }

@@ -407,6 +407,12 @@ impl Tracker {
         &self.fitters[self.current].0
     }
 
+    /// Whether a person enrolled on the stream was adopted ([`Tracker::adopt`]), and
+    /// whether their model is the one that tracks.
+    pub fn enrolled(&self) -> (bool, bool) {
+        (self.enrolled.is_some(), self.enrolled == Some(self.current))
+    }
+
     pub fn options(&self) -> &TrackerOptions {
         &self.options
     }

@@ -67,7 +67,8 @@
 //!   model tracks a person confidently, up to 60 varied frames of them are kept; their
 //!   AAM and component models are then trained on a low-priority thread and the new
 //!   identity (`enrolled`) scores the track and gives the tracked `S^tr_0` of eq. 7. A
-//!   track lost for 2 s, a new stream or a seek is a new person: it starts again.
+//!   track lost for 2 s, a new stream, a seek, or a face that another model tracks for
+//!   2 s (a different person) is a new person: it starts again.
 //! - Read-only `tracking`, `residual`, `confidence` and `enrolment`: the tracker of the
 //!   lead face (the first of those tracked) after the last frame (`confidence`, 0 to 1:
 //!   the residual against `loss-threshold`, times how well the last drift check's
