@@ -158,6 +158,23 @@ fn bench(c: &mut Criterion) {
                     let name_bilinear = format!("{name} resampling=bilinear");
                     bench_frames(&mut group, &name_bilinear, &caps, &frames, &bilinear, 1);
                 }
+                if identity == "generic" && w != 1280 {
+                    // A whole donor, and the same drawing his texture on every
+                    // component: what the texture costs.
+                    let donor = [one[0], one[1], ("donor", "einstein")];
+                    bench_frames(
+                        &mut group,
+                        &format!("{name} donor=einstein"),
+                        &caps,
+                        &frames,
+                        &donor,
+                        1,
+                    );
+                    let all = "left-eye+right-eye+nose+mouth+bare-face";
+                    let texture = [donor[0], donor[1], donor[2], ("texture", all)];
+                    let name_texture = format!("{name} donor=einstein texture=all");
+                    bench_frames(&mut group, &name_texture, &caps, &frames, &texture, 1);
+                }
             }
         }
     }

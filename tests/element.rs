@@ -1342,6 +1342,76 @@ fn the_sharp_resampling_keeps_the_faces_detail() {
     );
 }
 
+/// `texture` reaches the drawing: talking-face frames through the element (RGBx, the
+/// whole donor `einstein`) with his bare face's texture and without. With it the cheeks
+/// get his skin's folds (measured: their luma departs from the run without by 4.3 grey
+/// levels on average), their colour stays the frame's (the mean within 3 levels), and
+/// pixels far from the face are the same bytes.
+#[test]
+fn a_texture_brings_the_donors_skin_and_keeps_the_frames_colour() {
+    let data = require_data!();
+    let (caps, buffers) = common::decode(&common::talking_face(&data), "format=RGBx", 1000, 30);
+    let info = gst_video::VideoInfo::from_caps(&caps).unwrap();
+    let (stride, width) = (info.stride()[0] as usize, info.width() as usize);
+    let runs: Vec<Vec<_>> = ["", "bare-face"]
+        .iter()
+        .map(|t| {
+            let mut props = vec![("donor", "einstein")];
+            props.extend((!t.is_empty()).then_some(("texture", *t)));
+            let mut h = harness(&props);
+            h.set_src_caps(caps.clone());
+            pump(&mut h, &buffers)
+        })
+        .collect();
+    let grey = |p: &[u8]| 0.299 * p[0] as f64 + 0.587 * p[1] as f64 + 0.114 * p[2] as f64;
+    let (mut departure, mut mean, mut n) = (0.0f64, [[0.0f64; 3]; 2], 0usize);
+    let mut frames = 0;
+    for (k, (_, without)) in runs[0].iter().enumerate() {
+        let with = &runs[1][k].1;
+        let (Some(((x, y, w, h), _)), Some(_)) = (face_meta(without), face_meta(with)) else {
+            continue;
+        };
+        frames += 1;
+        let (a, b) = (
+            without.map_readable().unwrap(),
+            with.map_readable().unwrap(),
+        );
+        // The cheeks: the middle third of the face box's width, its middle rows, either
+        // side of the nose (the box's second and fourth fifths).
+        let (x, y, w, h) = (x as usize, y as usize, w as usize, h as usize);
+        for yy in y + h * 2 / 5..y + h * 3 / 5 {
+            for xx in (x + w / 5..x + 2 * w / 5).chain(x + 3 * w / 5..x + 4 * w / 5) {
+                let at = yy * stride + 4 * xx;
+                departure += (grey(&b[at..]) - grey(&a[at..])).abs();
+                for c in 0..3 {
+                    mean[0][c] += a[at + c] as f64;
+                    mean[1][c] += b[at + c] as f64;
+                }
+                n += 1;
+            }
+        }
+        // Far from the face (the frame's left tenth): the same bytes.
+        for yy in 0..info.height() as usize {
+            let row = yy * stride;
+            assert_eq!(
+                a[row..row + 4 * (width / 10)],
+                b[row..row + 4 * (width / 10)],
+                "frame {k}, row {yy}: beyond the face"
+            );
+        }
+    }
+    assert!(frames >= 25, "{frames} of 30 frames tracked both ways");
+    let departure = departure / n as f64;
+    let colour = [0, 1, 2].map(|c| (mean[1][c] - mean[0][c]) / n as f64);
+    eprintln!(
+        "cheeks with einstein's texture: luma departs {departure:.2}; colour moved {colour:?}"
+    );
+    assert!(departure > 2.0, "the texture shows: {departure:.2}");
+    for c in colour {
+        assert!(c.abs() < 3.0, "the face's colour moved {colour:?}");
+    }
+}
+
 /// Every writable property reads back what was set (a setter without its case would
 /// silently keep the default).
 #[test]
@@ -1375,6 +1445,9 @@ fn every_writable_property_reads_back() {
             facecompose::facecompose::Overlay::Mesh.to_value()
         } else if name == "resampling" {
             facecompose::facecompose::Resampling::Bilinear.to_value()
+        } else if name == "texture" {
+            use facecompose::facecompose::Texture;
+            (Texture::NOSE | Texture::BARE_FACE).to_value()
         } else {
             panic!("no test value for property {name}");
         };

@@ -10,6 +10,7 @@ use facecompose::engine::face::{FaceNames, FaceTrack};
 use facecompose::engine::faces::Faces;
 use facecompose::engine::image::OwnedImage;
 use facecompose::engine::scheme::Component;
+use facecompose::engine::texture::ColourMap;
 use facecompose::engine::track::TrackState;
 use facecompose::engine::warp::Plane;
 use facecompose::facecompose::DEFAULT_DONORS;
@@ -18,6 +19,7 @@ fn names(identity: &str, donors: [&str; 5]) -> FaceNames {
     FaceNames {
         identity: identity.to_string(),
         donors: donors.map(String::from),
+        texture: [false; 5],
     }
 }
 
@@ -38,7 +40,7 @@ fn run(
         assert_eq!(step.state, TrackState::Tracking, "frame {k}");
         let mut out = f.clone();
         let (w, h) = (out.width(), out.height());
-        face.warp(&mut Plane::grey(out.data_mut(), w, h));
+        face.warp(&mut Plane::grey(out.data_mut(), w, h), &ColourMap::GREY);
         outputs.push(out);
     }
     (frames, outputs)
@@ -219,23 +221,26 @@ fn a_warp_shared_with_the_helper_writes_the_same_bytes() {
             tuning.parallel = parallel;
             face.set_tuning(&tuning).unwrap();
             let mut grey = f.data().to_vec();
-            face.warp(&mut Plane::grey(&mut grey, w, h));
+            face.warp(&mut Plane::grey(&mut grey, w, h), &ColourMap::GREY);
             let mut packed = rgbx.clone();
-            face.warp(&mut Plane {
-                data: &mut packed,
-                width: w,
-                height: h,
-                stride: 4 * w,
-                pixel_stride: 4,
-                offsets: [0, 1, 2, 3],
-                channels: 3,
-                log2_sub: (0, 0),
-            });
+            face.warp(
+                &mut Plane {
+                    data: &mut packed,
+                    width: w,
+                    height: h,
+                    stride: 4 * w,
+                    pixel_stride: 4,
+                    offsets: [0, 1, 2, 3],
+                    channels: 3,
+                    log2_sub: (0, 0),
+                },
+                &ColourMap::RGB,
+            );
             let (mut a, mut b): (Vec<u8>, Vec<u8>) =
                 (f.data().to_vec(), f.data().iter().map(|v| !v).collect());
             face.warp_pair(
-                &mut Plane::grey(&mut a, w, h),
-                &mut Plane::grey(&mut b, w, h),
+                (&mut Plane::grey(&mut a, w, h), &ColourMap::GREY),
+                (&mut Plane::grey(&mut b, w, h), &ColourMap::GREY),
             );
             outputs.push((grey, packed, a, b));
         }

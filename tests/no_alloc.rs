@@ -8,6 +8,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use facecompose::engine::compose::Compositor;
+use facecompose::engine::texture::ColourMap;
 use facecompose::engine::warp::Plane;
 use std::sync::Arc;
 
@@ -128,8 +129,8 @@ fn tracked_frames_allocate_nothing() {
 }
 
 /// The element's per-face step as it runs it (`FaceTrack`: track, retarget, prevent
-/// folds, then the warp) allocates nothing once its buffers have grown, for the
-/// person's own model and for the generic one.
+/// folds, then the warp and the donors' textures) allocates nothing once its buffers
+/// have grown, for the person's own model and for the generic one.
 #[test]
 fn face_track_steps_allocate_nothing() {
     let data = require_data!();
@@ -138,14 +139,21 @@ fn face_track_steps_allocate_nothing() {
         .map(|n| common::grey(&data.join(format!("talking-face/images/franck_{n:05}.jpg"))))
         .collect();
     let boxes = FaceDetector::new(DETECTOR_MAX_SIDE).detect(&frames[0].view());
-    for identity in ["franck", "generic"] {
-        let mut face = common::face_track(&b, identity, DEFAULT_DONORS);
+    // The person's own model, the generic one, and a whole donor whose texture is
+    // drawn on every component.
+    let cases = [
+        ("franck", DEFAULT_DONORS, [false; 5]),
+        ("generic", DEFAULT_DONORS, [false; 5]),
+        ("generic", ["einstein"; 5], [true; 5]),
+    ];
+    for (identity, donors, texture) in cases {
+        let mut face = common::face_track_with(&b, identity, donors, texture);
         let mut rendered: Vec<OwnedImage> = frames.clone();
         let frame = |k: usize, face: &mut FaceTrack, out: &mut OwnedImage| {
             let first = (k == 0).then_some(&boxes[..]);
             let s = face.step(&frames[k].view(), k as f64 / 25.0, first);
             let (w, h) = (out.width(), out.height());
-            face.warp(&mut Plane::grey(out.data_mut(), w, h));
+            face.warp(&mut Plane::grey(out.data_mut(), w, h), &ColourMap::GREY);
             s.state
         };
         for (k, out) in rendered.iter_mut().enumerate().take(6) {
@@ -158,7 +166,10 @@ fn face_track_steps_allocate_nothing() {
         }
         ON.with(|c| c.set(false));
         let n = ALLOCATIONS.with(Cell::get);
-        assert_eq!(n, 0, "{identity}: {n} allocations over 24 face-track steps");
+        assert_eq!(
+            n, 0,
+            "{identity} (texture {texture:?}): {n} allocations over 24 face-track steps"
+        );
     }
 }
 
@@ -182,7 +193,8 @@ fn faces_steps_allocate_nothing() {
         faces.step(&frames[k].view(), k as f64 / 25.0, first, &mut events);
         let (w, h) = (out.width(), out.height());
         for face in faces.tracked_mut() {
-            face.track.warp(&mut Plane::grey(out.data_mut(), w, h));
+            face.track
+                .warp(&mut Plane::grey(out.data_mut(), w, h), &ColourMap::GREY);
         }
     }
     ON.with(|c| c.set(false));

@@ -18,6 +18,7 @@ use super::image::ImageView;
 use super::model::{Bundle, TrackedIdentity, quoted};
 use super::retarget::{Donors, Retargeter, Strength};
 use super::scheme::Component;
+use super::texture::{ColourMap, DonorTexture, TextureScratch};
 use super::track::{Smoothing, TrackState, Tracker, TrackerOptions};
 use super::warp::{Plane, Resampling};
 
@@ -29,6 +30,10 @@ pub struct FaceNames {
     /// Per component, in [`Component::ALL`] order: a donor identity, or empty for the
     /// tracked person's own.
     pub donors: [String; 5],
+    /// Per component: whether it is drawn with its donor's texture (the donor's mean
+    /// texture, `super::texture`) as well as their geometry; a component of the tracked
+    /// person's own keeps its own.
+    pub texture: [bool; 5],
 }
 
 /// The numbers a face track runs with; they may change on any frame.
@@ -126,6 +131,9 @@ pub struct FaceTrack {
     pulled: u32,
     /// The share of the composition the plausibility bound kept on the last step.
     kept: f32,
+    /// The donors' textures drawn after the warp, and their buffers.
+    textures: Vec<DonorTexture>,
+    texture_scratch: TextureScratch,
 }
 
 /// What one step did.
@@ -157,7 +165,6 @@ impl FaceTrack {
         compositor.set_resampling(tuning.resampling);
         let n = bundle.scheme.n_points;
         Ok(FaceTrack {
-            bundle,
             names: names.clone(),
             tuning: *tuning,
             fitters,
@@ -170,6 +177,9 @@ impl FaceTrack {
             synthesized: Vec::with_capacity(n),
             pulled: 0,
             kept: 1.0,
+            textures: textures(&bundle, names),
+            texture_scratch: TextureScratch::default(),
+            bundle,
         })
     }
 
@@ -225,6 +235,9 @@ impl FaceTrack {
             }
         }
         self.retargeters = retargeters;
+        if names.donors != self.names.donors || names.texture != self.names.texture {
+            self.textures = textures(&bundle, names);
+        }
         self.names = names.clone();
         if let Some((name, enrolled)) = self.enrolled.clone() {
             self.retarget_enrolled(&name, &enrolled, tuning)?;
@@ -340,14 +353,30 @@ impl FaceTrack {
         };
     }
 
-    /// Warps one plane of the frame the last step tracked (see [`Compositor::warp`]).
-    pub fn warp(&mut self, plane: &mut Plane) {
+    /// Warps one plane of the frame the last step tracked (see [`Compositor::warp`]),
+    /// then draws the donors' textures where `names.texture` asks (`colour`: what the
+    /// plane's channels hold).
+    pub fn warp(&mut self, plane: &mut Plane, colour: &ColourMap) {
         self.compositor.warp(plane);
+        self.draw_textures(plane, colour);
     }
 
-    /// Warps two planes of one geometry together (see [`Compositor::warp_pair`]).
-    pub fn warp_pair<'a>(&mut self, a: &mut Plane<'a>, b: &mut Plane<'a>) {
+    /// Warps two planes of one geometry together (see [`Compositor::warp_pair`]), then
+    /// draws the textures on each.
+    pub fn warp_pair<'a>(
+        &mut self,
+        (a, ca): (&mut Plane<'a>, &ColourMap),
+        (b, cb): (&mut Plane<'a>, &ColourMap),
+    ) {
         self.compositor.warp_pair(a, b);
+        self.draw_textures(a, ca);
+        self.draw_textures(b, cb);
+    }
+
+    fn draw_textures(&mut self, plane: &mut Plane, colour: &ColourMap) {
+        for t in &self.textures {
+            t.draw(plane, colour, &self.synthesized, &mut self.texture_scratch);
+        }
     }
 
     /// The tracker's state: as the last step left it, `Searching` after a reset.
@@ -440,6 +469,26 @@ impl FaceTrack {
         }
         self.tracker.forget();
     }
+}
+
+/// The textures `names` asks for: one per donor, over the components it gives its
+/// texture to; a donor without a texture gives none.
+fn textures(bundle: &Bundle, names: &FaceNames) -> Vec<DonorTexture> {
+    let mut by_donor: Vec<(&str, Vec<Component>)> = Vec::new();
+    for c in Component::ALL {
+        let donor = names.donors[c.index()].as_str();
+        if !names.texture[c.index()] || donor.is_empty() {
+            continue;
+        }
+        match by_donor.iter_mut().find(|(d, _)| *d == donor) {
+            Some((_, cs)) => cs.push(c),
+            None => by_donor.push((donor, vec![c])),
+        }
+    }
+    by_donor
+        .into_iter()
+        .filter_map(|(d, cs)| DonorTexture::new(bundle, bundle.identity(d)?, &cs))
+        .collect()
 }
 
 /// A retargeter to `names.donors` for every identity of `bundle` that can track.

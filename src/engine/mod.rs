@@ -23,6 +23,7 @@ pub mod regress;
 pub mod retarget;
 pub mod scheme;
 pub mod shape;
+pub mod texture;
 pub mod track;
 pub mod train;
 pub mod warp;

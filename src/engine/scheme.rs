@@ -67,6 +67,9 @@ pub struct Scheme {
     /// The nose bridge's points that the eyes and the nose tip place (`None`: the
     /// scheme has none; its nose is retargeted as a whole).
     pub bridge: Option<Bridge>,
+    /// Contours around what a mean texture cannot stand for (the eyes' openings, the
+    /// inner mouth): a donor's texture is not drawn inside them (`super::texture`).
+    pub openings: Vec<Vec<usize>>,
 }
 
 /// The upper nose bridge: points on smooth skin, with no texture of their own, that a
@@ -136,6 +139,7 @@ impl Scheme {
                 tip: 30,
                 inner_eye_corners: (39, 42),
             }),
+            openings: vec![range(36, 41), range(42, 47), range(60, 67)],
         }
     }
 
@@ -155,6 +159,7 @@ impl Scheme {
             outer_eye_corners: (21, 13),
             mirror: None,
             bridge: None,
+            openings: vec![range(13, 20), range(21, 28)],
         }
     }
 

@@ -15,7 +15,7 @@ use gst_video::subclass::prelude::*;
 
 use super::detection::DetectionWorker;
 use super::planes::{self, Luma, PlaneLayout};
-use super::{Overlay, Resampling};
+use super::{Overlay, Resampling, Texture};
 use crate::engine::compose;
 use crate::engine::detect::FaceBox;
 use crate::engine::enrolment::{ENROL_BY_DEFAULT, EnrolmentEvent, Phase};
@@ -113,6 +113,7 @@ impl Default for Settings {
                 face: FaceNames {
                     identity: DEFAULT_IDENTITY.into(),
                     donors: DEFAULT_DONORS.map(String::from),
+                    texture: [false; 5],
                 },
             },
             tuning: Tuning {
@@ -257,6 +258,16 @@ impl ObjectImpl for FaceCompose {
                         "Sets the donor of all five components at once; reads the donor when \
                          all five share one, else the five (left eye, right eye, nose, mouth, \
                          bare face) separated by commas",
+                    )
+                    .mutable_playing()
+                    .build(),
+                glib::ParamSpecFlags::builder::<Texture>("texture")
+                    .nick("Texture")
+                    .blurb(
+                        "The components drawn with their donor's mean texture as well as \
+                         their geometry (the frame's own light and colour kept, faded in \
+                         with no edge; not inside the eyes' openings and the mouth), e.g. \
+                         nose+mouth; a component of the tracked person's own keeps its own",
                     )
                     .mutable_playing()
                     .build(),
@@ -454,6 +465,12 @@ impl ObjectImpl for FaceCompose {
                     .unwrap_or_default();
                 new_names.face.donors = [d.clone(), d.clone(), d.clone(), d.clone(), d];
             }
+            "texture" => {
+                new_names.face.texture = value
+                    .get::<Texture>()
+                    .unwrap_or(Texture::empty())
+                    .components();
+            }
             _ => {
                 if let Some(c) = COMPONENT_PROPS.iter().position(|(d, _)| *d == name) {
                     new_names.face.donors[c] = value
@@ -545,6 +562,7 @@ impl ObjectImpl for FaceCompose {
                     d.join(",").to_value()
                 }
             }
+            "texture" => Texture::from_components(s.names.face.texture).to_value(),
             "identities" => {
                 drop(s);
                 let in_use = lock(&self.bundle).clone();
@@ -1214,7 +1232,8 @@ fn process(
                 let mut pa = plane_of(&a, &mut *lo[a.plane as usize], size, &strides);
                 let mut pb = plane_of(b, &mut *hi[0], size, &strides);
                 if pa.same_geometry(&pb) {
-                    face.warp_pair(&mut pa, &mut pb);
+                    let (ca, cb) = (planes::colour_map(&a), planes::colour_map(b));
+                    face.warp_pair((&mut pa, &ca), (&mut pb, &cb));
                     draw_overlay(face, overlay, &a, &mut pa);
                     draw_overlay(face, overlay, b, &mut pb);
                     i += 2;
@@ -1222,7 +1241,7 @@ fn process(
                 }
             }
             let mut pa = plane_of(&a, &mut *data[a.plane as usize], size, &strides);
-            face.warp(&mut pa);
+            face.warp(&mut pa, &planes::colour_map(&a));
             draw_overlay(face, overlay, &a, &mut pa);
             i += 1;
         }

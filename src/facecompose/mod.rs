@@ -31,6 +31,12 @@
 //!   (an identity of the bundle; empty: the tracked person's own). `donor` sets all five.
 //!   The upper nose bridge, smooth skin between the eyes, keeps its tracked place against
 //!   the eyes' inner corners and the nose tip, wherever their donors put them.
+//! - `texture` (flags, default none): the components drawn with their donor's mean
+//!   texture as well as their geometry, e.g. `nose+mouth`, or all five for a donor's
+//!   whole skin (the paper's future work, its Fig. 7). Only the donor's fine detail is
+//!   taken, over the frame's own light, shade and colour; each component's mask fades to
+//!   nothing at its edge and at the face's outline, and leaves out the eyes' openings
+//!   and the inner mouth. A component of the tracked person's own keeps its own.
 //! - `strength`, and `left-eye-strength` … `bare-face-strength`: blend of tracked (0) and
 //!   synthesized (1) geometry, overall and per component, from −1 (away from the donor)
 //!   to 2 (the difference exaggerated). Whatever the strength, a composition beyond the
@@ -164,8 +170,40 @@ impl From<crate::engine::warp::Resampling> for Resampling {
     }
 }
 
+/// Which components the `texture` property draws with their donor's texture, one
+/// flag per component in the engine's component order.
+#[glib::flags(name = "GstFaceComposeTexture")]
+pub enum Texture {
+    #[flags_value(name = "The left eye and its brow", nick = "left-eye")]
+    LEFT_EYE = 1 << 0,
+    #[flags_value(name = "The right eye and its brow", nick = "right-eye")]
+    RIGHT_EYE = 1 << 1,
+    #[flags_value(name = "The nose", nick = "nose")]
+    NOSE = 1 << 2,
+    #[flags_value(name = "The mouth", nick = "mouth")]
+    MOUTH = 1 << 3,
+    #[flags_value(
+        name = "The bare face: the skin around the features",
+        nick = "bare-face"
+    )]
+    BARE_FACE = 1 << 4,
+}
+
+impl Texture {
+    /// Per component (in `engine::scheme::Component::ALL` order): whether it is set.
+    pub fn components(self) -> [bool; 5] {
+        std::array::from_fn(|i| self.bits() & (1 << i) != 0)
+    }
+
+    pub fn from_components(on: [bool; 5]) -> Texture {
+        let bits = (0..5).filter(|&i| on[i]).fold(0, |b, i| b | 1 << i);
+        Texture::from_bits_truncate(bits)
+    }
+}
+
 pub fn register(plugin: &gst::Plugin) -> Result<(), glib::BoolError> {
     Overlay::static_type().mark_as_plugin_api(gst::PluginAPIFlags::empty());
+    Texture::static_type().mark_as_plugin_api(gst::PluginAPIFlags::empty());
     Resampling::static_type().mark_as_plugin_api(gst::PluginAPIFlags::empty());
     gst::Element::register(
         Some(plugin),

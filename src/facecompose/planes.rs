@@ -3,6 +3,7 @@
 
 use gst_video::VideoFormat;
 
+use crate::engine::texture::ColourMap;
 use crate::engine::warp::Plane;
 
 /// What a sample holds.
@@ -203,24 +204,35 @@ pub fn plane<'a>(
     }
 }
 
-/// The sample values of an sRGB colour in `layout`'s samples (BT.601 limited range for
-/// YUV).
+/// What `layout`'s samples hold, as the linear maps from an sRGB colour that the
+/// engine's texture drawing takes (BT.601 limited range for YUV; alpha holds none).
+pub fn colour_map(layout: &PlaneLayout) -> ColourMap {
+    let mut map = ColourMap::default();
+    for (m, (_, s)) in map.channels.iter_mut().zip(layout.samples) {
+        *m = match s {
+            R => Some([0.0, 1.0, 0.0, 0.0]),
+            G => Some([0.0, 0.0, 1.0, 0.0]),
+            B => Some([0.0, 0.0, 0.0, 1.0]),
+            A => None,
+            Y => Some([16.0, 65.481 / 255.0, 128.553 / 255.0, 24.966 / 255.0]),
+            U => Some([128.0, -37.797 / 255.0, -74.203 / 255.0, 112.0 / 255.0]),
+            V => Some([128.0, 112.0 / 255.0, -93.786 / 255.0, -18.214 / 255.0]),
+        };
+    }
+    map
+}
+
+/// The sample values of an sRGB colour in `layout`'s samples ([`colour_map`]; alpha
+/// opaque).
 pub fn colour(layout: &PlaneLayout, rgb: [u8; 3]) -> [u8; 4] {
     let [r, g, b] = rgb.map(|v| v as f32);
-    let y = 16.0 + (65.481 * r + 128.553 * g + 24.966 * b) / 255.0;
-    let u = 128.0 + (-37.797 * r - 74.203 * g + 112.0 * b) / 255.0;
-    let v = 128.0 + (112.0 * r - 93.786 * g - 18.214 * b) / 255.0;
-    let mut out = [0u8; 4];
-    for (o, (_, s)) in out.iter_mut().zip(layout.samples) {
-        *o = match s {
-            R => rgb[0],
-            G => rgb[1],
-            B => rgb[2],
-            A => 255,
-            Y => y.round().clamp(0.0, 255.0) as u8,
-            U => u.round().clamp(0.0, 255.0) as u8,
-            V => v.round().clamp(0.0, 255.0) as u8,
-        };
+    let mut out = [255u8; 4];
+    for (o, m) in out.iter_mut().zip(colour_map(layout).channels) {
+        if let Some(c) = m {
+            *o = (c[0] + c[1] * r + c[2] * g + c[3] * b)
+                .round()
+                .clamp(0.0, 255.0) as u8;
+        }
     }
     out
 }

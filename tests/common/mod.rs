@@ -166,10 +166,21 @@ pub fn face_track(
     identity: &str,
     donors: [&str; 5],
 ) -> facecompose::engine::face::FaceTrack {
+    face_track_with(bundle, identity, donors, [false; 5])
+}
+
+/// As [`face_track`], the components `texture` says drawn with their donors' textures.
+pub fn face_track_with(
+    bundle: &std::sync::Arc<Bundle>,
+    identity: &str,
+    donors: [&str; 5],
+    texture: [bool; 5],
+) -> facecompose::engine::face::FaceTrack {
     use facecompose::engine::face::{FaceNames, FaceTrack};
     let names = FaceNames {
         identity: identity.to_string(),
         donors: donors.map(String::from),
+        texture,
     };
     FaceTrack::new(bundle.clone(), None, &names, &face_tuning()).unwrap()
 }

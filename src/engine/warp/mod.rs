@@ -99,6 +99,26 @@ impl<'a> Plane<'a> {
     }
 }
 
+/// The pixel box a triangle's pixels lie in (`lo ..= hi`, integer coordinates inside
+/// `[0, width) × [0, height)`) and its signed doubled area; `None` where it has none.
+fn triangle_box([a, b, c]: [Vec2; 3], width: usize, height: usize) -> Option<(Vec2, Vec2, f32)> {
+    let area = signed_area2(a, b, c);
+    if area.abs() < 1e-9 || !area.is_finite() || width == 0 || height == 0 {
+        return None;
+    }
+    let lo = a.min(b).min(c).ceil().max(Vec2::ZERO);
+    let hi = a
+        .max(b)
+        .max(c)
+        .floor()
+        .min(Vec2::new((width - 1) as f32, (height - 1) as f32));
+    (lo.x <= hi.x && lo.y <= hi.y).then_some((lo, hi, area))
+}
+
+/// A barycentric weight counts as inside down to this (pixels on a shared edge belong
+/// to both triangles).
+const INSIDE_EPS: f32 = -1e-5;
+
 /// Calls `f(x, y, [w0, w1, w2])` for every pixel whose center (integer coordinates) lies
 /// in triangle (a, b, c) and in `[0, width) × [0, height)`, with its barycentric weights.
 pub fn rasterize(
@@ -107,29 +127,83 @@ pub fn rasterize(
     height: usize,
     mut f: impl FnMut(usize, usize, [f32; 3]),
 ) {
-    let area = signed_area2(a, b, c);
-    if area.abs() < 1e-9 || !area.is_finite() || width == 0 || height == 0 {
+    let Some((lo, hi, area)) = triangle_box([a, b, c], width, height) else {
         return;
-    }
-    let lo = a.min(b).min(c).ceil().max(Vec2::ZERO);
-    let hi = a
-        .max(b)
-        .max(c)
-        .floor()
-        .min(Vec2::new((width - 1) as f32, (height - 1) as f32));
-    if lo.x > hi.x || lo.y > hi.y {
-        return;
-    }
+    };
     let inv = 1.0 / area;
-    const EPS: f32 = -1e-5;
     for y in lo.y as usize..=hi.y as usize {
         for x in lo.x as usize..=hi.x as usize {
             let p = Vec2::new(x as f32, y as f32);
             let w0 = signed_area2(p, b, c) * inv;
             let w1 = signed_area2(a, p, c) * inv;
             let w2 = 1.0 - w0 - w1;
-            if w0 >= EPS && w1 >= EPS && w2 >= EPS {
+            if w0 >= INSIDE_EPS && w1 >= INSIDE_EPS && w2 >= INSIDE_EPS {
                 f(x, y, [w0, w1, w2]);
+            }
+        }
+    }
+}
+
+/// As [`rasterize`] (every pixel whose center lies in the triangle, with its
+/// barycentric weights), row by row: each row's weights stepped along it, and only the
+/// pixels between the row's crossings of the triangle's edges visited (for large
+/// triangles; the weights' last bits may differ from [`rasterize`]'s).
+pub fn rasterize_rows(
+    [a, b, c]: [Vec2; 3],
+    width: usize,
+    height: usize,
+    mut f: impl FnMut(usize, usize, [f32; 3]),
+) {
+    let Some((lo, hi, area)) = triangle_box([a, b, c], width, height) else {
+        return;
+    };
+    let inv = 1.0 / area;
+    // w0 and w1 are the areas of (p, b, c) and (a, p, c) over the triangle's: affine
+    // in p, so w = w(lo) + x·dx + y·dy.
+    let weight = |p: Vec2| {
+        let w0 = (b - p).perp_dot(c - p) * inv;
+        let w1 = (c - p).perp_dot(a - p) * inv;
+        [w0, w1, 1.0 - w0 - w1]
+    };
+    let at0 = weight(lo);
+    let (ax, ay) = (weight(lo + Vec2::X), weight(lo + Vec2::Y));
+    let dx = [ax[0] - at0[0], ax[1] - at0[1], ax[2] - at0[2]];
+    let dy = [ay[0] - at0[0], ay[1] - at0[1], ay[2] - at0[2]];
+    const EPS: f32 = INSIDE_EPS;
+    let (x_lo, x_hi) = (lo.x as usize, hi.x as usize);
+    for y in lo.y as usize..=hi.y as usize {
+        let fy = y as f32 - lo.y;
+        let row = [0, 1, 2].map(|k| at0[k] + dy[k] * fy);
+        // The span where all three weights are at least EPS: each weight is linear in x.
+        let (mut first, mut last) = (0.0f32, (x_hi - x_lo) as f32);
+        for k in 0..3 {
+            if dx[k].abs() < 1e-12 {
+                if row[k] < EPS {
+                    first = f32::MAX;
+                }
+            } else {
+                let cross = (EPS - row[k]) / dx[k];
+                if dx[k] > 0.0 {
+                    first = first.max(cross.ceil());
+                } else {
+                    last = last.min(cross.floor());
+                }
+            }
+        }
+        // (Neither end is NaN where the area is finite; a NaN one would draw nothing.)
+        if first
+            .partial_cmp(&last)
+            .is_none_or(|o| o == std::cmp::Ordering::Greater)
+        {
+            continue;
+        }
+        for i in first as usize..=last as usize {
+            let fx = i as f32;
+            let w = [0, 1, 2].map(|k| row[k] + dx[k] * fx);
+            // The span's ends by the formula above, checked again as the stepped weights
+            // round: a pixel is drawn when [`rasterize`] would draw it.
+            if w[0] >= EPS && w[1] >= EPS && w[2] >= EPS {
+                f(x_lo + i, y, w);
             }
         }
     }
@@ -164,6 +238,54 @@ pub fn warp_piecewise_affine(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The row rasterizer visits the pixels [`rasterize`] does, with the same weights
+    /// to rounding, for triangles of any orientation, partly outside the image, thin and
+    /// large.
+    #[test]
+    fn row_rasterizing_visits_the_same_pixels() {
+        let triangles = [
+            [
+                Vec2::new(3.2, 1.7),
+                Vec2::new(40.6, 12.1),
+                Vec2::new(11.5, 37.9),
+            ],
+            [
+                Vec2::new(11.5, 37.9),
+                Vec2::new(40.6, 12.1),
+                Vec2::new(3.2, 1.7),
+            ],
+            [
+                Vec2::new(-10.0, -5.0),
+                Vec2::new(70.3, 20.0),
+                Vec2::new(20.0, 90.0),
+            ],
+            [
+                Vec2::new(0.0, 0.0),
+                Vec2::new(30.0, 0.5),
+                Vec2::new(60.0, 1.0),
+            ],
+            [
+                Vec2::new(5.0, 5.0),
+                Vec2::new(5.0, 25.0),
+                Vec2::new(25.0, 5.0),
+            ],
+        ];
+        for t in triangles {
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            rasterize(t, 50, 40, |x, y, w| a.push((x, y, w)));
+            rasterize_rows(t, 50, 40, |x, y, w| b.push((x, y, w)));
+            let key = |v: &Vec<(usize, usize, [f32; 3])>| {
+                v.iter().map(|&(x, y, _)| (y, x)).collect::<Vec<_>>()
+            };
+            assert_eq!(key(&a), key(&b), "{t:?}");
+            for ((_, _, wa), (_, _, wb)) in a.iter().zip(&b) {
+                for k in 0..3 {
+                    assert!((wa[k] - wb[k]).abs() < 1e-4, "{t:?}: {wa:?} {wb:?}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn rasterized_triangles_tile_without_gaps() {
