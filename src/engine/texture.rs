@@ -2,14 +2,19 @@
 //! a component drawn with its donor's mean texture instead of the tracked person's own,
 //! laid on the synthesized shape through the mesh.
 //!
-//! Only the donor's detail is taken: the frame's own light and colour over the component
-//! stay, so that a photo lit from one side or of another skin tone does not show as a
-//! patch. Per channel, the own pixels and the donor's over the component are each fitted
-//! with a plane `a + b·x + c·y` (weighted least squares), and the drawn value is the
-//! donor's less its plane plus the own one. The component's mask, in the donor's
-//! reference frame, fades from 1 inside to 0 at its edge, so no edge shows; the eyes'
-//! openings and the inner mouth are not in it (their own pixels blink, look around and
-//! show teeth, which a mean texture cannot).
+//! Only the donor's detail is taken: the frame's own light, shade and colour over the
+//! component stay, so that a photo lit from one side or of another skin tone does not
+//! show as a patch. Both are split in the donor's reference frame into light and shade
+//! (a blur over the mesh, 0.12 inter-ocular distances) and detail (what is left): the
+//! donor's detail is precomputed, the frame's light and shade is its pixels laid into
+//! that frame on each draw and blurred, and the value drawn is the second plus the
+//! first. The mask, in the
+//! same frame, fades from 1 inside each component to 0 at its edge and at the face's
+//! outline, so no edge shows; the eyes' openings and the inner mouth are not in it
+//! (their own pixels blink, look around and show teeth, which a mean texture cannot).
+//! What is drawn, premultiplied by the mask, is laid on a grid of the plane about one
+//! reference-frame pixel apart, through the mesh on the synthesized shape, and blended
+//! into every pixel: `o·(1 − A) + A·v`.
 
 use glam::Vec2;
 
