@@ -103,7 +103,7 @@ fn a_donor_texture_brings_its_detail_and_keeps_the_frames_light() {
     assert!(n > 10_000, "{n} pixels drawn");
     assert!(detail / n as f64 > 1.5, "the donor's detail shows");
     // Nothing beyond the mesh (the shape's convex hull), nor in the eyes.
-    let hull = convex_hull(&shape);
+    let hull: Vec<Vec2> = convex_hull(&shape).iter().map(|&i| shape[i]).collect();
     let mut opening = 0;
     let eye: Vec<Vec2> = (36..42).map(|i| shape[i]).collect();
     let inside = |poly: &[Vec2], p: Vec2| {

@@ -20,7 +20,7 @@
 use glam::Vec2;
 
 use super::mesh::{Mesh, signed_area2};
-use super::shape::centroid;
+use super::shape::{centroid, convex_hull, inside};
 
 /// The lattice's spacing as a fraction of the reference face's width.
 const STEP: f32 = 1.0 / 12.0;
@@ -184,45 +184,6 @@ fn segment_distance(q: Vec2, a: Vec2, b: Vec2) -> (f32, f32) {
     let ab = b - a;
     let t = ((q - a).dot(ab) / ab.length_squared().max(1e-12)).clamp(0.0, 1.0);
     (q.distance(a + ab * t), t)
-}
-
-/// The indices of `points` on their convex hull, counter-clockwise (y down: as the
-/// mesh's triangles), by the monotone chain.
-fn convex_hull(points: &[Vec2]) -> Vec<usize> {
-    let mut order: Vec<usize> = (0..points.len()).collect();
-    order.sort_by(|&a, &b| {
-        let (p, q) = (points[a], points[b]);
-        p.x.total_cmp(&q.x).then(p.y.total_cmp(&q.y))
-    });
-    let mut hull: Vec<usize> = Vec::with_capacity(2 * points.len());
-    for pass in 0..2 {
-        let start = hull.len();
-        for &i in order.iter() {
-            while hull.len() >= start + 2
-                && signed_area2(
-                    points[hull[hull.len() - 2]],
-                    points[hull[hull.len() - 1]],
-                    points[i],
-                ) <= 0.0
-            {
-                hull.pop();
-            }
-            hull.push(i);
-        }
-        hull.pop();
-        if pass == 0 {
-            order.reverse();
-        }
-    }
-    hull
-}
-
-/// Whether `q` is inside the convex polygon `hull` (indices into `points`, in
-/// [`convex_hull`]'s order).
-fn inside(points: &[Vec2], hull: &[usize], q: Vec2) -> bool {
-    hull.len() >= 3
-        && (0..hull.len())
-            .all(|k| signed_area2(points[hull[k]], points[hull[(k + 1) % hull.len()]], q) >= 0.0)
 }
 
 /// The triangle of `mesh` over `points` holding `q`, and `q`'s barycentric weights in it.

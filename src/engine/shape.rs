@@ -4,6 +4,8 @@
 use glam::Vec2;
 use nalgebra::DVector;
 
+use super::mesh::signed_area2;
+
 /// A similarity transform `x ↦ [a −b; b a]·x + t` (scale·rotation, then translation).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Similarity {
@@ -278,33 +280,43 @@ pub fn procrustes(shapes: &[Vec<Vec2>], orient: (usize, usize)) -> Procrustes {
     }
 }
 
-/// The convex hull of `points`, counter-clockwise in image coordinates (monotone chain).
-pub fn convex_hull(points: &[Vec2]) -> Vec<Vec2> {
-    let mut p = points.to_vec();
-    p.sort_by(|a, b| a.x.total_cmp(&b.x).then(a.y.total_cmp(&b.y)));
-    if p.len() < 3 {
-        return p;
-    }
-    let cross = |o: Vec2, a: Vec2, b: Vec2| (a - o).perp_dot(b - o);
-    let mut hull: Vec<Vec2> = Vec::with_capacity(2 * p.len());
+/// The indices of `points` on their convex hull, counter-clockwise (y down: as the
+/// mesh's triangles), by the monotone chain.
+pub fn convex_hull(points: &[Vec2]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..points.len()).collect();
+    order.sort_by(|&a, &b| {
+        let (p, q) = (points[a], points[b]);
+        p.x.total_cmp(&q.x).then(p.y.total_cmp(&q.y))
+    });
+    let mut hull: Vec<usize> = Vec::with_capacity(2 * points.len());
     for pass in 0..2 {
         let start = hull.len();
-        let iter: Box<dyn Iterator<Item = &Vec2>> = if pass == 0 {
-            Box::new(p.iter())
-        } else {
-            Box::new(p.iter().rev())
-        };
-        for &q in iter {
+        for &i in order.iter() {
             while hull.len() >= start + 2
-                && cross(hull[hull.len() - 2], hull[hull.len() - 1], q) <= 0.0
+                && signed_area2(
+                    points[hull[hull.len() - 2]],
+                    points[hull[hull.len() - 1]],
+                    points[i],
+                ) <= 0.0
             {
                 hull.pop();
             }
-            hull.push(q);
+            hull.push(i);
         }
         hull.pop();
+        if pass == 0 {
+            order.reverse();
+        }
     }
     hull
+}
+
+/// Whether `q` is inside the convex polygon `hull` (indices into `points`, in
+/// [`convex_hull`]'s order).
+pub fn inside(points: &[Vec2], hull: &[usize], q: Vec2) -> bool {
+    hull.len() >= 3
+        && (0..hull.len())
+            .all(|k| signed_area2(points[hull[k]], points[hull[(k + 1) % hull.len()]], q) >= 0.0)
 }
 
 #[cfg(test)]

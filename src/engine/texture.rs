@@ -21,7 +21,7 @@ use glam::Vec2;
 use super::mesh::Mesh;
 use super::model::{Bundle, Identity};
 use super::scheme::{Component, Scheme};
-use super::shape::convex_hull;
+use super::shape::{convex_hull, inside as in_hull};
 use super::warp::frame::ReferenceFrame;
 use super::warp::{Plane, rasterize, rasterize_rows};
 
@@ -152,8 +152,6 @@ impl DonorTexture {
                 [t[0] - s[0] / n, t[1] - s[1] / n, t[2] - s[2] / n]
             })
             .collect();
-        let mut weights: Vec<[f32; 1]> = inside.iter().map(|&x| [x]).collect();
-        blur(&mut weights, w, h, radius, &mut Vec::new());
         let mesh = bundle.mesh.clone();
         let triangles: Vec<usize> = (0..mesh.triangles.len())
             .filter(|&t| {
@@ -174,7 +172,8 @@ impl DonorTexture {
             mesh,
             detail,
             mask,
-            inside: weights.iter().map(|x| x[0]).collect(),
+            // The inside, blurred with the shade (its fourth channel).
+            inside: shade.iter().map(|s| s[3]).collect(),
             triangles,
             radius,
             eyes: (r, l),
@@ -400,16 +399,12 @@ fn component_indicator(
     w: usize,
     h: usize,
 ) -> Vec<f32> {
-    let hulls: Vec<Vec<Vec2>> = Component::FEATURES
+    let hulls: Vec<(Vec<Vec2>, Vec<usize>)> = Component::FEATURES
         .iter()
         .map(|&c| {
-            convex_hull(
-                &scheme
-                    .points(c)
-                    .iter()
-                    .map(|&i| shape[i])
-                    .collect::<Vec<_>>(),
-            )
+            let points: Vec<Vec2> = scheme.points(c).iter().map(|&i| shape[i]).collect();
+            let hull = convex_hull(&points);
+            (points, hull)
         })
         .collect();
     let openings: Vec<Vec<Vec2>> = scheme
@@ -425,7 +420,10 @@ fn component_indicator(
                 continue;
             }
             let p = Vec2::new(x as f32, y as f32);
-            let in_feature = |c: Component| contains(&hulls[c.index()], p);
+            let in_feature = |c: Component| {
+                let (points, hull) = &hulls[c.index()];
+                in_hull(points, hull, p)
+            };
             let on = match component {
                 Component::BareFace => !Component::FEATURES.into_iter().any(in_feature),
                 c => in_feature(c),
@@ -438,7 +436,8 @@ fn component_indicator(
     out
 }
 
-/// Whether `p` lies inside the polygon `poly` (even-odd rule).
+/// Whether `p` lies inside the polygon `poly` (even-odd rule; an opening need not be
+/// convex, as [`in_hull`]'s hulls are).
 fn contains(poly: &[Vec2], p: Vec2) -> bool {
     let mut inside = false;
     for i in 0..poly.len() {
