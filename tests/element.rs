@@ -459,9 +459,11 @@ fn properties_change_while_playing() {
                 "",
                 "no-such-donor",
                 "wide-mouth",
+                "breakingbad",
             ];
             // What each property must read back: the last valid value set (the
-            // unknown donor, identity and the bad model keep the one before).
+            // unknown donor, the donor turned too far, identity and the bad model keep
+            // the one before).
             let mut nose = element.property::<String>("nose");
             let mut identity = element.property::<String>("identity");
             let mut strength = element.property::<f64>("strength");
@@ -477,7 +479,7 @@ fn properties_change_while_playing() {
                 seen = f;
                 i += 1;
                 let name = names[(i % names.len() as u64) as usize];
-                let valid = name != "no-such-donor";
+                let valid = name != "no-such-donor" && name != "breakingbad";
                 match i % 12 {
                     0 => {
                         strength = (i % 11) as f64 / 10.0;
@@ -622,22 +624,35 @@ fn a_bad_model_at_start_is_an_error_naming_the_file() {
         assert!(error.contains(path), "the error names the file: {error}");
         p.set_state(gst::State::Null).unwrap();
     }
-    let p = gst::parse::launch("videotestsrc num-buffers=3 ! facecompose nose=nobody ! fakesink")
+    // The error a pipeline with `nose=NAME` stops with at start.
+    let nose_error = |name: &str| {
+        let p = gst::parse::launch(&format!(
+            "videotestsrc num-buffers=3 ! facecompose nose={name} ! fakesink"
+        ))
         .unwrap();
-    let _ = p.set_state(gst::State::Playing);
-    std::thread::sleep(Duration::from_millis(200));
-    let error = bus_messages(&p)
-        .into_iter()
-        .find_map(|m| match m.view() {
+        let _ = p.set_state(gst::State::Playing);
+        std::thread::sleep(Duration::from_millis(200));
+        let error = bus_messages(&p).into_iter().find_map(|m| match m.view() {
             gst::MessageView::Error(e) => Some(e.error().to_string()),
             _ => None,
-        })
-        .expect("an unknown donor at start is an error");
+        });
+        p.set_state(gst::State::Null).unwrap();
+        error.unwrap_or_else(|| panic!("nose={name} at start is an error"))
+    };
+    let error = nose_error("nobody");
     assert!(
         error.contains("nobody") && error.contains("takeo"),
         "{error}"
     );
-    p.set_state(gst::State::Null).unwrap();
+    // A donor of the bundle photographed with the head turned too far: refused at start,
+    // saying why and which donors serve.
+    let error = nose_error("breakingbad");
+    assert!(
+        error.contains("'breakingbad' for nose")
+            && error.contains("turned too far")
+            && error.contains("takeo"),
+        "{error}"
+    );
     let _ = std::fs::remove_file(garbage);
 }
 

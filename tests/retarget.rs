@@ -422,7 +422,7 @@ fn the_plausibility_bound_keeps_compositions_faces() {
     let q = Similarity::new(150.0, 0.05, 320.0, 240.0);
     let tracked = q.apply_all(&franck.mean_shape);
     let mut out = Vec::new();
-    let mild = donors(["takeo", "takeo", "breakingbad", "lenna", ""]);
+    let mild = donors(["takeo", "takeo", "long-nose", "lenna", ""]);
     let mut r = Retargeter::new(&b, "franck", &mild).unwrap();
     r.retarget(&tracked, false, &mut out);
     assert_eq!(r.kept(), 1.0);
@@ -460,7 +460,7 @@ fn strength_exaggerates_within_the_bound() {
     let person = &b.identity("takeo").unwrap().mean_shape;
     let tracked = Similarity::new(150.0, 0.0, 320.0, 240.0).apply_all(person);
     // takeo tracked as franck: eq. 7's ΔF is takeo's face against franck's mean.
-    let nose: Donors = [None, None, Some("breakingbad"), None, None].map(|d| d.map(String::from));
+    let nose: Donors = [None, None, Some("long-nose"), None, None].map(|d| d.map(String::from));
     let mut r = Retargeter::new(&b, "franck", &nose).unwrap();
     let mut full = Vec::new();
     r.retarget(&tracked, false, &mut full);
@@ -499,6 +499,9 @@ fn strength_exaggerates_within_the_bound() {
 /// The asymmetry that `build` reports: nothing for a symmetric face, whatever its roll
 /// and size; more the more one half is foreshortened (a turned head); and on the real
 /// donor photos, `breakingbad`'s turned head beyond the limit, `takeo`'s frontal one not.
+/// Beyond it the bundle's donor is refused, with a message that says why and which
+/// donors serve, by the retargeter and by the element's name check alike; the donors
+/// photographed with the head turned less (`einstein`, `lenna`) serve.
 #[test]
 fn asymmetry_measures_a_turned_head() {
     use facecompose::engine::shape::{TURNED_ASYMMETRY, asymmetry};
@@ -538,4 +541,31 @@ fn asymmetry_measures_a_turned_head() {
     let frontal_photo = asymmetry(&photo("takeo"), mirror, eyes).unwrap();
     assert!(turned_photo > TURNED_ASYMMETRY, "{turned_photo}");
     assert!(frontal_photo < TURNED_ASYMMETRY, "{frontal_photo}");
+    let nose = |name: &str| -> Donors { [None, None, Some(name.to_string()), None, None] };
+    let refused = Retargeter::new(&b, "generic", &nose("breakingbad"))
+        .map(|_| ())
+        .expect_err("a donor turned too far is refused");
+    assert!(
+        refused.contains("'breakingbad' for nose")
+            && refused.contains("turned too far")
+            && refused.contains("takeo")
+            && !refused.contains("breakingbad,"),
+        "{refused}"
+    );
+    let names = |donor: &str| facecompose::engine::face::FaceNames {
+        identity: "auto".into(),
+        donors: ["", "", donor, "", ""].map(String::from),
+        texture: [false; 5],
+    };
+    let check = facecompose::engine::face::check_names;
+    assert_eq!(check(&b, &names("breakingbad")), Err(refused));
+    assert!(!b.donors().contains(&"breakingbad"));
+    for served in ["einstein", "lenna", "takeo", "imm-11", "franck"] {
+        assert!(
+            Retargeter::new(&b, "generic", &nose(served)).is_ok(),
+            "{served}"
+        );
+        assert_eq!(check(&b, &names(served)), Ok(()), "{served}");
+        assert!(b.donors().contains(&served), "{served}");
+    }
 }

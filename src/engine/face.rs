@@ -97,13 +97,19 @@ pub fn check_names(bundle: &Bundle, names: &FaceNames) -> Result<(), String> {
     }
     for c in Component::ALL {
         let d = names.donors[c.index()].as_str();
-        if !d.is_empty() && bundle.identity(d).is_none() {
+        if d.is_empty() {
+            continue;
+        }
+        let Some(donor) = bundle.identity(d) else {
             return Err(format!(
                 "unknown donor {} for {}; valid: {} (or empty for the tracked person's own)",
                 quoted(d),
                 c.name(),
-                bundle.names().join(", ")
+                bundle.donors().join(", ")
             ));
+        };
+        if let Some(why) = bundle.donor_refusal(donor, c) {
+            return Err(why);
         }
     }
     Ok(())

@@ -229,6 +229,51 @@ impl Bundle {
             .chain(self.identities.iter().map(|i| i.name.as_str()))
             .collect()
     }
+
+    /// Why `donor` cannot give its geometry to component `c`, if it cannot: its photos show the head
+    /// turned too far for the retargeter to take it free of pose (the asymmetry of its
+    /// mean shape, in the generic model's markup, beyond
+    /// [`super::shape::TURNED_ASYMMETRY`]).
+    /// Such a donor's mirror average keeps the turn's foreshortening and its far side's
+    /// guessed outline: a face composed from it widens past the head and tears at the
+    /// temple.
+    pub fn donor_refusal(&self, donor: &Identity, c: Component) -> Option<String> {
+        let a = self.turn(donor)?;
+        Some(format!(
+            "donor {} for {}: its photos show the head turned too far (asymmetry {a:.2} \
+             inter-ocular distances, beyond {}) for its geometry to be taken free of pose; \
+             valid donors: {} (or empty for the tracked person's own)",
+            quoted(&donor.name),
+            c.name(),
+            super::shape::TURNED_ASYMMETRY,
+            self.donors().join(", ")
+        ))
+    }
+
+    /// Names of the identities that can be donors, generic first: all but those too
+    /// turned ([`Bundle::donor_refusal`]).
+    pub fn donors(&self) -> Vec<&str> {
+        std::iter::once(&self.generic)
+            .chain(&self.identities)
+            .filter(|i| self.turn(i).is_none())
+            .map(|i| i.name.as_str())
+            .collect()
+    }
+
+    /// The [`super::shape::asymmetry`] of `identity`'s mean shape (in the generic
+    /// model's markup) where it is beyond [`super::shape::TURNED_ASYMMETRY`].
+    fn turn(&self, identity: &Identity) -> Option<f64> {
+        let offset = identity.markup_offset.as_deref().unwrap_or(&[]);
+        let shape: Vec<Vec2> = identity
+            .mean_shape
+            .iter()
+            .enumerate()
+            .map(|(k, &p)| p - offset.get(k).copied().unwrap_or(Vec2::ZERO))
+            .collect();
+        let (mirror, eyes) = (self.scheme.mirror.as_deref(), self.scheme.outer_eye_corners);
+        super::shape::asymmetry(&shape, mirror, eyes)
+            .filter(|&a| a > super::shape::TURNED_ASYMMETRY)
+    }
 }
 
 #[cfg(test)]

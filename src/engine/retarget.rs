@@ -249,9 +249,12 @@ impl Retargeter {
                     "unknown donor {} for the {} (known: {})",
                     super::model::quoted(name),
                     c.name(),
-                    valid()
+                    bundle.donors().join(", ")
                 )
             })?;
+            if let Some(why) = bundle.donor_refusal(donor, c) {
+                return Err(why);
+            }
             let (basis, _) = bundle.component_basis(donor, c);
             // `S^new_φ,0` from the donor's mean shape in the generic model's markup (its
             // markup offset out), free of head pose where the scheme says how points

@@ -275,8 +275,10 @@ impl ObjectImpl for FaceCompose {
                     .nick("Identities")
                     .blurb(
                         "The identities of the bundle in use (of the embedded default one \
-                         before a model is loaded), separated by commas: the valid donors, \
-                         and with an AAM the valid `identity` values",
+                         before a model is loaded), separated by commas: the valid donors \
+                         (but those photographed with the head turned too far, which \
+                         `facecompose build` warns of), and with an AAM the valid \
+                         `identity` values",
                     )
                     .read_only()
                     .build(),

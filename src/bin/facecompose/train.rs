@@ -270,7 +270,7 @@ pub(crate) fn build(manifest: &Path, output: &Path, strict: bool, as_json: bool)
             .filter(|&a| a > facecompose::engine::shape::TURNED_ASYMMETRY)
         {
             println!(
-                "warning: identity '{}': its photos' head is turned (asymmetry {a:.2} inter-ocular distances, beyond {}); as a donor its component shapes keep some of the turn — give frontal photos",
+                "warning: identity '{}': its photos' head is turned (asymmetry {a:.2} inter-ocular distances, beyond {}), too far for its geometry to be taken free of pose: the element refuses it as a donor — give frontal photos",
                 r.name,
                 facecompose::engine::shape::TURNED_ASYMMETRY
             );
