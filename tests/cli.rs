@@ -739,6 +739,20 @@ fn eval_composition_measures_the_drawing() {
     assert!(own["tracked"].as_u64().unwrap() > 2500);
     assert_eq!(f(&own, "bounded_frames"), 0.0);
     assert!(moves(&own).iter().all(|&m| m < 1e-3), "{:?}", moves(&own));
+    // The share of each component's move that re-tracking found: none moved.
+    let follow = |r: &serde_json::Value| -> Vec<Option<f64>> {
+        r["retrack_follow"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c[1].as_f64())
+            .collect()
+    };
+    assert!(
+        follow(&own).iter().all(Option::is_none),
+        "{:?}",
+        follow(&own)
+    );
     assert!(f(&own, "retrack_excess").abs() < 0.005);
     assert!((f(&own, "flicker_output") - f(&own, "flicker_input")).abs() < 0.05);
     // Nothing moved, nothing resampled: the input's detail, exactly.
@@ -748,6 +762,17 @@ fn eval_composition_measures_the_drawing() {
     let m = moves(&default);
     assert!(m[..4].iter().all(|&v| v > 0.01), "features move: {m:?}");
     assert!(m[4] < 1e-3, "the bare face is the person's own: {m:?}");
+    // The features' moves are in the pixels: re-tracking finds a good part of each (0.38
+    // to 0.81 on this clip; the landmarker's shape prior holds back the rest), the bare
+    // face's none.
+    let found = follow(&default);
+    assert!(
+        found[..4]
+            .iter()
+            .all(|f| f.is_some_and(|f| f > 0.25 && f < 1.2))
+            && found[4].is_none(),
+        "{found:?}"
+    );
     assert!(f(&default, "synthesized_beyond") <= f(&default, "tracked_beyond") + 0.01);
     assert!(f(&default, "seam_ring").abs() <= 0.5);
     assert!(f(&default, "flicker_output") <= f(&default, "flicker_input") * 1.1);

@@ -65,6 +65,13 @@ pub struct CompositionReport {
     /// landmarks from the tracked ones and of the output's from the synthesized ones
     /// (inter-ocular distances).
     pub retrack_components: Vec<(String, f64, f64)>,
+    /// Per component, in [`Component::ALL`] order: the share of its move (tracked to
+    /// synthesized) that re-tracking found in the pixels, the output's fresh landmarks
+    /// less the input's projected on it (`Σ (o − i)·(s − t) / Σ |s − t|²` over its
+    /// points and the re-tracked frames); `None` where it did not move. Below 1 where
+    /// the landmarker's shape prior holds a changed component near the faces it was
+    /// trained on, as the excess above then counts.
+    pub retrack_follow: Vec<(String, Option<f64>)>,
     /// Mean distance each component's points moved from tracked to synthesized, in
     /// inter-ocular distances, in [`Component::ALL`] order.
     pub component_move: Vec<(String, f64)>,
@@ -284,6 +291,8 @@ pub fn eval_composition(
     let (mut retrack_in, mut retrack_out) = (Vec::new(), Vec::new());
     let mut moved = [0.0f64; 5];
     let mut retrack_parts = [(0.0f64, 0.0f64); 5];
+    // Per component: Σ (o − i)·(s − t) and Σ |s − t|² (inter-ocular units squared).
+    let mut follow = [(0.0f64, 0.0f64); 5];
     let (mut flicker_in, mut flicker_out) = (Vec::new(), Vec::new());
     let mut ring = (0.0, 0.0, 0usize);
     let mut outline = (0.0, 0.0, 0usize);
@@ -347,6 +356,12 @@ pub fn eval_composition(
                 };
                 retrack_parts[c.index()].0 += d(&i, &tracked_g);
                 retrack_parts[c.index()].1 += d(&o, &synthesized_g);
+                for &k in idx {
+                    let moved = ((synthesized_g[k] - tracked_g[k]) / iod as f32).as_dvec2();
+                    let found = ((o[k] - i[k]) / iod as f32).as_dvec2();
+                    follow[c.index()].0 += found.dot(moved);
+                    follow[c.index()].1 += moved.length_squared();
+                }
             }
             retrack_in.push(normalized_distance(&i, &tracked_g, eyes));
             retrack_out.push(normalized_distance(&o, &synthesized_g, eyes));
@@ -422,6 +437,16 @@ pub fn eval_composition(
                 let (i, o) = retrack_parts[c.index()];
                 let n = retrack_in.len().max(1) as f64;
                 (c.name().to_string(), i / n, o / n)
+            })
+            .collect(),
+        retrack_follow: Component::ALL
+            .iter()
+            .map(|c| {
+                let (found, moved) = follow[c.index()];
+                // Unmoved: under a thousandth of an inter-ocular distance a point.
+                let points = (bundle.scheme.points(*c).len() * retrack_in.len()) as f64;
+                let share = (moved > points * 1e-6).then(|| found / moved);
+                (c.name().to_string(), share)
             })
             .collect(),
         component_move: Component::ALL

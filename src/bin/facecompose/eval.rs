@@ -481,6 +481,18 @@ pub(crate) fn run(what: Eval) -> Result<()> {
                 "  per component, input/output (inter-ocular distances): {}",
                 parts.join(", ")
             );
+            let follow: Vec<String> = r
+                .retrack_follow
+                .iter()
+                .map(|(c, f)| match f {
+                    Some(f) => format!("{c} {f:.2}"),
+                    None => format!("{c} -"),
+                })
+                .collect();
+            println!(
+                "  share of each component's move that re-tracking found (- unmoved): {}",
+                follow.join(", ")
+            );
             let moves: Vec<String> = r
                 .component_move
                 .iter()
