@@ -224,16 +224,7 @@ fn a_warp_shared_with_the_helper_writes_the_same_bytes() {
             face.warp(&mut Plane::grey(&mut grey, w, h), &ColourMap::GREY);
             let mut packed = rgbx.clone();
             face.warp(
-                &mut Plane {
-                    data: &mut packed,
-                    width: w,
-                    height: h,
-                    stride: 4 * w,
-                    pixel_stride: 4,
-                    offsets: [0, 1, 2, 3],
-                    channels: 3,
-                    log2_sub: (0, 0),
-                },
+                &mut common::rgbx_plane(&mut packed, w, h, 3),
                 &ColourMap::RGB,
             );
             let (mut a, mut b): (Vec<u8>, Vec<u8>) =

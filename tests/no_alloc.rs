@@ -149,11 +149,19 @@ fn face_track_steps_allocate_nothing() {
     for (identity, donors, texture) in cases {
         let mut face = common::face_track_with(&b, identity, donors, texture);
         let mut rendered: Vec<OwnedImage> = frames.clone();
-        let frame = |k: usize, face: &mut FaceTrack, out: &mut OwnedImage| {
+        // Two chroma planes, warped and textured together as an I420 frame's are.
+        let (w, h) = (frames[0].width(), frames[0].height());
+        let mut chroma = [128u8, 128].map(|v| vec![v; w.div_ceil(2) * h.div_ceil(2)]);
+        let mut frame = |k: usize, face: &mut FaceTrack, out: &mut OwnedImage| {
             let first = (k == 0).then_some(&boxes[..]);
             let s = face.step(&frames[k].view(), k as f64 / 25.0, first);
             let (w, h) = (out.width(), out.height());
             face.warp(&mut Plane::grey(out.data_mut(), w, h), &ColourMap::GREY);
+            let [u, v] = &mut chroma;
+            face.warp_pair(
+                (&mut common::chroma_plane(u, w, h), &ColourMap::GREY),
+                (&mut common::chroma_plane(v, w, h), &ColourMap::GREY),
+            );
             s.state
         };
         for (k, out) in rendered.iter_mut().enumerate().take(6) {

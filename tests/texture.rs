@@ -63,8 +63,7 @@ fn a_donor_texture_brings_its_detail_and_keeps_the_frames_light() {
     let mut after = before.clone();
     let mut scratch = TextureScratch::default();
     texture.draw(
-        &mut Plane::grey(&mut after, W, H),
-        &ColourMap::GREY,
+        &mut [(&mut Plane::grey(&mut after, W, H), &ColourMap::GREY)],
         &shape,
         &mut scratch,
     );
@@ -153,17 +152,10 @@ fn a_donor_texture_keeps_the_frames_colour() {
     let before: Vec<u8> = (0..W * H).flat_map(|_| skin).collect();
     let mut after = before.clone();
     texture.draw(
-        &mut Plane {
-            data: &mut after,
-            width: W,
-            height: H,
-            stride: 4 * W,
-            pixel_stride: 4,
-            offsets: [0, 1, 2, 3],
-            channels: 4,
-            log2_sub: (0, 0),
-        },
-        &ColourMap::RGB,
+        &mut [(
+            &mut common::rgbx_plane(&mut after, W, H, 4),
+            &ColourMap::RGB,
+        )],
         &shape,
         &mut TextureScratch::default(),
     );
@@ -189,4 +181,71 @@ fn a_donor_texture_keeps_the_frames_colour() {
             skin[c]
         );
     }
+}
+
+/// A frame's two chroma planes drawn together (one pass through the reference frame and
+/// one grid for both) take the same bytes as each drawn alone; planes of different
+/// geometries given together are drawn one by one, also the same bytes.
+#[test]
+fn planes_drawn_together_take_the_same_bytes_as_one_by_one() {
+    let bundle = common::default_bundle();
+    let shape = face_shape(&bundle);
+    let donor = bundle.identity("einstein").unwrap();
+    let texture = DonorTexture::new(&bundle, donor, &Component::ALL).unwrap();
+    // Two half-resolution planes with light from opposite sides, as U and V.
+    let (w, h) = (W / 2, H / 2);
+    let plane_of = |left: f32, right: f32| -> Vec<u8> {
+        (0..w * h)
+            .map(|i| (left + (right - left) * (i % w) as f32 / (w - 1) as f32).round() as u8)
+            .collect()
+    };
+    let (u0, v0) = (plane_of(100.0, 140.0), plane_of(160.0, 130.0));
+    // What each chroma channel holds of RGB (BT.601).
+    let cu = ColourMap {
+        channels: [Some([128.0, -0.169, -0.331, 0.5]), None, None, None],
+    };
+    let cv = ColourMap {
+        channels: [Some([128.0, 0.5, -0.419, -0.081]), None, None, None],
+    };
+    let mut scratch = TextureScratch::default();
+    let (mut u1, mut v1) = (u0.clone(), v0.clone());
+    texture.draw(
+        &mut [(&mut common::chroma_plane(&mut u1, W, H), &cu)],
+        &shape,
+        &mut scratch,
+    );
+    texture.draw(
+        &mut [(&mut common::chroma_plane(&mut v1, W, H), &cv)],
+        &shape,
+        &mut scratch,
+    );
+    assert!(u1 != u0 && v1 != v0, "the texture draws on both planes");
+    let (mut u2, mut v2) = (u0.clone(), v0.clone());
+    texture.draw(
+        &mut [
+            (&mut common::chroma_plane(&mut u2, W, H), &cu),
+            (&mut common::chroma_plane(&mut v2, W, H), &cv),
+        ],
+        &shape,
+        &mut scratch,
+    );
+    assert!(u2 == u1 && v2 == v1, "together as one by one");
+    // A luma plane of full resolution beside a chroma one: one by one.
+    let mut y0: Vec<u8> = vec![128; W * H];
+    let mut y1 = y0.clone();
+    texture.draw(
+        &mut [(&mut Plane::grey(&mut y0, W, H), &ColourMap::GREY)],
+        &shape,
+        &mut scratch,
+    );
+    let mut u3 = u0.clone();
+    texture.draw(
+        &mut [
+            (&mut Plane::grey(&mut y1, W, H), &ColourMap::GREY),
+            (&mut common::chroma_plane(&mut u3, W, H), &cu),
+        ],
+        &shape,
+        &mut scratch,
+    );
+    assert!(y1 == y0 && u3 == u1, "different geometries: one by one");
 }

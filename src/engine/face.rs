@@ -364,24 +364,23 @@ impl FaceTrack {
     /// plane's channels hold).
     pub fn warp(&mut self, plane: &mut Plane, colour: &ColourMap) {
         self.compositor.warp(plane);
-        self.draw_textures(plane, colour);
+        self.draw_textures(&mut [(plane, colour)]);
     }
 
     /// Warps two planes of one geometry together (see [`Compositor::warp_pair`]), then
-    /// draws the textures on each.
+    /// draws the textures on both together.
     pub fn warp_pair<'a>(
         &mut self,
         (a, ca): (&mut Plane<'a>, &ColourMap),
         (b, cb): (&mut Plane<'a>, &ColourMap),
     ) {
         self.compositor.warp_pair(a, b);
-        self.draw_textures(a, ca);
-        self.draw_textures(b, cb);
+        self.draw_textures(&mut [(a, ca), (b, cb)]);
     }
 
-    fn draw_textures(&mut self, plane: &mut Plane, colour: &ColourMap) {
+    fn draw_textures(&mut self, planes: &mut [(&mut Plane, &ColourMap)]) {
         for t in &self.textures {
-            t.draw(plane, colour, &self.synthesized, &mut self.texture_scratch);
+            t.draw(planes, &self.synthesized, &mut self.texture_scratch);
         }
     }
 

@@ -85,11 +85,11 @@ pub struct DonorTexture {
 pub struct TextureScratch {
     /// Over the reference frame: the plane's own values, then their light and shade;
     /// then what is drawn, `[A, A·v₀, A·v₁, …]` for the mask A and the values v.
-    own: Vec<[f32; 4]>,
-    line: Vec<[f32; 4]>,
-    field: Vec<[f32; 5]>,
+    own: Vec<[f32; SLOTS]>,
+    line: Vec<[f32; SLOTS]>,
+    field: Vec<[f32; SLOTS + 1]>,
     /// The field on a grid over the component's box in the plane.
-    grid: Vec<[f32; 5]>,
+    grid: Vec<[f32; SLOTS + 1]>,
 }
 
 impl DonorTexture {
@@ -188,35 +188,84 @@ impl DonorTexture {
         &self.donor
     }
 
-    /// Draws the texture into `plane` (whose channels `colour` says) on the synthesized
-    /// shape `shape` (frame pixels): the donor's detail over the frame's own light and
-    /// shade, faded in by the mask.
+    /// Draws the texture into `planes` (each with what its channels hold) on the
+    /// synthesized shape `shape` (frame pixels): the donor's detail over the frame's own
+    /// light and shade, faded in by the mask. Planes of one geometry (a frame's two
+    /// chroma planes) with four colour channels between them are drawn together: the
+    /// frame laid into the reference frame, its blur and the grid once for all, the same
+    /// values as one by one; others one by one.
     pub fn draw(
         &self,
-        plane: &mut Plane,
-        colour: &ColourMap,
+        planes: &mut [(&mut Plane, &ColourMap)],
         shape: &[Vec2],
         scratch: &mut TextureScratch,
     ) {
-        if shape.len() != self.frame.shape.len() || !plane.is_valid() {
+        let Some(((first, _), rest)) = planes.split_first() else {
+            return;
+        };
+        let channels: usize = planes.iter().map(|(p, c)| colour_slots(p, c)).sum();
+        let together = channels <= SLOTS && rest.iter().all(|(p, _)| p.same_geometry(first));
+        if !together {
+            for one in planes.chunks_mut(1) {
+                self.draw_together(one, shape, scratch);
+            }
             return;
         }
-        let channels = plane.channels.min(4);
+        self.draw_together(planes, shape, scratch);
+    }
+
+    /// [`DonorTexture::draw`] on planes of one geometry whose colour channels fit in
+    /// [`SLOTS`]: slot `s` of the frame's values is the `s`-th colour channel of the
+    /// planes in turn.
+    fn draw_together(
+        &self,
+        planes: &mut [(&mut Plane, &ColourMap)],
+        shape: &[Vec2],
+        scratch: &mut TextureScratch,
+    ) {
+        let Some((first, _)) = planes.first() else {
+            return;
+        };
+        if shape.len() != self.frame.shape.len() || planes.iter().any(|(p, _)| !p.is_valid()) {
+            return;
+        }
+        // Each slot's plane, channel and colour map.
+        let mut slots = [(0usize, 0usize, [0.0f32; 4]); SLOTS];
+        let mut n_slots = 0;
+        for (j, (p, colour)) in planes.iter().enumerate() {
+            for (k, map) in colour.channels.iter().enumerate().take(p.channels.min(4)) {
+                if let (Some(c), true) = (map, n_slots < SLOTS) {
+                    slots[n_slots] = (j, k, *c);
+                    n_slots += 1;
+                }
+            }
+        }
+        let slots = &slots[..n_slots];
         let (w, h) = (self.frame.width, self.frame.height);
-        // The plane's own values at the frame's pixels (laid on the shape), blurred
+        // The planes' own values at the frame's pixels (laid on the shape), blurred
         // over the mesh: the light and shade kept.
         grow(&mut scratch.own, w * h);
         scratch.own.clear();
-        scratch.own.resize(w * h, [0.0; 4]);
+        scratch.own.resize(w * h, [0.0; SLOTS]);
         for px in &self.frame.pixels {
-            let p = plane.to_plane(self.frame.locate(px, &self.mesh, shape));
-            scratch.own[px.y as usize * w + px.x as usize] = sample(plane, p, channels);
+            let p = first.to_plane(self.frame.locate(px, &self.mesh, shape));
+            let own = &mut scratch.own[px.y as usize * w + px.x as usize];
+            let mut last = usize::MAX;
+            let mut values = [0.0; 4];
+            for (s, &(j, k, _)) in slots.iter().enumerate() {
+                if j != last {
+                    let plane = &planes[j].0;
+                    values = sample(plane, p, plane.channels.min(4));
+                    last = j;
+                }
+                own[s] = values[k];
+            }
         }
         blur(&mut scratch.own, w, h, self.radius, &mut scratch.line);
         // What is drawn, premultiplied by the mask, over the frame.
         grow(&mut scratch.field, w * h);
         scratch.field.clear();
-        scratch.field.resize(w * h, [0.0; 5]);
+        scratch.field.resize(w * h, [0.0; SLOTS + 1]);
         for (i, f) in scratch.field.iter_mut().enumerate() {
             let a = self.mask[i];
             if a <= 0.0 {
@@ -224,11 +273,9 @@ impl DonorTexture {
             }
             let (own, detail, n) = (scratch.own[i], self.detail[i], self.inside[i].max(1e-6));
             f[0] = a;
-            for (k, map) in colour.channels.iter().enumerate().take(channels) {
-                if let Some(c) = map {
-                    let v = own[k] / n + c[1] * detail[0] + c[2] * detail[1] + c[3] * detail[2];
-                    f[1 + k] = a * v;
-                }
+            for (s, &(_, _, c)) in slots.iter().enumerate() {
+                let v = own[s] / n + c[1] * detail[0] + c[2] * detail[1] + c[3] * detail[2];
+                f[1 + s] = a * v;
             }
         }
         // The component's box in the plane, and the grid the field is laid on: a node
@@ -238,7 +285,7 @@ impl DonorTexture {
         let mut hi = Vec2::splat(f32::MIN);
         for &t in &self.triangles {
             for p in self.mesh.corners(t, shape) {
-                let q = plane.to_plane(p);
+                let q = first.to_plane(p);
                 lo = lo.min(q);
                 hi = hi.max(q);
             }
@@ -248,19 +295,19 @@ impl DonorTexture {
         }
         let x0 = lo.x.ceil().max(0.0) as usize;
         let y0 = lo.y.ceil().max(0.0) as usize;
-        let x1 = (hi.x.floor() + 1.0).clamp(0.0, plane.width as f32) as usize;
-        let y1 = (hi.y.floor() + 1.0).clamp(0.0, plane.height as f32) as usize;
+        let x1 = (hi.x.floor() + 1.0).clamp(0.0, first.width as f32) as usize;
+        let y1 = (hi.y.floor() + 1.0).clamp(0.0, first.height as f32) as usize;
         if x0 >= x1 || y0 >= y1 {
             return;
         }
         let (r, l) = self.eyes;
-        let ratio = plane.to_plane(shape[r]).distance(plane.to_plane(shape[l]))
+        let ratio = first.to_plane(shape[r]).distance(first.to_plane(shape[l]))
             / self.frame.shape[r].distance(self.frame.shape[l]).max(1e-6);
         let step = (ratio.floor() as usize).clamp(1, 16);
         let (gw, gh) = ((x1 - x0).div_ceil(step) + 1, (y1 - y0).div_ceil(step) + 1);
         grow(&mut scratch.grid, gw * gh);
         scratch.grid.clear();
-        scratch.grid.resize(gw * gh, [0.0; 5]);
+        scratch.grid.resize(gw * gh, [0.0; SLOTS + 1]);
         // The field at every node inside the mesh: written, not added, so that a node on
         // an edge two triangles share is set once.
         let origin = Vec2::new(x0 as f32, y0 as f32);
@@ -270,31 +317,30 @@ impl DonorTexture {
             let corners = self
                 .mesh
                 .corners(t, shape)
-                .map(|p| (plane.to_plane(p) - origin) * inv);
+                .map(|p| (first.to_plane(p) - origin) * inv);
             let [da, db, dc] = self.mesh.corners(t, &self.frame.shape);
             rasterize_rows(corners, gw, gh, |x, y, [w0, w1, w2]| {
                 grid[y * gw + x] = bilinear(field, w, h, da * w0 + db * w1 + dc * w2, |v| *v);
             });
         }
-        // Every pixel: `o·(1 − A) + A·v`, the field read bilinearly between nodes (at a
-        // node per pixel, the node's).
-        let blend = |data: &mut [u8], at: usize, f: &dyn Fn(usize) -> f32| {
-            let alpha = f(0);
-            for (k, map) in colour.channels.iter().enumerate().take(channels) {
-                if map.is_some() {
-                    let o = &mut data[at + plane.offsets[k]];
-                    let v = *o as f32 * (1.0 - alpha) + f(1 + k);
-                    *o = (v.clamp(0.0, 255.0) + 0.5) as u8;
-                }
+        // Every pixel of every plane: `o·(1 − A) + A·v`, the field read bilinearly
+        // between nodes (at a node per pixel, the node's).
+        let mut blend = |x: usize, y: usize, f: &[f32; SLOTS + 1]| {
+            let alpha = f[0];
+            for (s, &(j, k, _)) in slots.iter().enumerate() {
+                let plane = &mut planes[j].0;
+                let o =
+                    &mut plane.data[y * plane.stride + x * plane.pixel_stride + plane.offsets[k]];
+                let v = *o as f32 * (1.0 - alpha) + f[1 + s];
+                *o = (v.clamp(0.0, 255.0) + 0.5) as u8;
             }
         };
         for y in y0..y1 {
-            let row = y * plane.stride;
             if step == 1 {
                 let nodes = &grid[(y - y0) * gw..(y - y0) * gw + (x1 - x0)];
                 for (x, n) in (x0..x1).zip(nodes) {
                     if n[0] > 0.0 {
-                        blend(plane.data, row + x * plane.pixel_stride, &|k| n[k]);
+                        blend(x, y, n);
                     }
                 }
                 continue;
@@ -306,20 +352,21 @@ impl DonorTexture {
             // between two columns (bilinear: linear along x inside a cell).
             let column = |i: usize| {
                 let (a, c) = (&grid[j * gw + i], &grid[j1 * gw + i]);
-                std::array::from_fn::<f32, 5, _>(|k| a[k] + (c[k] - a[k]) * fy)
+                std::array::from_fn::<f32, { SLOTS + 1 }, _>(|k| a[k] + (c[k] - a[k]) * fy)
             };
             let mut left = column(0);
             for i in 0..gw - 1 {
                 let right = column(i + 1);
                 let (start, end) = (x0 + i * step, (x0 + (i + 1) * step).min(x1));
                 if left[0] > 0.0 || right[0] > 0.0 {
-                    let slope: [f32; 5] = std::array::from_fn(|k| (right[k] - left[k]) * inv);
+                    let slope: [f32; SLOTS + 1] =
+                        std::array::from_fn(|k| (right[k] - left[k]) * inv);
                     let mut v = left;
                     for x in start..end {
                         if v[0] > 0.0 {
-                            blend(plane.data, row + x * plane.pixel_stride, &|k| v[k]);
+                            blend(x, y, &v);
                         }
-                        for k in 0..5 {
+                        for k in 0..=SLOTS {
                             v[k] += slope[k];
                         }
                     }
@@ -329,6 +376,20 @@ impl DonorTexture {
         }
     }
 }
+
+/// The colour channels of `plane` that `colour` says hold colour: the slots it takes.
+fn colour_slots(plane: &Plane, colour: &ColourMap) -> usize {
+    colour
+        .channels
+        .iter()
+        .take(plane.channels.min(4))
+        .filter(|c| c.is_some())
+        .count()
+}
+
+/// The frame's values a draw carries per reference-frame pixel: the colour channels of
+/// one plane (RGB) or of planes drawn together (a frame's two chroma planes).
+const SLOTS: usize = 4;
 
 /// Room for twice `n` when a buffer must grow past its capacity, so that a face coming
 /// nearer does not grow it on every frame.

@@ -313,3 +313,42 @@ pub fn capture(launch: &str, skip: usize, count: usize) -> (gst::Caps, Vec<gst::
     pipeline.set_state(gst::State::Null).unwrap();
     (caps_out.expect("captured at least one frame"), out)
 }
+
+/// A packed four-byte frame (RGBx) of `width × height` as a warp plane, the first
+/// `channels` of its bytes taken.
+pub fn rgbx_plane(
+    data: &mut [u8],
+    width: usize,
+    height: usize,
+    channels: usize,
+) -> facecompose::engine::warp::Plane<'_> {
+    facecompose::engine::warp::Plane {
+        data,
+        width,
+        height,
+        stride: 4 * width,
+        pixel_stride: 4,
+        offsets: [0, 1, 2, 3],
+        channels,
+        log2_sub: (0, 0),
+    }
+}
+
+/// A chroma plane of a 4:2:0 frame of `width × height` (the plane half that each way)
+/// as a warp plane.
+pub fn chroma_plane(
+    data: &mut [u8],
+    width: usize,
+    height: usize,
+) -> facecompose::engine::warp::Plane<'_> {
+    facecompose::engine::warp::Plane {
+        data,
+        width: width.div_ceil(2),
+        height: height.div_ceil(2),
+        stride: width.div_ceil(2),
+        pixel_stride: 1,
+        offsets: [0; 4],
+        channels: 1,
+        log2_sub: (1, 1),
+    }
+}
