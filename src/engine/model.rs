@@ -79,6 +79,19 @@ impl Identity {
     pub fn component(&self, c: Component) -> &ComponentAsm {
         &self.components[c.index()]
     }
+
+    /// The mean shape in the generic model's markup: less the markup offset, where the
+    /// identity has one ([`Identity::markup_offset`]).
+    pub fn generic_markup_mean(&self) -> Vec<Vec2> {
+        let mut shape = self.mean_shape.clone();
+        for (p, d) in shape
+            .iter_mut()
+            .zip(self.markup_offset.as_deref().unwrap_or(&[]))
+        {
+            *p -= *d;
+        }
+        shape
+    }
 }
 
 /// `shape` (image pixels, in the markup of an identity whose markup offset is `offset`,
@@ -263,13 +276,7 @@ impl Bundle {
     /// The [`super::shape::asymmetry`] of `identity`'s mean shape (in the generic
     /// model's markup) where it is beyond [`super::shape::TURNED_ASYMMETRY`].
     fn turn(&self, identity: &Identity) -> Option<f64> {
-        let offset = identity.markup_offset.as_deref().unwrap_or(&[]);
-        let shape: Vec<Vec2> = identity
-            .mean_shape
-            .iter()
-            .enumerate()
-            .map(|(k, &p)| p - offset.get(k).copied().unwrap_or(Vec2::ZERO))
-            .collect();
+        let shape = identity.generic_markup_mean();
         let (mirror, eyes) = (self.scheme.mirror.as_deref(), self.scheme.outer_eye_corners);
         super::shape::asymmetry(&shape, mirror, eyes)
             .filter(|&a| a > super::shape::TURNED_ASYMMETRY)

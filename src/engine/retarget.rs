@@ -266,8 +266,7 @@ impl Retargeter {
             let mut mean = vec![0.0; component_values(&scheme, c)];
             match scheme.mirror.as_deref() {
                 Some(mirror) if donor.mean_shape.len() == scheme.n_points => {
-                    let mut shape = donor.mean_shape.clone();
-                    add_markup_offset(&mut shape, donor_offset, -1.0);
+                    let shape = donor.generic_markup_mean();
                     let mut free = pose_free(&shape, mirror, &bundle.reference);
                     add_markup_offset(&mut free, tracked_offset, 1.0);
                     centered_component_into(&scheme, &free, c, &mut mean);
