@@ -801,8 +801,8 @@ fn eval_composition_measures_the_drawing() {
             "--frames",
             "1",
             "--set",
-            "mouth=takeo ! fakesink",
+            "mouth=einstein ! fakesink",
         ]),
-        "unknown donor 'takeo ! fakesink'",
+        "unknown donor 'einstein ! fakesink'",
     );
 }

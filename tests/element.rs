@@ -4,6 +4,7 @@
 
 mod common;
 
+use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
@@ -387,7 +388,7 @@ fn expected_synthesis(
 fn synthesized_landmarks_are_eqs_7_and_8() {
     let data = require_data!();
     let bundle = Bundle::from_bytes(include_bytes!("../models/default.fcb")).unwrap();
-    let donors = ["takeo", "big-eyes", "long-nose", "wide-mouth", "lenna"];
+    let donors = ["imm-05", "big-eyes", "long-nose", "imm-20", "imm-33"];
     let (caps, buffers) = common::decode(&common::talking_face(&data), "format=I420", 1200, 60);
     let mut props = vec![("identity", "franck")];
     for (c, d) in Component::ALL.iter().zip(donors) {
@@ -454,16 +455,15 @@ fn properties_change_while_playing() {
         std::thread::spawn(move || {
             let names = [
                 "franck",
-                "takeo",
+                "einstein",
                 "big-eyes",
                 "",
                 "no-such-donor",
-                "wide-mouth",
-                "breakingbad",
+                "imm-20",
+                "long-nose",
             ];
             // What each property must read back: the last valid value set (the
-            // unknown donor, the donor turned too far, identity and the bad model keep
-            // the one before).
+            // unknown donor, identity and the bad model keep the one before).
             let mut nose = element.property::<String>("nose");
             let mut identity = element.property::<String>("identity");
             let mut strength = element.property::<f64>("strength");
@@ -479,7 +479,7 @@ fn properties_change_while_playing() {
                 seen = f;
                 i += 1;
                 let name = names[(i % names.len() as u64) as usize];
-                let valid = name != "no-such-donor" && name != "breakingbad";
+                let valid = name != "no-such-donor";
                 match i % 12 {
                     0 => {
                         strength = (i % 11) as f64 / 10.0;
@@ -567,7 +567,7 @@ fn concurrent_donor_changes_both_take_effect() {
     let element = h.element().unwrap();
     let lost = Arc::new(AtomicU64::new(0));
     let threads: Vec<_> = [
-        ("nose", ["takeo", "lenna"]),
+        ("nose", ["imm-11", "long-nose"]),
         ("mouth", ["einstein", "franck"]),
     ]
     .into_iter()
@@ -588,7 +588,7 @@ fn concurrent_donor_changes_both_take_effect() {
         t.join().unwrap();
     }
     assert_eq!(lost.load(Ordering::SeqCst), 0, "changes lost");
-    assert_eq!(element.property::<String>("nose"), "lenna");
+    assert_eq!(element.property::<String>("nose"), "long-nose");
     assert_eq!(element.property::<String>("mouth"), "franck");
 }
 
@@ -624,10 +624,12 @@ fn a_bad_model_at_start_is_an_error_naming_the_file() {
         assert!(error.contains(path), "the error names the file: {error}");
         p.set_state(gst::State::Null).unwrap();
     }
-    // The error a pipeline with `nose=NAME` stops with at start.
-    let nose_error = |name: &str| {
+    // The error a pipeline with `nose=NAME` (and `model=`, when given) stops with at
+    // start.
+    let nose_error = |name: &str, model: Option<&Path>| {
+        let model = model.map_or(String::new(), |m| format!("model=\"{}\"", m.display()));
         let p = gst::parse::launch(&format!(
-            "videotestsrc num-buffers=3 ! facecompose nose={name} ! fakesink"
+            "videotestsrc num-buffers=3 ! facecompose {model} nose={name} ! fakesink"
         ))
         .unwrap();
         let _ = p.set_state(gst::State::Playing);
@@ -639,20 +641,28 @@ fn a_bad_model_at_start_is_an_error_naming_the_file() {
         p.set_state(gst::State::Null).unwrap();
         error.unwrap_or_else(|| panic!("nose={name} at start is an error"))
     };
-    let error = nose_error("nobody");
+    let error = nose_error("nobody", None);
     assert!(
-        error.contains("nobody") && error.contains("takeo"),
+        error.contains("nobody") && error.contains("einstein"),
         "{error}"
     );
     // A donor of the bundle photographed with the head turned too far: refused at start,
     // saying why and which donors serve.
-    let error = nose_error("breakingbad");
+    let turned = std::env::temp_dir().join(format!(
+        "facecompose-turned-donor-{}.fcb",
+        std::process::id()
+    ));
+    common::with_turned_donor(common::default_bundle())
+        .save(&turned)
+        .unwrap();
+    let error = nose_error(common::TURNED_DONOR, Some(&turned));
     assert!(
-        error.contains("'breakingbad' for nose")
+        error.contains(&format!("'{}' for nose", common::TURNED_DONOR))
             && error.contains("turned too far")
-            && error.contains("takeo"),
+            && error.contains("einstein"),
         "{error}"
     );
+    let _ = std::fs::remove_file(turned);
     let _ = std::fs::remove_file(garbage);
 }
 
@@ -692,7 +702,7 @@ fn a_bundle_without_the_default_donors_starts() {
     let fresh = gst::ElementFactory::make("facecompose").build().unwrap();
     let embedded = fresh.property::<String>("identities");
     assert!(
-        embedded.starts_with("generic,") && embedded.contains("takeo"),
+        embedded.starts_with("generic,") && embedded.contains("einstein"),
         "{embedded}"
     );
     // The default donors are the embedded bundle's, and the element starts with them.
@@ -1453,7 +1463,7 @@ fn every_writable_property_reads_back() {
             match name {
                 "model" => "/some/bundle.fcb",
                 "identity" => "generic",
-                _ => "takeo",
+                _ => "einstein",
             }
             .to_value()
         } else if name == "overlay" {

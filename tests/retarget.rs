@@ -203,7 +203,7 @@ fn generic_tracking_estimates_the_neutral_online() {
     assert!(person.markup_offset.is_none());
     let q = Similarity::new(150.0, -0.05, 320.0, 240.0);
     let neutral = q.apply_all(&person.mean_shape);
-    let donors: Donors = Component::ALL.map(|_| Some("takeo".to_string()));
+    let donors: Donors = Component::ALL.map(|_| Some("imm-20".to_string()));
     let mut own = Retargeter::new(&b, "imm-09", &donors).unwrap();
     let mut expected = Vec::new();
     own.retarget(&neutral, true, &mut expected);
@@ -258,7 +258,7 @@ fn strength_blends_overall_and_per_component() {
     let b = bundle();
     let franck = b.identity("franck").unwrap();
     let tracked = Similarity::new(150.0, 0.0, 320.0, 240.0).apply_all(&franck.mean_shape);
-    let donors: Donors = Component::ALL.map(|_| Some("round-face".to_string()));
+    let donors: Donors = Component::ALL.map(|_| Some("long-nose".to_string()));
     let mut r = Retargeter::new(&b, "franck", &donors).unwrap();
     let mut full = Vec::new();
     r.retarget(&tracked, false, &mut full);
@@ -385,15 +385,20 @@ fn a_turned_donor_composes_without_skew() {
     assert!(photo_turn.abs() > 0.07, "the photo is turned: {photo_turn}");
 }
 
-/// Every component from a different, far-apart donor: a mix beyond the plausibility
-/// bound.
-const WILD_MIX: [&str; 5] = [
-    "big-eyes",
-    "einstein",
-    "wide-nose",
-    "wide-mouth",
-    "long-face",
-];
+/// Every component from a different donor, exaggerated by [`WILD_STRENGTH`]: a mix
+/// beyond the plausibility bound.
+const WILD_MIX: [&str; 5] = ["big-eyes", "einstein", "long-nose", "imm-40", "imm-03"];
+const WILD_STRENGTH: f32 = 3.0;
+
+/// A retargeter of [`WILD_MIX`] at [`WILD_STRENGTH`] for faces tracked by `franck`.
+fn wild_mix(b: &Bundle) -> Retargeter {
+    let mut r = Retargeter::new(b, "franck", &donors(WILD_MIX)).unwrap();
+    r.set_strength(facecompose::engine::retarget::Strength {
+        overall: WILD_STRENGTH,
+        component: [1.0; 5],
+    });
+    r
+}
 
 /// `shape`, composed for a face `tracked` by `franck`, in the generic model's markup
 /// (his offset out), where the plausibility bound measures.
@@ -411,8 +416,8 @@ fn donors(names: [&str; 5]) -> Donors {
 }
 
 /// A composition inside the plausibility bound is eqs. 7–8 as they are; one beyond it
-/// (every component from a different extreme donor) is moved back along the line to the
-/// tracked shape until it is at the bound.
+/// ([`WILD_MIX`]: every component from a different donor, exaggerated) is moved back
+/// along the line to the tracked shape until it is at the bound.
 #[test]
 fn the_plausibility_bound_keeps_compositions_faces() {
     use facecompose::engine::plausibility::Plausibility;
@@ -422,15 +427,14 @@ fn the_plausibility_bound_keeps_compositions_faces() {
     let q = Similarity::new(150.0, 0.05, 320.0, 240.0);
     let tracked = q.apply_all(&franck.mean_shape);
     let mut out = Vec::new();
-    let mild = donors(["takeo", "takeo", "long-nose", "lenna", ""]);
+    let mild = donors(facecompose::facecompose::DEFAULT_DONORS);
     let mut r = Retargeter::new(&b, "franck", &mild).unwrap();
     r.retarget(&tracked, false, &mut out);
     assert_eq!(r.kept(), 1.0);
     // The bound measures in the generic model's markup (franck's offset out).
     let generic = |shape: &[glam::Vec2]| in_generic_markup_of_franck(&b, &tracked, shape);
     assert!(p.distance2(&generic(&out)) <= p.limit());
-    let wild = donors(WILD_MIX);
-    let mut r = Retargeter::new(&b, "franck", &wild).unwrap();
+    let mut r = wild_mix(&b);
     r.retarget(&tracked, false, &mut out);
     let kept = r.kept();
     let d2 = p.distance2(&generic(&out));
@@ -457,9 +461,9 @@ fn strength_exaggerates_within_the_bound() {
     use facecompose::engine::retarget::Strength;
     let b = bundle();
     let mut p = Plausibility::new(&b).unwrap();
-    let person = &b.identity("takeo").unwrap().mean_shape;
+    let person = &b.identity("imm-20").unwrap().mean_shape;
     let tracked = Similarity::new(150.0, 0.0, 320.0, 240.0).apply_all(person);
-    // takeo tracked as franck: eq. 7's ΔF is takeo's face against franck's mean.
+    // imm-20 tracked as franck: eq. 7's ΔF is imm-20's face against franck's mean.
     let nose: Donors = [None, None, Some("long-nose"), None, None].map(|d| d.map(String::from));
     let mut r = Retargeter::new(&b, "franck", &nose).unwrap();
     let mut full = Vec::new();
@@ -481,12 +485,7 @@ fn strength_exaggerates_within_the_bound() {
         let err = max_distance(&out, &expected);
         assert!(err < 1e-2, "strength {overall}: {err} px from the line");
     }
-    let wild = donors(WILD_MIX);
-    let mut r = Retargeter::new(&b, "franck", &wild).unwrap();
-    r.set_strength(Strength {
-        overall: 2.0,
-        component: [1.0; 5],
-    });
+    let mut r = wild_mix(&b);
     r.retarget(&tracked, false, &mut out);
     // The bound measures in the generic model's markup (franck's offset out).
     let generic = |shape: &[glam::Vec2]| in_generic_markup_of_franck(&b, &tracked, shape);
@@ -498,35 +497,54 @@ fn strength_exaggerates_within_the_bound() {
 
 /// The asymmetry that `build` reports: nothing for a symmetric face, whatever its roll
 /// and size; more the more one half is foreshortened (a turned head); and on the real
-/// donor photos, `breakingbad`'s turned head beyond the limit, `takeo`'s frontal one not.
-/// Beyond it the bundle's donor is refused, with a message that says why and which
-/// donors serve, by the retargeter and by the element's name check alike; the donors
-/// photographed with the head turned less (`einstein`, `lenna`) serve.
+/// photos, `breakingbad`'s turned head beyond the limit, `takeo`'s frontal one not.
+/// Beyond it a bundle's donor is refused, with a message that says why and which donors
+/// serve, by the retargeter and by the element's name check alike; the donors
+/// photographed with the head turned less (`einstein`) serve.
 #[test]
 fn asymmetry_measures_a_turned_head() {
     use facecompose::engine::shape::{TURNED_ASYMMETRY, asymmetry};
-    let b = bundle();
+    let b = common::with_turned_donor(bundle());
     let mirror = b.scheme.mirror.as_deref();
     let eyes = b.scheme.outer_eye_corners;
     let frontal = pose_free(&b.reference, mirror.unwrap(), &b.reference);
     let rolled = Similarity::new(3.0, 0.3, 50.0, -20.0).apply_all(&frontal);
     assert!(asymmetry(&rolled, mirror, eyes).unwrap() < 1e-4);
-    let center = facecompose::engine::shape::centroid(&frontal).x;
-    let turned = |k: f32| -> Vec<glam::Vec2> {
-        frontal
-            .iter()
-            .map(|p| {
-                let x = p.x - center;
-                glam::Vec2::new(center + if x > 0.0 { x * (1.0 - k) } else { x }, p.y)
-            })
-            .collect()
-    };
+    let turned = |k: f32| common::foreshortened(&frontal, k);
     let (a1, a2) = (
         asymmetry(&turned(0.15), mirror, eyes).unwrap(),
         asymmetry(&turned(0.45), mirror, eyes).unwrap(),
     );
     assert!(0.01 < a1 && a1 < a2, "{a1} {a2}");
     assert_eq!(asymmetry(&frontal, None, eyes), None);
+    let nose = |name: &str| -> Donors { [None, None, Some(name.to_string()), None, None] };
+    let turned_donor = common::TURNED_DONOR;
+    let refused = Retargeter::new(&b, "generic", &nose(turned_donor))
+        .map(|_| ())
+        .expect_err("a donor turned too far is refused");
+    assert!(
+        refused.contains(&format!("'{turned_donor}' for nose"))
+            && refused.contains("turned too far")
+            && refused.contains("einstein")
+            && !refused.contains(&format!("{turned_donor},")),
+        "{refused}"
+    );
+    let names = |donor: &str| facecompose::engine::face::FaceNames {
+        identity: "auto".into(),
+        donors: ["", "", donor, "", ""].map(String::from),
+        texture: [false; 5],
+    };
+    let check = facecompose::engine::face::check_names;
+    assert_eq!(check(&b, &names(turned_donor)), Err(refused));
+    assert!(!b.donors().contains(&turned_donor));
+    for served in ["einstein", "big-eyes", "long-nose", "imm-11", "franck"] {
+        assert!(
+            Retargeter::new(&b, "generic", &nose(served)).is_ok(),
+            "{served}"
+        );
+        assert_eq!(check(&b, &names(served)), Ok(()), "{served}");
+        assert!(b.donors().contains(&served), "{served}");
+    }
     let Some(data) = common::data_dir() else {
         eprintln!(
             "SKIPPED (photos): real face data not found at ../shared/data or $FACECOMPOSE_DATA"
@@ -541,31 +559,4 @@ fn asymmetry_measures_a_turned_head() {
     let frontal_photo = asymmetry(&photo("takeo"), mirror, eyes).unwrap();
     assert!(turned_photo > TURNED_ASYMMETRY, "{turned_photo}");
     assert!(frontal_photo < TURNED_ASYMMETRY, "{frontal_photo}");
-    let nose = |name: &str| -> Donors { [None, None, Some(name.to_string()), None, None] };
-    let refused = Retargeter::new(&b, "generic", &nose("breakingbad"))
-        .map(|_| ())
-        .expect_err("a donor turned too far is refused");
-    assert!(
-        refused.contains("'breakingbad' for nose")
-            && refused.contains("turned too far")
-            && refused.contains("takeo")
-            && !refused.contains("breakingbad,"),
-        "{refused}"
-    );
-    let names = |donor: &str| facecompose::engine::face::FaceNames {
-        identity: "auto".into(),
-        donors: ["", "", donor, "", ""].map(String::from),
-        texture: [false; 5],
-    };
-    let check = facecompose::engine::face::check_names;
-    assert_eq!(check(&b, &names("breakingbad")), Err(refused));
-    assert!(!b.donors().contains(&"breakingbad"));
-    for served in ["einstein", "lenna", "takeo", "imm-11", "franck"] {
-        assert!(
-            Retargeter::new(&b, "generic", &nose(served)).is_ok(),
-            "{served}"
-        );
-        assert_eq!(check(&b, &names(served)), Ok(()), "{served}");
-        assert!(b.donors().contains(&served), "{served}");
-    }
 }

@@ -15,7 +15,7 @@
 //! ```text
 //! gst-launch-1.0 v4l2src ! videoconvert ! facecompose ! videoconvert ! autovideosink
 //! gst-launch-1.0 filesrc location=in.webm ! decodebin ! videoconvert ! \
-//!     facecompose donor=lenna strength=0.8 ! videoconvert ! x264enc ! mp4mux ! \
+//!     facecompose donor=imm-20 strength=0.8 ! videoconvert ! x264enc ! mp4mux ! \
 //!     filesink location=out.mp4
 //! ```
 //!

@@ -152,6 +152,37 @@ pub fn default_bundle() -> Bundle {
     Bundle::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default.fcb")).unwrap()
 }
 
+/// `shape` with the half right of its centroid foreshortened by `k` (0: as it is): a
+/// head turned away from the camera, as a donor photo may show it.
+pub fn foreshortened(shape: &[Vec2], k: f32) -> Vec<Vec2> {
+    let center = facecompose::engine::shape::centroid(shape).x;
+    shape
+        .iter()
+        .map(|p| {
+            let x = p.x - center;
+            Vec2::new(center + if x > 0.0 { x * (1.0 - k) } else { x }, p.y)
+        })
+        .collect()
+}
+
+/// The name of [`with_turned_donor`]'s donor.
+pub const TURNED_DONOR: &str = "turned-away";
+
+/// `bundle` with one more donor, [`TURNED_DONOR`]: `einstein`'s models with his mean
+/// shape's far half foreshortened by half, a head turned too far for its geometry to be
+/// taken free of pose (its mean texture a flat grey over the frame of that shape).
+pub fn with_turned_donor(mut bundle: Bundle) -> Bundle {
+    use facecompose::engine::warp::frame::ReferenceFrame;
+    let mut turned = bundle.identity("einstein").unwrap().clone();
+    turned.name = TURNED_DONOR.to_string();
+    turned.mean_shape = foreshortened(&turned.mean_shape, 0.5);
+    turned.texture_frame =
+        ReferenceFrame::new(&turned.mean_shape, &bundle.mesh, bundle.frame_scale).unwrap();
+    turned.mean_texture = vec![128.0; turned.texture_frame.len() * 3];
+    bundle.identities.push(turned);
+    bundle
+}
+
 /// An image file as grey levels.
 pub fn grey(path: &Path) -> OwnedImage {
     let g = image::open(path).unwrap().to_luma8();
