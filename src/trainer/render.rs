@@ -32,8 +32,9 @@ pub fn draw_shape(canvas: &mut RgbImage, shape: &[Vec2], mesh: &Mesh, point: Rgb
     }
 }
 
-/// The mean shape with its mesh (red; in blue, the points it gives as a donor, free of
-/// head pose) on the left, and the mean texture on the right, of `identity`.
+/// The mean shape with its mesh (red; in blue, the points it gives as a donor: free of
+/// head pose, in the generic model's markup) on the left, and the mean texture on the
+/// right, of `identity`.
 pub fn identity_panel(bundle: &Bundle, identity: &Identity) -> RgbImage {
     let frame = &identity.texture_frame;
     let (w, h) = (frame.width as u32 * ZOOM, frame.height as u32 * ZOOM);
@@ -44,7 +45,7 @@ pub fn identity_panel(bundle: &Bundle, identity: &Identity) -> RgbImage {
     if let Some(mirror) = bundle.scheme.mirror.as_deref()
         && identity.mean_shape.len() == shape.len()
     {
-        let free = pose_free(&identity.mean_shape, mirror, &bundle.reference);
+        let free = pose_free(&identity.generic_markup_mean(), mirror, &bundle.reference);
         let onto = Similarity::align(&identity.mean_shape, &shape);
         for p in onto.apply_all(&free) {
             draw_filled_circle_mut(
