@@ -84,13 +84,16 @@ impl Identity {
     /// identity has one ([`Identity::markup_offset`]).
     pub fn generic_markup_mean(&self) -> Vec<Vec2> {
         let mut shape = self.mean_shape.clone();
-        for (p, d) in shape
-            .iter_mut()
-            .zip(self.markup_offset.as_deref().unwrap_or(&[]))
-        {
-            *p -= *d;
-        }
+        add_markup_offset(&mut shape, self.markup_offset.as_deref(), -1.0);
         shape
+    }
+}
+
+/// Adds `sign` times a markup offset (normalized frame; `None`: the generic model's
+/// markup, nothing to add) to `shape`, point by point.
+pub(crate) fn add_markup_offset(shape: &mut [Vec2], offset: Option<&[Vec2]>, sign: f32) {
+    for (p, d) in shape.iter_mut().zip(offset.unwrap_or(&[])) {
+        *p += sign * *d;
     }
 }
 

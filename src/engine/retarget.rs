@@ -40,7 +40,7 @@ use glam::Vec2;
 use nalgebra::DMatrix;
 
 use super::component::centered_component_into;
-use super::model::{Bundle, GENERIC};
+use super::model::{Bundle, GENERIC, add_markup_offset};
 use super::plausibility::Plausibility;
 use super::scheme::{Bridge, Component, Scheme};
 use super::shape::{Similarity, pose_free};
@@ -168,14 +168,6 @@ pub struct Retargeter {
     centers: [Vec2; 5],
     synthesized: Vec<Vec2>,
     coefficients: Vec<f32>,
-}
-
-/// Adds `sign` times a markup offset (normalized frame; `None`: the generic model's
-/// markup, nothing to add) to `shape`, point by point.
-fn add_markup_offset(shape: &mut [Vec2], offset: Option<&[Vec2]>, sign: f32) {
-    for (p, d) in shape.iter_mut().zip(offset.unwrap_or(&[])) {
-        *p += sign * *d;
-    }
 }
 
 /// The upper nose bridge of `synthesized` placed as the tracked face places it: the top
