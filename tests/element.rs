@@ -388,7 +388,7 @@ fn expected_synthesis(
 fn synthesized_landmarks_are_eqs_7_and_8() {
     let data = require_data!();
     let bundle = Bundle::from_bytes(include_bytes!("../models/default.fcb")).unwrap();
-    let donors = ["imm-05", "big-eyes", "long-nose", "imm-20", "imm-33"];
+    let donors = ["imm-05", "einstein", "imm-12", "imm-20", "imm-33"];
     let (caps, buffers) = common::decode(&common::talking_face(&data), "format=I420", 1200, 60);
     let mut props = vec![("identity", "franck")];
     for (c, d) in Component::ALL.iter().zip(donors) {
@@ -456,11 +456,11 @@ fn properties_change_while_playing() {
             let names = [
                 "franck",
                 "einstein",
-                "big-eyes",
+                "imm-37",
                 "",
                 "no-such-donor",
                 "imm-20",
-                "long-nose",
+                "imm-11",
             ];
             // What each property must read back: the last valid value set (the
             // unknown donor, identity and the bad model keep the one before).
@@ -567,7 +567,7 @@ fn concurrent_donor_changes_both_take_effect() {
     let element = h.element().unwrap();
     let lost = Arc::new(AtomicU64::new(0));
     let threads: Vec<_> = [
-        ("nose", ["imm-11", "long-nose"]),
+        ("nose", ["imm-12", "imm-11"]),
         ("mouth", ["einstein", "franck"]),
     ]
     .into_iter()
@@ -588,7 +588,7 @@ fn concurrent_donor_changes_both_take_effect() {
         t.join().unwrap();
     }
     assert_eq!(lost.load(Ordering::SeqCst), 0, "changes lost");
-    assert_eq!(element.property::<String>("nose"), "long-nose");
+    assert_eq!(element.property::<String>("nose"), "imm-11");
     assert_eq!(element.property::<String>("mouth"), "franck");
 }
 
@@ -772,7 +772,7 @@ fn unknown_donor_while_playing_is_a_warning_and_keeps_the_setting() {
     assert!(
         warnings
             .iter()
-            .any(|w| w.contains("nobody") && w.contains("big-eyes")),
+            .any(|w| w.contains("nobody") && w.contains("imm-37")),
         "a warning names the valid donors: {warnings:?}"
     );
     assert!(

@@ -71,7 +71,7 @@ fn tracked_frames_allocate_nothing() {
             tracker.step(&f.view(), (k + 1) as f64 / 25.0, None);
         }
         let donors: Donors = Component::ALL.map(|c| {
-            Some(["big-eyes", "big-eyes", "long-nose", "imm-20", "imm-40"][c.index()].to_string())
+            Some(["imm-15", "imm-15", "imm-08", "imm-20", "imm-40"][c.index()].to_string())
         });
         let mut retargeter = Retargeter::new(&b, identity, &donors).unwrap();
         let mut compositor = Compositor::new(&b.reference).unwrap();

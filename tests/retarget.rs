@@ -141,8 +141,8 @@ fn a_markup_is_not_geometry() {
 fn the_bridge_follows_the_eyes() {
     let mut b = bundle();
     let bridge = b.scheme.bridge.clone().unwrap();
-    let mut other = b.identity("long-nose").unwrap().clone();
-    other.name = "long-nose-other-bridge".into();
+    let mut other = b.identity("einstein").unwrap().clone();
+    other.name = "einstein-other-bridge".into();
     // The top higher and the lower ridge point lower by as much (0.1 inter-ocular
     // distances): the nose's center stays.
     other.mean_shape[bridge.top].y -= 0.02;
@@ -158,8 +158,8 @@ fn the_bridge_follows_the_eyes() {
         r.retarget(&tracked, true, &mut out);
         out
     };
-    let plain = run(["", "", "long-nose", "", ""]);
-    let other = run(["", "", "long-nose-other-bridge", "", ""]);
+    let plain = run(["", "", "einstein", "", ""]);
+    let other = run(["", "", "einstein-other-bridge", "", ""]);
     let err = max_distance(&plain, &other);
     // Not exact: the donor's mean is laid pose-free by a least-squares fit of all its points.
     assert!(err < 0.05, "the donor's bridge moved the face by {err} px");
@@ -167,7 +167,7 @@ fn the_bridge_follows_the_eyes() {
     assert!(plain[bridge.tip].distance(tracked[bridge.tip]) > 1.0);
     // Eyes from a donor, the tracked nose: the top keeps its place against the inner
     // corners, the ridge its fractions of the way to the tip.
-    let out = run(["big-eyes", "big-eyes", "", "", ""]);
+    let out = run(["imm-37", "imm-37", "", "", ""]);
     let (r, l) = bridge.inner_eye_corners;
     let in_frame = |s: &[glam::Vec2], origin: glam::Vec2, axis: glam::Vec2, i: usize| {
         let d = s[i] - origin;
@@ -238,7 +238,7 @@ fn generic_tracking_estimates_the_neutral_online() {
     );
 
     // New donors for the same person keep the estimate.
-    let other: Donors = Component::ALL.map(|_| Some("big-eyes".to_string()));
+    let other: Donors = Component::ALL.map(|_| Some("imm-37".to_string()));
     let mut renamed = Retargeter::new(&b, "generic", &other).unwrap();
     renamed.adopt_neutral(&generic);
     assert!(renamed.neutral().is_complete());
@@ -258,7 +258,7 @@ fn strength_blends_overall_and_per_component() {
     let b = bundle();
     let franck = b.identity("franck").unwrap();
     let tracked = Similarity::new(150.0, 0.0, 320.0, 240.0).apply_all(&franck.mean_shape);
-    let donors: Donors = Component::ALL.map(|_| Some("long-nose".to_string()));
+    let donors: Donors = Component::ALL.map(|_| Some("imm-11".to_string()));
     let mut r = Retargeter::new(&b, "franck", &donors).unwrap();
     let mut full = Vec::new();
     r.retarget(&tracked, false, &mut full);
@@ -387,7 +387,7 @@ fn a_turned_donor_composes_without_skew() {
 
 /// Every component from a different donor, exaggerated by [`WILD_STRENGTH`]: a mix
 /// beyond the plausibility bound.
-const WILD_MIX: [&str; 5] = ["big-eyes", "einstein", "long-nose", "imm-40", "imm-03"];
+const WILD_MIX: [&str; 5] = ["imm-15", "einstein", "imm-08", "imm-40", "imm-03"];
 const WILD_STRENGTH: f32 = 3.0;
 
 /// A retargeter of [`WILD_MIX`] at [`WILD_STRENGTH`] for faces tracked by `franck`.
@@ -464,7 +464,7 @@ fn strength_exaggerates_within_the_bound() {
     let person = &b.identity("imm-20").unwrap().mean_shape;
     let tracked = Similarity::new(150.0, 0.0, 320.0, 240.0).apply_all(person);
     // imm-20 tracked as franck: eq. 7's ΔF is imm-20's face against franck's mean.
-    let nose: Donors = [None, None, Some("long-nose"), None, None].map(|d| d.map(String::from));
+    let nose: Donors = [None, None, Some("imm-11"), None, None].map(|d| d.map(String::from));
     let mut r = Retargeter::new(&b, "franck", &nose).unwrap();
     let mut full = Vec::new();
     r.retarget(&tracked, false, &mut full);
@@ -537,7 +537,7 @@ fn asymmetry_measures_a_turned_head() {
     let check = facecompose::engine::face::check_names;
     assert_eq!(check(&b, &names(turned_donor)), Err(refused));
     assert!(!b.donors().contains(&turned_donor));
-    for served in ["einstein", "big-eyes", "long-nose", "imm-11", "franck"] {
+    for served in ["einstein", "imm-37", "imm-11", "franck"] {
         assert!(
             Retargeter::new(&b, "generic", &nose(served)).is_ok(),
             "{served}"

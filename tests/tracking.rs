@@ -143,8 +143,8 @@ fn frame_error(
     facecompose::trainer::eval::normalized_error(&b.scheme, tracker.shape(), &truth)
 }
 
-/// A generic track started off the face (from a detection box moved by a third of its
-/// width and grown by a fifth) comes back onto it without any detection after the first
+/// A generic track started off the face (from a detection box moved by two fifths of
+/// its width and grown by a fifth) comes back onto it without any detection after the first
 /// frame (each frame's regressor runs from the mean laid on the last shape, so the error
 /// is not carried over): within a few frames it is as close to the truth as a track
 /// acquired from the true detection. With the periodic drift check, the checks agree
@@ -160,7 +160,7 @@ fn a_track_started_off_the_face_comes_back() {
     let found = detector.detect(&first.view());
     let face = *found.first().expect("the detector finds the face");
     let mut off = face;
-    off.x += off.width / 3.0;
+    off.x += off.width * 0.4;
     off.y -= off.height / 10.0;
     off.width *= 1.2;
     off.height *= 1.2;

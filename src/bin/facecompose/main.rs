@@ -85,7 +85,7 @@ enum Command {
         output: PathBuf,
         #[arg(long)]
         side_by_side: Option<PathBuf>,
-        /// An element property, `name=value` (repeatable), e.g. `--set nose=long-nose`.
+        /// An element property, `name=value` (repeatable), e.g. `--set nose=imm-11`.
         #[arg(long = "set", value_name = "NAME=VALUE")]
         properties: Vec<String>,
         #[arg(long)]
