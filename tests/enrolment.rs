@@ -301,8 +301,9 @@ fn a_converted_markup_is_measured_where_the_definitions_differ() {
         assert!(y(i) < -0.02, "lower lip point {i}: {:.3}", y(i));
     }
     // The eye corners are defined alike: what is left is the generic landmarker's own
-    // error on this person's corners (up to 0.033 with the shipped regressor, at point
-    // 45), below the brows' difference.
+    // error on this person's corners, which moves from one rebuild's regressor to the
+    // next (at point 45, the largest: 0.033, then 0.027 with the shipped one), below the
+    // brows' difference (0.053).
     let brows = [19, 20, 23, 24].map(y).into_iter().fold(f32::MAX, f32::min);
     for i in [36, 39, 42, 45] {
         let d = offset[i].length() / iod;
