@@ -460,6 +460,28 @@ impl ShapeRegressor {
         }
     }
 
+    /// The nearest shape to `truth` (image pixels) that the cascade can give from the box
+    /// `pose`: the mean plus `truth`'s projection onto the basis, in the box's frame. Its
+    /// distance from `truth` is the error no number of trees removes, only a basis that
+    /// keeps more of the training shapes' variance (`RegressionOptions::variance`).
+    pub fn nearest_output(&self, pose: &Similarity, truth: &[Vec2]) -> Vec<Vec2> {
+        if truth.len() != self.mean.len() {
+            return truth.to_vec();
+        }
+        let inv = pose.inverse();
+        let mut coeffs = Vec::new();
+        coefficients_into(
+            &self.basis,
+            &self.mean,
+            |i| inv.apply(truth[i]),
+            &mut coeffs,
+        );
+        let mut shape = Vec::new();
+        shape_from(&self.mean, &self.basis, &coeffs, &mut shape);
+        shape.iter_mut().for_each(|p| *p = pose.apply(*p));
+        shape
+    }
+
     /// The box frame that lays the mean on `shape` (image pixels): a start whose error
     /// is the shape's, not a detector box's.
     pub fn box_on(&self, shape: &[Vec2]) -> Similarity {
@@ -1474,6 +1496,42 @@ mod tests {
                 assert!(at >= t * leaf_len && at < (t + 1) * leaf_len && at % k == 0);
             }
         }
+    }
+
+    /// The nearest output keeps what the basis spans of a truth's offset from the mean and
+    /// drops the rest, in the box's frame: a truth the cascade can give comes back as it
+    /// is; one moved off the basis comes back without that move.
+    #[test]
+    fn the_nearest_output_is_the_truth_projected_onto_the_basis() {
+        let mean = vec![
+            Vec2::new(-1.0, 0.0),
+            Vec2::new(1.0, 0.0),
+            Vec2::new(0.0, 1.0),
+        ];
+        // One mode: the first two points apart (x), the third still.
+        let h = std::f32::consts::FRAC_1_SQRT_2;
+        let basis = DMatrix::from_column_slice(6, 1, &[-h, 0.0, h, 0.0, 0.0, 0.0]);
+        let r = ShapeRegressor {
+            mean: mean.clone(),
+            basis,
+            depth: 1,
+            scale: 1.0,
+            images: 1,
+            stages: Vec::new(),
+        };
+        let pose = Similarity::new(40.0, 0.3, 100.0, 50.0);
+        let on_basis: Vec<Vec2> = [(-1.5, 0.0), (1.5, 0.0), (0.0, 1.0)]
+            .map(|(x, y)| pose.apply(Vec2::new(x, y)))
+            .to_vec();
+        for (got, want) in r.nearest_output(&pose, &on_basis).iter().zip(&on_basis) {
+            assert!(got.distance(*want) < 1e-3, "{got} against {want}");
+        }
+        // The third point moved down: off the basis, so back at the mean's place.
+        let mut off = on_basis.clone();
+        off[2] = pose.apply(Vec2::new(0.0, 1.25));
+        let nearest = r.nearest_output(&pose, &off);
+        assert!(nearest[2].distance(pose.apply(mean[2])) < 1e-3);
+        assert!(nearest[0].distance(on_basis[0]) < 1e-3);
     }
 
     /// The features read eight at a time are the ones read one by one, bit for bit, with

@@ -94,6 +94,11 @@ pub struct ImagesReport {
     pub undetected: Option<ErrorSummary>,
     /// Images whose annotation or picture could not be read.
     pub unreadable: usize,
+    /// With the regressor: its output coefficients, and the median NME of the detected
+    /// images' truths projected onto them from the detector's box
+    /// ([`ShapeRegressor::nearest_output`](crate::engine::regress::ShapeRegressor::nearest_output)),
+    /// the error that more trees cannot take away.
+    pub basis: Option<(usize, f64)>,
 }
 
 /// Fits `identity`'s AAM to every annotated image of `dir` from the detector's box
@@ -149,6 +154,7 @@ pub fn eval_images(
         nme: f64,
         detected: bool,
         seconds: f64,
+        floor: Option<f64>,
     }
     let results: Vec<Option<One>> = images
         .par_chunks(16)
@@ -203,10 +209,15 @@ pub fn eval_images(
                         }
                     };
                     let seconds = start.elapsed().as_secs_f64();
+                    let floor = regressor.filter(|_| found.is_some()).map(|r| {
+                        let nearest = r.nearest_output(&pose, &s.shape);
+                        normalized_error(&bundle.scheme, &nearest, &s.shape)
+                    });
                     Some(One {
                         nme: normalized_error(&bundle.scheme, &shape, &s.shape),
                         detected: found.is_some(),
                         seconds,
+                        floor,
                     })
                 })
                 .collect::<Vec<_>>()
@@ -260,6 +271,10 @@ pub fn eval_images(
         },
         undetected: (!undet.is_empty()).then(|| summarize(&undet)),
         unreadable,
+        basis: regressor.and_then(|r| {
+            let floors: Vec<f64> = ok.iter().filter_map(|o| o.floor).collect();
+            (!floors.is_empty()).then(|| (r.n_coeffs(), summarize(&floors).nme_median))
+        }),
     })
 }
 

@@ -225,6 +225,11 @@ fn eval_images(
             u.shapes, u.nme_mean, u.nme_median
         );
     }
+    if let Some((k, floor)) = r.basis {
+        println!(
+            "  the regressor's {k} output coefficients come no closer to the detected faces than NME median {floor:.4} (their truths projected onto them)"
+        );
+    }
     if r.unreadable > 0 {
         println!("  {} images unreadable", r.unreadable);
     }
