@@ -32,7 +32,30 @@ const BITS: u32 = 6;
 /// Slots of [`Rows`]: a paired row needs five plane rows.
 const SLOTS: usize = 8;
 /// Bytes the vector loops filter at a time; a slot's length is a multiple of it.
-const BLOCK: usize = 32;
+pub const BLOCK: usize = 32;
+
+/// The blocks ([`BLOCK`] bytes each, from the row's first pixel) of each plane row that
+/// a copy needs, the rest of a row left as it was (a warp's samples lie in an oval, not
+/// in its box): `coefficients[j]`, of plane row `first + j`'s coefficients;
+/// `along_x[j]`, of its values filtered along `x` (what the coefficients of the rows
+/// that read it need). Half-open `[from, to)`; a row past a list needs none.
+#[derive(Clone, Copy, Debug)]
+pub struct Needed<'a> {
+    pub first: usize,
+    pub coefficients: &'a [[u32; 2]],
+    pub along_x: &'a [[u32; 2]],
+}
+
+impl Needed<'_> {
+    fn of(list: &[[u32; 2]], first: usize, y: usize) -> [usize; 2] {
+        let [a, b] = y
+            .checked_sub(first)
+            .and_then(|j| list.get(j))
+            .copied()
+            .unwrap_or([0, 0]);
+        [a as usize, b as usize]
+    }
+}
 
 /// Rows of a plane filtered along `x` ([`Rows::filtered`] filters them along `y`), kept
 /// for the next rows: each plane row is filtered along `x` once per copy.
@@ -82,21 +105,36 @@ impl Rows {
     /// Writes into `out` (up to the `pixels` pixels [`Rows::start`] was given) the
     /// coefficients of plane row `y` from column `x0` on: the filter along `x`, then
     /// along `y`, over the plane's pixels (its last row and column repeated beyond its
-    /// edge). One `x0` between two starts.
-    pub fn filtered(&mut self, source: &Plane, x0: usize, y: usize, out: &mut [u8]) {
+    /// edge); with `needed`, only the blocks it names. One `x0` and one `needed`
+    /// between two starts.
+    pub fn filtered(
+        &mut self,
+        source: &Plane,
+        x0: usize,
+        y: usize,
+        needed: Option<&Needed>,
+        out: &mut [u8],
+    ) {
+        let whole = [0, self.len / BLOCK];
         let rows: [usize; 4] = std::array::from_fn(|t| (y + t).min(source.height - 1));
         for &r in &rows {
-            self.along_x(source, x0, r);
+            let blocks = needed.map_or(whole, |n| Needed::of(n.along_x, n.first, r));
+            self.along_x(source, x0, r, blocks);
         }
+        let [from, to] = needed.map_or(whole, |n| Needed::of(n.coefficients, n.first, y));
         let (len, slot_len) = (self.bytes.min(out.len()), self.len);
-        let rows = rows.map(|r| &self.values[r % SLOTS * slot_len..][..slot_len]);
+        let (start, end) = ((from * BLOCK).min(len), (to * BLOCK).min(len));
+        if start >= end {
+            return;
+        }
+        let rows = rows.map(|r| &self.values[r % SLOTS * slot_len..][start..slot_len]);
         #[cfg(target_arch = "x86_64")]
         if self.vector {
             // SAFETY: the CPU has AVX2 (`start` checked).
-            unsafe { avx2::along_y(rows, &mut out[..len]) };
+            unsafe { avx2::along_y(rows, &mut out[start..end]) };
             return;
         }
-        along_y(rows, &mut out[..len]);
+        along_y(rows, &mut out[start..end]);
     }
 
     /// The coefficients of plane rows `upper` and `lower`, as [`Rows::filtered`] gives
@@ -106,56 +144,71 @@ impl Rows {
         &mut self,
         source: &Plane,
         x0: usize,
-        upper: usize,
-        lower: usize,
+        (upper, lower): (usize, usize),
+        needed: Option<&Needed>,
     ) -> (&[u8], &[u8]) {
-        let u = self.held_pair(source, x0, upper, usize::MAX);
-        let l = self.held_pair(source, x0, lower, upper);
+        let u = self.held_pair(source, x0, upper, usize::MAX, needed);
+        let l = self.held_pair(source, x0, lower, upper, needed);
         (&self.pair[u][..self.bytes], &self.pair[l][..self.bytes])
     }
 
     /// Which of the pair's rows holds plane row `y`, filtered into the one that does not
     /// hold `keep` where neither does.
-    fn held_pair(&mut self, source: &Plane, x0: usize, y: usize, keep: usize) -> usize {
+    fn held_pair(
+        &mut self,
+        source: &Plane,
+        x0: usize,
+        y: usize,
+        keep: usize,
+        needed: Option<&Needed>,
+    ) -> usize {
         if let Some(i) = self.pair_held.iter().position(|&r| r == y) {
             return i;
         }
         let i = usize::from(self.pair_held[0] == keep);
         let mut row = std::mem::take(&mut self.pair[i]);
-        self.filtered(source, x0, y, &mut row);
+        self.filtered(source, x0, y, needed, &mut row);
         self.pair[i] = row;
         self.pair_held[i] = y;
         i
     }
 
-    /// Plane row `y` filtered along `x` into its slot, unless it is there.
-    fn along_x(&mut self, source: &Plane, x0: usize, y: usize) {
+    /// Plane row `y` filtered along `x` into its slot (the blocks `[from, to)`), unless
+    /// it is there.
+    fn along_x(&mut self, source: &Plane, x0: usize, y: usize, [from, to]: [usize; 2]) {
         let slot = y % SLOTS;
         if self.held[slot] == y {
             return;
         }
         self.held[slot] = y;
-        let out = &mut self.values[slot * self.len..][..self.len];
+        let (start, end) = ((from * BLOCK).min(self.len), (to * BLOCK).min(self.len));
+        if start >= end {
+            return;
+        }
+        let out = &mut self.values[slot * self.len..][start..end];
         #[cfg(target_arch = "x86_64")]
         if self.vector {
             // SAFETY: the CPU has AVX2 (`start` checked).
-            unsafe { avx2::along_x(source, x0, y, out) };
+            unsafe { avx2::along_x(source, x0, start, y, out) };
             return;
         }
-        along_x(source, x0, y, out);
+        along_x(source, x0, start, y, out);
     }
 }
 
-/// Plane row `y` of `source` from column `x0` on, filtered along `x`, into `out`.
+/// Plane row `y` of `source` from byte `start` of the row's bytes from column `x0` on,
+/// filtered along `x`, into `out`.
 #[inline(always)]
-fn along_x(source: &Plane, x0: usize, y: usize, out: &mut [i16]) {
+fn along_x(source: &Plane, x0: usize, start: usize, y: usize, out: &mut [i16]) {
     let ps = source.pixel_stride;
     let line = &source.data[y * source.stride..][..source.width * ps];
     // The pixels whose taps all lie inside the row, a tap at a time over the row (the
     // compiler vectorizes it); the last ones with the last pixel repeated.
-    let inside = (source.width.saturating_sub(x0 + TAPS.len() - 1) * ps).min(out.len());
+    let inside = (source.width.saturating_sub(x0 + TAPS.len() - 1) * ps)
+        .saturating_sub(start)
+        .min(out.len());
     for (t, &w) in TAPS.iter().enumerate() {
-        let taps = &line[(x0 + t) * ps..];
+        let taps = &line[((x0 + t) * ps + start).min(line.len())..];
         let out = &mut out[..inside];
         if t == 0 {
             for (o, &s) in out.iter_mut().zip(taps) {
@@ -168,6 +221,7 @@ fn along_x(source: &Plane, x0: usize, y: usize, out: &mut [i16]) {
         }
     }
     for (b, o) in out.iter_mut().enumerate().skip(inside) {
+        let b = b + start;
         let (x, byte) = (x0 + b / ps, b % ps);
         *o = TAPS
             .iter()
@@ -219,15 +273,15 @@ mod avx2 {
     pub const PIXEL_STRIDE: usize = 4;
 
     /// [`super::along_x`] into `out` (a multiple of [`BLOCK`] long, blocks laid out as
-    /// the module says).
+    /// the module says) from byte `from` (a multiple of [`BLOCK`]) of the row's bytes.
     ///
     /// # Safety
     /// The CPU has AVX2.
     #[target_feature(enable = "avx2")]
-    pub unsafe fn along_x(source: &Plane, x0: usize, y: usize, out: &mut [i16]) {
+    pub unsafe fn along_x(source: &Plane, x0: usize, from: usize, y: usize, out: &mut [i16]) {
         let ps = source.pixel_stride;
         let line = &source.data[y * source.stride..][..source.width * ps];
-        let start = x0 * ps;
+        let start = x0 * ps + from;
         let pair = |a: i16, b: i16| (b as u8 as i16) << 8 | a as u8 as i16;
         let w01 = _mm256_set1_epi16(pair(TAPS[0], TAPS[1]));
         let w23 = _mm256_set1_epi16(pair(TAPS[2], TAPS[3]));
@@ -240,7 +294,7 @@ mod avx2 {
                 line[start + b..].as_ptr()
             } else {
                 for (i, t) in tail[..BLOCK + 3 * ps].iter_mut().enumerate() {
-                    let (x, byte) = (x0 + (b + i) / ps, (b + i) % ps);
+                    let (x, byte) = (x0 + (from + b + i) / ps, (from + b + i) % ps);
                     *t = line[x.min(source.width - 1) * ps + byte];
                 }
                 tail.as_ptr()
@@ -386,13 +440,13 @@ mod tests {
             (22, 22),
             (0, 22),
         ] {
-            rows.filtered(&source, x0, y, &mut out);
-            let (u, l) = rows.pair(&source, x0, y, lower);
+            rows.filtered(&source, x0, y, None, &mut out);
+            let (u, l) = rows.pair(&source, x0, (y, lower), None);
             assert_eq!(u, &out[..]);
             let l = l.to_vec();
-            rows.filtered(&source, x0, lower, &mut out);
+            rows.filtered(&source, x0, lower, None, &mut out);
             assert_eq!(l, out);
-            rows.filtered(&source, x0, y, &mut out);
+            rows.filtered(&source, x0, y, None, &mut out);
             for x in 0..pixels {
                 for b in 0..ps {
                     let mut v = 0i16;
@@ -426,7 +480,7 @@ mod tests {
         rows.start(&source, w);
         let mut c = vec![vec![0u8; w]; h];
         for (y, c) in c.iter_mut().enumerate() {
-            rows.filtered(&source, 0, y, c);
+            rows.filtered(&source, 0, y, None, c);
         }
         let mut exact: Vec<Vec<f64>> = (0..h)
             .map(|y| {

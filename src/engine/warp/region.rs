@@ -1,12 +1,14 @@
 //! A frame region warped onto itself between two shapes of one mesh, in place: the
 //! composition's warp (paper Sec. III-C). Each plane's region is copied once (the
-//! source; [`Resampling::Sharp`], filtered into coefficients by [`super::prefilter`]),
-//! and every triangle that moves is drawn in row spans of fixed-point bilinear samples
-//! ([`super::bilinear`]). On one thread this goes a band of rows at a time: the
-//! rows a band may read copied, then the band drawn, while both are in the cache (a
-//! sample lies no further above or below its pixel than a moving corner does). With
-//! `parallel`, every row is copied first, and the lower half of the rows is copied and
-//! drawn by the helper thread ([`crate::engine::parallel`]). The same bytes either way.
+//! source; [`Resampling::Sharp`], filtered into coefficients by [`super::prefilter`],
+//! of each row only the columns that the moving triangles' samples read: a face's
+//! moving part is an oval, three quarters of its box), and every triangle that moves is
+//! drawn in row spans of fixed-point bilinear samples ([`super::bilinear`]). On one
+//! thread this goes a band of rows at a time: the rows a band may read copied, then the
+//! band drawn, while both are in the cache (a sample lies no further above or below its
+//! pixel than a moving corner does). With `parallel`, every row is copied first, and the
+//! lower half of the rows is copied and drawn by the helper thread
+//! ([`crate::engine::parallel`]). The same bytes either way.
 
 use glam::Vec2;
 
@@ -14,7 +16,7 @@ use super::bilinear::{
     GATHER, PADDING, PORTABLE, ROWS, Region, Span, blend, blend_span_with, gathers_fast, pair_rows,
     vector_loop, vector_usable,
 };
-use super::prefilter::{Rows, SHIFT};
+use super::prefilter::{BLOCK, Needed, Rows, SHIFT};
 use super::{Plane, Resampling};
 use crate::engine::mesh::signed_area2;
 use crate::engine::parallel;
@@ -34,6 +36,11 @@ pub struct RegionWarp {
     scratch: [Vec<u8>; 2],
     /// The copies' filter rows, one per plane and half of the rows.
     filters: [[Rows; 2]; 2],
+    /// Filtered: the columns each copy row's samples read, and the blocks of each
+    /// region row that the filter computes (see [`needed_blocks`]).
+    read: Vec<[u32; 2]>,
+    coefficients: Vec<[u32; 2]>,
+    along_x: Vec<[u32; 2]>,
 }
 
 /// How a region warp goes: on one thread or two (the same bytes), and how it samples.
@@ -90,6 +97,9 @@ impl RegionWarp {
             moving,
             scratch,
             filters,
+            read,
+            coefficients,
+            along_x,
         } = self;
         plane_source.clear();
         plane_source.extend(source.iter().map(|&p| plane.to_plane(p) - origin));
@@ -136,20 +146,19 @@ impl RegionWarp {
         // padding. Where the gather loop reads one-byte pixels, each row of the copy
         // holds the row below too, interleaved (`paired`: one read a sample; the other
         // loops read such a copy one sample at a time).
-        let paired = ps == 1 && channels == 1 && gathers_fast();
-        let layout = CopyLayout {
-            paired,
-            filtered,
-            row: if paired { 2 * (bw + 1) } else { (bw + 1) * ps },
-            rows: if paired { bh } else { bh + 1 },
-            x0: px0,
-            y0: py0,
-            y1: py1,
-            width: bw,
-            pixel_stride: ps,
-        };
+        let layout = CopyLayout::new((px0, py0), (bw, bh), (ps, channels), filtered);
         let (row, rows) = (layout.row, layout.rows);
         let n = planes.len();
+        if filtered {
+            read_columns(moving, plane_source, (bw, bh, rows), read);
+            needed_blocks(&layout, read, plane.height - py0, coefficients, along_x);
+        }
+        let needed = filtered.then_some(Needed {
+            first: py0,
+            coefficients,
+            along_x,
+        });
+        let needed = needed.as_ref();
         if filtered {
             // Both halves' filters grown now, not on the first frame whose face is large
             // enough to split.
@@ -192,8 +201,16 @@ impl RegionWarp {
             let [upper_filters, lower_filters] = filters;
             parallel::join(
                 true,
-                || layout.copy(shared, &mut upper[..n], 0, upper_filters),
-                || layout.copy(shared, &mut lower[..n], split, lower_filters),
+                || layout.copy(shared, &mut upper[..n], 0, upper_filters, (needed, read)),
+                || {
+                    layout.copy(
+                        shared,
+                        &mut lower[..n],
+                        split,
+                        lower_filters,
+                        (needed, read),
+                    )
+                },
             );
             let mut upper: [&mut [u8]; 2] = [&mut [], &mut []];
             let mut lower: [&mut [u8]; 2] = [&mut [], &mut []];
@@ -229,7 +246,8 @@ impl RegionWarp {
                 for (d, scratch) in dst.iter_mut().zip(&mut scratch[..n]) {
                     *d = &mut scratch[copied * row..need * row];
                 }
-                layout.copy(planes, &mut dst[..n], copied, &mut filters[0]);
+                let columns = (needed, &read[..]);
+                layout.copy(planes, &mut dst[..n], copied, &mut filters[0], columns);
                 copied = need;
             }
             let mut outs: [&mut [u8]; 2] = [&mut [], &mut []];
@@ -252,6 +270,102 @@ fn corners(points: &[Vec2], tri: &[u32; 3]) -> Option<[Vec2; 3]> {
     Some([a?, b?, c?])
 }
 
+/// Into `read`, the columns (first and last) of each of a copy's `rows` rows that the
+/// samples of the triangles `moving` read (their corners `source`, in region pixels, the
+/// region `width` pixels wide and `height` tall): each triangle's source box, with the
+/// bilinear neighbours to the right and below, clamped as the samples are (a row with
+/// none: first past last). A corner that is not finite: every column of every row.
+fn read_columns(
+    moving: &[[u32; 3]],
+    source: &[Vec2],
+    (width, height, rows): (usize, usize, usize),
+    read: &mut Vec<[u32; 2]>,
+) {
+    sized(read, rows, [u32::MAX, 0]);
+    if width == 0 || height == 0 || rows == 0 {
+        return;
+    }
+    // A span's fixed-point steps put its last samples a little past its triangle.
+    const MARGIN: f32 = 1.0 / 16.0;
+    // A sample's pixel (clamped to the region) and its neighbour, from `v`'s floor.
+    let at = |v: f32, n: usize| (v.floor().max(0.0) as usize).min(n - 1);
+    for tri in moving {
+        let Some(s) = corners(source, tri) else {
+            continue;
+        };
+        let lo = s[0].min(s[1]).min(s[2]) - MARGIN;
+        let hi = s[0].max(s[1]).max(s[2]) + MARGIN;
+        if !(lo.is_finite() && hi.is_finite()) {
+            read.fill([0, width as u32]);
+            return;
+        }
+        let (x0, x1) = (at(lo.x, width), at(hi.x, width) + 1);
+        let (y0, y1) = (at(lo.y, height), (at(hi.y, height) + 1).min(rows - 1));
+        for r in &mut read[y0.min(rows - 1)..=y1] {
+            r[0] = r[0].min(x0 as u32);
+            r[1] = r[1].max(x1 as u32);
+        }
+    }
+}
+
+/// `v` set to `len` copies of `value`, grown with room for a face that comes nearer (no
+/// allocation from frame to frame).
+fn sized<T: Clone>(v: &mut Vec<T>, len: usize, value: T) {
+    v.clear();
+    if v.capacity() < len {
+        v.reserve_exact(len + len / 2);
+    }
+    v.resize(len, value);
+}
+
+/// From the columns each copy row reads (`read`, [`read_columns`]), the blocks of each
+/// region row that the filter computes: `coefficients`, of the plane rows a copy row
+/// holds (two when paired; the copy's rows past the region's repeat its last);
+/// `along_x`, of the four plane rows from each of those down (the plane's last row,
+/// `height` rows from the region's first, repeated below it). A row that nothing reads:
+/// no block.
+fn needed_blocks(
+    layout: &CopyLayout,
+    read: &[[u32; 2]],
+    height: usize,
+    coefficients: &mut Vec<[u32; 2]>,
+    along_x: &mut Vec<[u32; 2]>,
+) {
+    let bh = layout.y1 - layout.y0;
+    let ps = layout.pixel_stride;
+    let none = [u32::MAX, 0];
+    let widen = |b: &mut [u32; 2], by: [u32; 2]| *b = [b[0].min(by[0]), b[1].max(by[1])];
+    sized(coefficients, bh, none);
+    sized(along_x, (bh + 3).min(height), none);
+    if bh == 0 || height == 0 {
+        return;
+    }
+    let row = |k: usize| k.min(bh - 1);
+    for (k, &[lo, hi]) in read.iter().enumerate() {
+        if lo > hi {
+            continue;
+        }
+        let (lo, hi) = (lo as usize * ps, (hi as usize + 1) * ps);
+        let blocks = [(lo / BLOCK) as u32, hi.div_ceil(BLOCK) as u32];
+        widen(&mut coefficients[row(k)], blocks);
+        if layout.paired {
+            widen(&mut coefficients[row(k + 1)], blocks);
+        }
+    }
+    for (f, &b) in coefficients.iter().enumerate() {
+        if b[0] < b[1] {
+            for t in 0..4 {
+                widen(&mut along_x[(f + t).min(height - 1)], b);
+            }
+        }
+    }
+    for b in coefficients.iter_mut().chain(along_x.iter_mut()) {
+        if b[0] >= b[1] {
+            *b = [0, 0];
+        }
+    }
+}
+
 /// How a warp copies a plane's region (see [`RegionWarp::warp`]): `rows` rows of `row`
 /// bytes, copy row `k` the region's row `k` of `width` pixels of `pixel_stride` bytes
 /// from frame column `x0` and row `y0` (clamped to row `y1 − 1`) and one pixel more
@@ -270,6 +384,33 @@ struct CopyLayout {
 }
 
 impl CopyLayout {
+    /// The copy of the `width × height` region from frame column `x0` and row `y0` of a
+    /// plane of `ps`-byte pixels, `channels` of their bytes warped: paired where the
+    /// gather loop reads one-byte pixels.
+    fn new(
+        (x0, y0): (usize, usize),
+        (width, height): (usize, usize),
+        (ps, channels): (usize, usize),
+        filtered: bool,
+    ) -> CopyLayout {
+        let paired = ps == 1 && channels == 1 && gathers_fast();
+        CopyLayout {
+            paired,
+            filtered,
+            row: if paired {
+                2 * (width + 1)
+            } else {
+                (width + 1) * ps
+            },
+            rows: if paired { height } else { height + 1 },
+            x0,
+            y0,
+            y1: y0 + height,
+            width,
+            pixel_stride: ps,
+        }
+    }
+
     /// The region a warp samples in `data`, a copy laid out so.
     fn region<'a>(&self, data: &'a [u8]) -> Region<'a> {
         Region {
@@ -283,15 +424,17 @@ impl CopyLayout {
     }
 
     /// Copy rows `first..` into `dst` (one per plane, each holding whole rows from row
-    /// `first` on), `filtered` through `filters` (one per plane). Reads the planes' rows
-    /// from `y0 + first` down (and columns from `x0` right; filtered, three more of each
-    /// than it writes).
+    /// `first` on), `filtered` through `filters` (one per plane); with `needed`, of each
+    /// row only the blocks it names, a paired row only the columns `read` names (see
+    /// [`read_columns`]). Reads the planes' rows from `y0 + first` down (and columns from
+    /// `x0` right; filtered, three more of each than it writes).
     fn copy(
         &self,
         planes: &[&mut Plane],
         dst: &mut [&mut [u8]],
         first: usize,
         filters: &mut [Rows],
+        (needed, read): (Option<&Needed>, &[[u32; 2]]),
     ) {
         let (bw, ps) = (self.width, self.pixel_stride);
         let pixels = bw + 1;
@@ -318,10 +461,18 @@ impl CopyLayout {
             rows.start(plane, pixels);
             for (k, d) in dst.chunks_exact_mut(self.row).enumerate() {
                 if self.paired {
-                    let (upper, lower) = rows.pair(plane, self.x0, row_of(k), row_of(k + 1));
-                    pair_rows(upper, lower, d);
+                    // The columns this row's samples read, of both its plane rows.
+                    let [lo, hi] = needed
+                        .and(read.get(first + k))
+                        .map_or([0, bw], |c| c.map(|v| v as usize));
+                    if lo > hi {
+                        continue;
+                    }
+                    let rows_k = (row_of(k), row_of(k + 1));
+                    let (upper, lower) = rows.pair(plane, self.x0, rows_k, needed);
+                    pair_rows(&upper[lo..=hi], &lower[lo..=hi], &mut d[2 * lo..2 * hi + 2]);
                 } else {
-                    rows.filtered(plane, self.x0, row_of(k), &mut d[..pixels * ps]);
+                    rows.filtered(plane, self.x0, row_of(k), needed, &mut d[..pixels * ps]);
                 }
             }
         }
@@ -651,6 +802,66 @@ mod tests {
         }
     }
 
+    /// `f` of the job that draws `triangles` between `source` and `target` (frame
+    /// pixels) from the copy of the whole of a `w × h` plane (`frame`) of `ps`-byte
+    /// pixels, its first `channels` bytes a pixel warped, laid out as a warp lays it,
+    /// every row `filtered` or not, and of the rows a warp of the whole plane writes.
+    fn with_whole_copy<R>(
+        frame: &[u8],
+        (w, h): (usize, usize),
+        (ps, channels): (usize, usize),
+        filtered: bool,
+        (triangles, source, target): (&[[u32; 3]], &[Vec2], &[Vec2]),
+        f: impl FnOnce(&Job, &PlaneRows) -> R,
+    ) -> R {
+        let mut plane_data = frame.to_vec();
+        let plane = packed(&mut plane_data, (w, h), ps, channels);
+        let layout = CopyLayout::new((0, 0), (w, h), (ps, channels), filtered);
+        let mut copy = vec![0u8; layout.rows * layout.row + PADDING];
+        layout.copy(
+            &[&mut { plane }],
+            &mut [&mut copy[..layout.rows * layout.row]],
+            0,
+            &mut [Rows::default()],
+            (None, &[]),
+        );
+        let regions = [layout.region(&copy)];
+        let job = Job {
+            triangles,
+            source,
+            target,
+            regions: &regions,
+        };
+        let out = PlaneRows {
+            stride: w * ps,
+            pixel_stride: ps,
+            x0: 0,
+            rows: (0, h),
+            channels,
+            offsets: [0, 1, 2, 3],
+        };
+        f(&job, &out)
+    }
+
+    /// The portable loop's warp of `job` into `data`.
+    fn portable_rows(job: &Job, out: &PlaneRows, data: &mut [u8]) {
+        let o = out.offsets;
+        // SAFETY: the portable loop has no precondition.
+        unsafe {
+            match out.channels {
+                1 => warp_triangles::<1, PORTABLE, 0>(job, out, &mut [&mut data[..]], [0]),
+                2 => warp_triangles::<2, PORTABLE, 0>(job, out, &mut [&mut data[..]], [o[0], o[1]]),
+                3 => warp_triangles::<3, PORTABLE, 0>(
+                    job,
+                    out,
+                    &mut [&mut data[..]],
+                    [o[0], o[1], o[2]],
+                ),
+                _ => warp_triangles::<4, PORTABLE, 0>(job, out, &mut [&mut data[..]], o),
+            }
+        }
+    }
+
     /// The points of an `n × n`-cell [`grid`], each inner point (column `i`, row `j`)
     /// moved by `by(i, j)`; the border stays.
     fn inner_moved(points: &[Vec2], n: usize, by: impl Fn(usize, usize) -> Vec2) -> Vec<Vec2> {
@@ -683,71 +894,80 @@ mod tests {
         for ((ps, channels), filtered) in layouts.into_iter().flat_map(|l| [(l, false), (l, true)])
         {
             let frame: Vec<u8> = (0..w * h * ps).map(|i| (i * 37 % 253) as u8).collect();
-            let mut plane_data = frame.clone();
-            let plane = packed(&mut plane_data, (w, h), ps, channels);
-            let paired = ps == 1 && gathers_fast();
-            let layout = CopyLayout {
-                paired,
-                filtered,
-                row: if paired { 2 * (w + 1) } else { (w + 1) * ps },
-                rows: if paired { h } else { h + 1 },
-                x0: 0,
-                y0: 0,
-                y1: h,
-                width: w,
-                pixel_stride: ps,
-            };
-            let mut copy = vec![0u8; layout.rows * layout.row + PADDING];
-            layout.copy(
-                &[&mut { plane }],
-                &mut [&mut copy[..layout.rows * layout.row]],
-                0,
-                &mut [Rows::default()],
-            );
-            let regions = [layout.region(&copy)];
-            let job = Job {
-                triangles: &triangles,
-                source: &source,
-                target: &target,
-                regions: &regions,
-            };
-            let out = PlaneRows {
-                stride: w * ps,
-                pixel_stride: ps,
-                x0: 0,
-                rows: (0, h),
-                channels,
-                offsets: [0, 1, 2, 3],
-            };
+            let shapes = (&triangles[..], &source[..], &target[..]);
             let (mut chosen, mut portable) = (frame.clone(), frame.clone());
-            warp_rows(&job, &out, &mut [&mut chosen[..]]);
-            let o = out.offsets;
-            // SAFETY: the portable loop has no precondition.
-            unsafe {
-                match channels {
-                    1 => {
-                        warp_triangles::<1, PORTABLE, 0>(&job, &out, &mut [&mut portable[..]], [0])
-                    }
-                    2 => warp_triangles::<2, PORTABLE, 0>(
-                        &job,
-                        &out,
-                        &mut [&mut portable[..]],
-                        [o[0], o[1]],
-                    ),
-                    3 => warp_triangles::<3, PORTABLE, 0>(
-                        &job,
-                        &out,
-                        &mut [&mut portable[..]],
-                        [o[0], o[1], o[2]],
-                    ),
-                    _ => warp_triangles::<4, PORTABLE, 0>(&job, &out, &mut [&mut portable[..]], o),
-                }
-            }
+            with_whole_copy(
+                &frame,
+                (w, h),
+                (ps, channels),
+                filtered,
+                shapes,
+                |job, out| {
+                    warp_rows(job, out, &mut [&mut chosen[..]]);
+                    portable_rows(job, out, &mut portable);
+                },
+            );
             assert_ne!(portable, frame, "{ps}-byte pixels: the warp moves pixels");
             assert!(
                 chosen == portable,
                 "{ps}-byte pixels, {channels} channels: the chosen loop differs from the portable one"
             );
+        }
+    }
+
+    /// A sharp warp filters of each copy row only the columns its samples read (a face's
+    /// moving triangles fill an oval, not their box): where a few inner points of a grid
+    /// move, on one-byte and four-byte planes, on one thread and two, it writes the
+    /// bytes that a copy filtered over whole rows gives.
+    #[test]
+    fn a_sharp_warp_filters_only_what_its_samples_read() {
+        let (w, h) = (230usize, 170usize);
+        let n = 6;
+        let (source, triangles) = grid(w as f32 - 1.0, h as f32 - 1.0, n);
+        let target = inner_moved(&source, n as usize, |i, j| match (i, j) {
+            (2, 2) => Vec2::new(3.4, -2.2),
+            (4, 3) => Vec2::new(-2.7, 1.6),
+            _ => Vec2::ZERO,
+        });
+        for ((ps, channels), parallel) in [(1usize, 1usize), (4, 3), (3, 3)]
+            .into_iter()
+            .flat_map(|l| [(l, false), (l, true)])
+        {
+            let frame: Vec<u8> = (0..w * h * ps).map(|i| (i * 41 % 251) as u8).collect();
+            let mut got = frame.clone();
+            let mut warp = RegionWarp::default();
+            warp.warp(
+                &triangles,
+                &source,
+                &target,
+                |fw, fh| (0, 0, fw, fh),
+                &mut [&mut packed(&mut got, (w, h), ps, channels)],
+                WarpOptions {
+                    parallel,
+                    resampling: Resampling::Sharp,
+                },
+            );
+            let what = format!("{ps}-byte pixels, parallel {parallel}");
+            // Some rows are read only in part, some not at all.
+            let partial = warp
+                .read
+                .iter()
+                .filter(|&&[lo, hi]| lo > 0 || hi < w as u32);
+            assert!(partial.count() > h / 2, "{what}: the reads fill the rows");
+            // The same warp from a copy filtered over whole rows.
+            let moving: Vec<[u32; 3]> = triangles
+                .iter()
+                .copied()
+                .filter(|t| t.iter().any(|&k| source[k as usize] != target[k as usize]))
+                .collect();
+            let shifted: Vec<Vec2> = source.iter().map(|&p| p + Vec2::splat(SHIFT)).collect();
+            let mut want = frame.clone();
+            let shapes = (&moving[..], &shifted[..], &target[..]);
+            with_whole_copy(&frame, (w, h), (ps, channels), true, shapes, |job, out| {
+                warp_rows(job, out, &mut [&mut want[..]])
+            });
+            assert_ne!(want, frame, "{what}: the warp moves pixels");
+            assert!(got == want, "{what}: differs from whole rows filtered");
         }
     }
 
