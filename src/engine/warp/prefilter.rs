@@ -38,7 +38,8 @@ pub const BLOCK: usize = 32;
 /// a copy needs, the rest of a row left as it was (a warp's samples lie in an oval, not
 /// in its box): `coefficients[j]`, of plane row `first + j`'s coefficients;
 /// `along_x[j]`, of its values filtered along `x` (what the coefficients of the rows
-/// that read it need). Half-open `[from, to)`; a row past a list needs none.
+/// that read it need). Half-open `[from, to)`, none where `from` is not below `to`; a
+/// row past a list needs none.
 #[derive(Clone, Copy, Debug)]
 pub struct Needed<'a> {
     pub first: usize,
@@ -53,6 +54,9 @@ impl Needed<'_> {
             .and_then(|j| list.get(j))
             .copied()
             .unwrap_or([0, 0]);
+        if a >= b {
+            return [0, 0];
+        }
         [a as usize, b as usize]
     }
 }

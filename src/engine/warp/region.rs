@@ -323,7 +323,7 @@ fn sized<T: Clone>(v: &mut Vec<T>, len: usize, value: T) {
 /// holds (two when paired; the copy's rows past the region's repeat its last);
 /// `along_x`, of the four plane rows from each of those down (the plane's last row,
 /// `height` rows from the region's first, repeated below it). A row that nothing reads:
-/// no block.
+/// no block (first past last).
 fn needed_blocks(
     layout: &CopyLayout,
     read: &[[u32; 2]],
@@ -352,16 +352,10 @@ fn needed_blocks(
             widen(&mut coefficients[row(k + 1)], blocks);
         }
     }
+    // (Widening by a row that nothing reads, `none`, changes nothing.)
     for (f, &b) in coefficients.iter().enumerate() {
-        if b[0] < b[1] {
-            for t in 0..4 {
-                widen(&mut along_x[(f + t).min(height - 1)], b);
-            }
-        }
-    }
-    for b in coefficients.iter_mut().chain(along_x.iter_mut()) {
-        if b[0] >= b[1] {
-            *b = [0, 0];
+        for t in 0..4 {
+            widen(&mut along_x[(f + t).min(height - 1)], b);
         }
     }
 }
@@ -843,6 +837,29 @@ mod tests {
         f(&job, &out)
     }
 
+    /// A fresh region warp of the whole of `plane` (one plane) from `source` to
+    /// `target`, its corners of `triangles`; returned for the buffers it kept.
+    fn warp_whole(
+        (triangles, source, target): (&[[u32; 3]], &[Vec2], &[Vec2]),
+        plane: &mut Plane,
+        (parallel, resampling): (bool, Resampling),
+    ) -> RegionWarp {
+        let mut warp = RegionWarp::default();
+        let options = WarpOptions {
+            parallel,
+            resampling,
+        };
+        warp.warp(
+            triangles,
+            source,
+            target,
+            |w, h| (0, 0, w, h),
+            &mut [plane],
+            options,
+        );
+        warp
+    }
+
     /// The portable loop's warp of `job` into `data`.
     fn portable_rows(job: &Job, out: &PlaneRows, data: &mut [u8]) {
         let o = out.offsets;
@@ -935,20 +952,13 @@ mod tests {
         {
             let frame: Vec<u8> = (0..w * h * ps).map(|i| (i * 41 % 251) as u8).collect();
             let mut got = frame.clone();
-            let mut warp = RegionWarp::default();
-            warp.warp(
-                &triangles,
-                &source,
-                &target,
-                |fw, fh| (0, 0, fw, fh),
-                &mut [&mut packed(&mut got, (w, h), ps, channels)],
-                WarpOptions {
-                    parallel,
-                    resampling: Resampling::Sharp,
-                },
+            let warp = warp_whole(
+                (&triangles, &source, &target),
+                &mut packed(&mut got, (w, h), ps, channels),
+                (parallel, Resampling::Sharp),
             );
             let what = format!("{ps}-byte pixels, parallel {parallel}");
-            // Some rows are read only in part, some not at all.
+            // Most rows are read only in part.
             let partial = warp
                 .read
                 .iter()
@@ -994,18 +1004,8 @@ mod tests {
             for parallel in [false, true] {
                 let mut data = frame.clone();
                 let mut plane = packed(&mut data, (w, h), ps, channels);
-                let mut warp = RegionWarp::default();
-                warp.warp(
-                    &triangles,
-                    &source,
-                    &target,
-                    |fw, fh| (0, 0, fw, fh),
-                    &mut [&mut plane],
-                    WarpOptions {
-                        parallel,
-                        resampling,
-                    },
-                );
+                let shapes = (&triangles[..], &source[..], &target[..]);
+                warp_whole(shapes, &mut plane, (parallel, resampling));
                 outputs.push(data);
             }
             let what = format!("{ps}-byte pixels, {resampling:?}");
@@ -1052,19 +1052,8 @@ mod tests {
             let target = inner_moved(&source, n, by);
             let mut data = texture.clone();
             let mut plane = Plane::grey(&mut data, w, h);
-            let mut warp = RegionWarp::default();
-            let moving = |fw, fh| (0, 0, fw, fh);
-            warp.warp(
-                &triangles,
-                &source,
-                &target,
-                moving,
-                &mut [&mut plane],
-                WarpOptions {
-                    parallel: false,
-                    resampling,
-                },
-            );
+            let shapes = (&triangles[..], &source[..], &target[..]);
+            warp_whole(shapes, &mut plane, (false, resampling));
             data
         };
         // Fractions of a pixel that change over the picture, as a face's do.
