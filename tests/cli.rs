@@ -338,6 +338,18 @@ fn build_refuses_what_it_cannot_train() {
             "regression.candidates × 2^(depth − 1) = 5120 is out of range: must be at most 2560",
         ),
         ("thresholds = \"median\"", "unknown variant `median`"),
+        (
+            "[options.regression.jitter]\nrotation = 90",
+            "regression.jitter.rotation = 90 is out of range: must be 0 to 45 degrees",
+        ),
+        (
+            "[options.regression.jitter]\nscale = -0.1",
+            "regression.jitter.scale = -0.1 is out of range",
+        ),
+        (
+            "[options.regression.jitter]\nturn = 5",
+            "unknown field `turn`",
+        ),
     ] {
         let o = build(&format!("[options.regression]\n{options}"), "g*.png");
         assert_clean_failure(&o, says);

@@ -9,6 +9,18 @@ use facecompose::engine::regress::{ACQUIRE_STARTS, RegressionWorkspace};
 use facecompose::trainer::eval::normalized_error;
 use facecompose::trainer::manifest::read_sample;
 
+/// The JPEG photos of `dir`, in name order.
+fn photos(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut paths: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "jpg"))
+        .collect();
+    paths.sort();
+    paths
+}
+
 /// On faces68/test, the regressed shape from the detector's box is far nearer the
 /// landmarks than the mean shape laid on the box, and near enough for a fit; an
 /// acquisition's starts (the boxes near it, then the box laid on their estimate) are
@@ -25,13 +37,7 @@ fn regressed_shapes_start_near_the_face() {
     let mut detector = FaceDetector::new(DETECTOR_MAX_SIDE);
     let mut ws = RegressionWorkspace::default();
     let mut shape = Vec::new();
-    let mut dir: Vec<_> = std::fs::read_dir(data.join("faces68/test"))
-        .unwrap()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|x| x == "jpg"))
-        .collect();
-    dir.sort();
+    let dir = photos(&data.join("faces68/test"));
     let (mut from_box, mut regressed, mut acquired) = (Vec::new(), Vec::new(), Vec::new());
     for path in &dir {
         let s = read_sample(&bundle.scheme, path, None, None).unwrap();
@@ -75,4 +81,101 @@ fn regressed_shapes_start_near_the_face() {
         acquired_failures <= failures,
         "acquired {acquired_failures} over 0.10, from the box alone {failures}"
     );
+}
+
+/// A cascade trained with its instances' box frames jittered (`RegressionOptions::jitter`)
+/// reads faces at poses its training boxes did not show: faces68/test faces presented
+/// through boxes turned 15° (a head tilted in its box, as a track's box lags a quick
+/// roll) are regressed nearer their landmarks than by the same cascade trained without,
+/// and the upright faces no worse. A small cascade on a fifth of faces68/train.
+#[test]
+fn a_jittered_cascade_reads_turned_faces() {
+    use facecompose::engine::detect::pose_from_landmark_box;
+    use facecompose::engine::regress::{Jitter, RegressionOptions, RegressionSample, train};
+    use facecompose::engine::shape::{Similarity, centroid};
+    let data = require_data!();
+    let bundle = common::default_bundle();
+    let read = |dir: &str, step: usize| {
+        photos(&data.join(dir))
+            .iter()
+            .step_by(step)
+            .map(|p| {
+                let s = read_sample(&bundle.scheme, p, None, None).unwrap();
+                let pyramid = Pyramid::new(s.image.to_gray(), 5);
+                (s.shape, pyramid)
+            })
+            .collect::<Vec<_>>()
+    };
+    let (training, test) = (read("faces68/train", 5), read("faces68/test", 4));
+    let box_of = |shape: &[glam::Vec2]| {
+        pose_from_landmark_box(&bundle.reference, &FaceBox::of_points(shape))
+    };
+    let inputs: Vec<RegressionSample> = training
+        .iter()
+        .map(|(shape, pyramid)| RegressionSample {
+            pyramid: pyramid.octaves.iter().map(|o| o.view()).collect(),
+            pose: box_of(shape),
+            truth: shape,
+        })
+        .collect();
+    let plain = RegressionOptions {
+        stages: 6,
+        trees: 40,
+        depth: 4,
+        features: 200,
+        oversampling: 8,
+        ..RegressionOptions::default()
+    };
+    let jittered = RegressionOptions {
+        jitter: Jitter {
+            rotation: 20.0,
+            ..Jitter::default()
+        },
+        ..plain
+    };
+    // Median NME over the test faces, each box turned by ±`degrees` about the mean's
+    // center.
+    let score = |r: &facecompose::engine::regress::ShapeRegressor, degrees: f64| {
+        let c = centroid(&r.mean);
+        let mut ws = RegressionWorkspace::default();
+        let mut shape = Vec::new();
+        let mut errors: Vec<f64> = test
+            .iter()
+            .enumerate()
+            .map(|(i, (truth, pyramid))| {
+                let views: Vec<_> = pyramid.octaves.iter().map(|o| o.view()).collect();
+                let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
+                let turn = Similarity::new(1.0, (sign * degrees).to_radians(), 0.0, 0.0);
+                let t = turn.apply(c);
+                let turn = Similarity {
+                    tx: (c.x - t.x) as f64,
+                    ty: (c.y - t.y) as f64,
+                    ..turn
+                };
+                r.predict_into(&views, &box_of(truth).compose(&turn), &mut ws, &mut shape);
+                normalized_error(&bundle.scheme, &shape, truth)
+            })
+            .collect();
+        errors.sort_by(f64::total_cmp);
+        errors[errors.len() / 2]
+    };
+    let (a, _) = train(&inputs, &plain, &|| ()).unwrap();
+    let (b, _) = train(&inputs, &jittered, &|| ()).unwrap();
+    let (a0, a15, b0, b15) = (
+        score(&a, 0.0),
+        score(&a, 15.0),
+        score(&b, 0.0),
+        score(&b, 15.0),
+    );
+    println!(
+        "{} training, {} test faces: median NME upright {a0:.4} plain, {b0:.4} jittered; \
+         boxes turned 15° {a15:.4} plain, {b15:.4} jittered",
+        training.len(),
+        test.len()
+    );
+    assert!(
+        b15 < 0.85 * a15,
+        "turned: jittered {b15:.4}, plain {a15:.4}"
+    );
+    assert!(b0 < 1.05 * a0, "upright: jittered {b0:.4}, plain {a0:.4}");
 }

@@ -47,7 +47,50 @@ pub struct RegressionOptions {
     /// Train on every image and on its mirror image too (where the landmark scheme says
     /// how its points swap under a flip).
     pub mirror: bool,
+    /// Each training instance's box frame moved at random (see [`Jitter`]): the trees
+    /// read every face at many poses, not one.
+    pub jitter: Jitter,
     pub seed: u64,
+}
+
+/// How far each training instance's box frame is moved at random, about the mean shape's
+/// center: turned by up to ±`rotation` degrees, scaled by up to ±`scale`, shifted by up to
+/// ±`shift` of the mean shape's width in x and y, and its grey levels multiplied by up to
+/// 1 ± `contrast`. All uniform; zero (the default) leaves the frames as the detector's
+/// boxes give them. A face's later stages otherwise read it at one pose only, however
+/// many starts it has, and learn its pixels rather than faces.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Jitter {
+    pub rotation: f32,
+    pub scale: f32,
+    pub shift: f32,
+    pub contrast: f32,
+}
+
+impl Jitter {
+    fn is_none(&self) -> bool {
+        *self == Jitter::default()
+    }
+
+    /// A random move of the box frame about `center` (box-frame units, `width` the mean
+    /// shape's width) and a grey-level gain.
+    fn draw(&self, center: Vec2, width: f32, rng: &mut Rng) -> (Similarity, f32) {
+        let mut uniform = |half: f32| (2.0 * rng.unit() - 1.0) * half;
+        let angle = uniform(self.rotation).to_radians() as f64;
+        let s = 1.0 + uniform(self.scale) as f64;
+        let (dx, dy) = (uniform(self.shift) * width, uniform(self.shift) * width);
+        let gain = 1.0 + uniform(self.contrast);
+        // p ↦ center + s R (p − center) + (dx, dy)
+        let turn = Similarity::new(s, angle, 0.0, 0.0);
+        let c = turn.apply(center);
+        let moved = Similarity {
+            tx: (center.x - c.x + dx) as f64,
+            ty: (center.y - c.y + dy) as f64,
+            ..turn
+        };
+        (moved, gain)
+    }
 }
 
 impl Default for RegressionOptions {
@@ -64,6 +107,7 @@ impl Default for RegressionOptions {
             locality: 0.1,
             variance: 0.995,
             mirror: true,
+            jitter: Jitter::default(),
             seed: 0x5eed_face,
         }
     }
@@ -874,8 +918,30 @@ pub fn train(
             s.truth.iter().map(|&p| inv.apply(p)).collect()
         })
         .collect();
-    let rows = DMatrix::<f64>::from_fn(n_img, 2 * l, |i, j| {
-        let p = boxed[i][j / 2];
+    let r = o.oversampling.max(1);
+    // Each instance's move of its box frame and grey-level gain (drawn apart from the
+    // other choices, so that without jitter the cascade is the one trained before).
+    let jitters: Option<Vec<(Similarity, f32)>> = (!o.jitter.is_none()).then(|| {
+        let average: Vec<Vec2> = (0..l)
+            .map(|p| boxed.iter().map(|s| s[p]).sum::<Vec2>() / n_img as f32)
+            .collect();
+        let lo = average.iter().fold(f32::MAX, |m, p| m.min(p.x));
+        let hi = average.iter().fold(f32::MIN, |m, p| m.max(p.x));
+        let center = super::shape::centroid(&average);
+        let mut rng = Rng(o.seed ^ 0x6a17_7e25_0f0c_a1e5);
+        (0..n_img * r)
+            .map(|_| o.jitter.draw(center, hi - lo, &mut rng))
+            .collect()
+    });
+    // The truth of instance `q` (image `q / r`) in its box frame.
+    let instance_truth = |q: usize, p: usize| match &jitters {
+        Some(j) => j[q].0.inverse().apply(boxed[q / r][p]),
+        None => boxed[q / r][p],
+    };
+    let n_rows = if jitters.is_some() { n_img * r } else { n_img };
+    let rows = DMatrix::<f64>::from_fn(n_rows, 2 * l, |i, j| {
+        let q = if jitters.is_some() { i } else { i * r };
+        let p = instance_truth(q, j / 2);
         (if j % 2 == 0 { p.x } else { p.y }) as f64
     });
     let fit = pca(&rows, o.variance, 2 * l);
@@ -896,13 +962,32 @@ pub fn train(
             c
         })
         .collect();
+    // Each instance's truth on the basis: its image's, or its own in a moved frame.
+    let jittered_coeffs: Vec<Vec<f32>> = match &jitters {
+        Some(_) => (0..n_img * r)
+            .into_par_iter()
+            .map(|q| {
+                let mut c = Vec::with_capacity(k);
+                coefficients_into(&basis, &mean, |p| instance_truth(q, p), &mut c);
+                c
+            })
+            .collect(),
+        None => Vec::new(),
+    };
+    let instance_coeffs = |q: usize| -> &[f32] {
+        if jitters.is_some() {
+            &jittered_coeffs[q]
+        } else {
+            &truth_coeffs[q / r]
+        }
+    };
     let mut scales: Vec<f32> = samples.iter().map(|s| s.pose.scale() as f32).collect();
     scales.sort_by(f32::total_cmp);
     let scale = scales[scales.len() / 2];
 
-    // Training instances: (image, residual = truth − estimate in coefficients).
+    // Training instances: (image, residual = truth − estimate in coefficients), a start
+    // the mean or another image's truth.
     let mut rng = Rng(o.seed);
-    let r = o.oversampling.max(1);
     let mut image_of = Vec::with_capacity(n_img * r);
     let mut residual = Vec::with_capacity(n_img * r * k);
     for i in 0..n_img {
@@ -918,7 +1003,7 @@ pub fn train(
                 Some(other)
             };
             residual.extend(
-                truth_coeffs[i]
+                instance_coeffs(i * r + j)
                     .iter()
                     .enumerate()
                     .map(|(c, t)| t - start.map_or(0.0, |o| truth_coeffs[o][c])),
@@ -965,17 +1050,24 @@ pub fn train(
         let avx2 = super::cpu::avx2();
         grey.par_chunks_mut(p)
             .zip(residual.par_chunks(k))
-            .zip(image_of.par_iter())
+            .enumerate()
             .for_each_init(
                 || (Vec::new(), Vec::new()),
-                |(coeffs, shape), ((g, res), &img)| {
-                    let s = &samples[img];
+                |(coeffs, shape), (q, (g, res))| {
+                    let s = &samples[q / r];
                     coeffs.clear();
-                    coeffs.extend(truth_coeffs[img].iter().zip(res).map(|(t, r)| t - r));
+                    coeffs.extend(instance_coeffs(q).iter().zip(res).map(|(t, r)| t - r));
                     shape_from(&mean, &basis, coeffs, shape);
-                    let (oct, f) = octave(s.pose.scale(), scale, s.pyramid.len());
-                    let frame = BoxFrame::new(s.pose, None);
+                    let (pose, gain) = match &jitters {
+                        Some(j) => (s.pose.compose(&j[q].0), j[q].1),
+                        None => (s.pose, 1.0),
+                    };
+                    let (oct, f) = octave(pose.scale(), scale, s.pyramid.len());
+                    let frame = BoxFrame::new(pose, None);
                     read_features(&stage, &mean, shape, &frame, &s.pyramid[oct], f, avx2, g);
+                    if gain != 1.0 {
+                        g.iter_mut().for_each(|v| *v *= gain);
+                    }
                 },
             );
         for _ in 0..o.trees {

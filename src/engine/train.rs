@@ -258,6 +258,37 @@ fn check_regression(r: &RegressionOptions) -> Result<(), TrainError> {
         "must be in (0, 1]",
     )?;
     unit("regression.variance", r.variance, "must be in (0, 1]")?;
+    let jitter = [
+        (
+            "regression.jitter.rotation",
+            r.jitter.rotation,
+            45.0,
+            "must be 0 to 45 degrees",
+        ),
+        (
+            "regression.jitter.scale",
+            r.jitter.scale,
+            0.5,
+            "must be 0 to 0.5",
+        ),
+        (
+            "regression.jitter.shift",
+            r.jitter.shift,
+            0.5,
+            "must be 0 to 0.5 widths",
+        ),
+        (
+            "regression.jitter.contrast",
+            r.jitter.contrast,
+            0.5,
+            "must be 0 to 0.5",
+        ),
+    ];
+    for (name, v, hi, why) in jitter {
+        if !(0.0..=hi).contains(&v) {
+            return bad(name, v.to_string(), why);
+        }
+    }
     if !(r.locality > 0.0 && r.locality <= 10.0) {
         return bad(
             "regression.locality",
