@@ -159,12 +159,12 @@ fn bench(c: &mut Criterion) {
                     bench_frames(&mut group, &name_bilinear, &caps, &frames, &bilinear, 1);
                 }
                 if identity == "generic" && w != 1280 {
-                    // A whole donor, and the same drawing his texture on every
+                    // A whole donor, and the same drawing her texture on every
                     // component: what the texture costs.
-                    let donor = [one[0], one[1], ("donor", "einstein")];
+                    let donor = [one[0], one[1], ("donor", "imm-20")];
                     bench_frames(
                         &mut group,
-                        &format!("{name} donor=einstein"),
+                        &format!("{name} donor=imm-20"),
                         &caps,
                         &frames,
                         &donor,
@@ -172,7 +172,7 @@ fn bench(c: &mut Criterion) {
                     );
                     let all = "left-eye+right-eye+nose+mouth+bare-face";
                     let texture = [donor[0], donor[1], donor[2], ("texture", all)];
-                    let name_texture = format!("{name} donor=einstein texture=all");
+                    let name_texture = format!("{name} donor=imm-20 texture=all");
                     bench_frames(&mut group, &name_texture, &caps, &frames, &texture, 1);
                 }
             }

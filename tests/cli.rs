@@ -813,8 +813,8 @@ fn eval_composition_measures_the_drawing() {
             "--frames",
             "1",
             "--set",
-            "mouth=einstein ! fakesink",
+            "mouth=imm-20 ! fakesink",
         ]),
-        "unknown donor 'einstein ! fakesink'",
+        "unknown donor 'imm-20 ! fakesink'",
     );
 }

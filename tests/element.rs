@@ -388,7 +388,7 @@ fn expected_synthesis(
 fn synthesized_landmarks_are_eqs_7_and_8() {
     let data = require_data!();
     let bundle = Bundle::from_bytes(include_bytes!("../models/default.fcb")).unwrap();
-    let donors = ["imm-05", "einstein", "imm-12", "imm-20", "imm-33"];
+    let donors = ["imm-05", "imm-27", "imm-12", "imm-20", "imm-33"];
     let (caps, buffers) = common::decode(&common::talking_face(&data), "format=I420", 1200, 60);
     let mut props = vec![("identity", "franck")];
     for (c, d) in Component::ALL.iter().zip(donors) {
@@ -455,7 +455,7 @@ fn properties_change_while_playing() {
         std::thread::spawn(move || {
             let names = [
                 "franck",
-                "einstein",
+                "imm-27",
                 "imm-37",
                 "",
                 "no-such-donor",
@@ -568,7 +568,7 @@ fn concurrent_donor_changes_both_take_effect() {
     let lost = Arc::new(AtomicU64::new(0));
     let threads: Vec<_> = [
         ("nose", ["imm-12", "imm-11"]),
-        ("mouth", ["einstein", "franck"]),
+        ("mouth", ["imm-27", "franck"]),
     ]
     .into_iter()
     .map(|(property, names)| {
@@ -643,7 +643,7 @@ fn a_bad_model_at_start_is_an_error_naming_the_file() {
     };
     let error = nose_error("nobody", None);
     assert!(
-        error.contains("nobody") && error.contains("einstein"),
+        error.contains("nobody") && error.contains("imm-20"),
         "{error}"
     );
     // A donor of the bundle photographed with the head turned too far: refused at start,
@@ -659,7 +659,7 @@ fn a_bad_model_at_start_is_an_error_naming_the_file() {
     assert!(
         error.contains(&format!("'{}' for nose", common::TURNED_DONOR))
             && error.contains("turned too far")
-            && error.contains("einstein"),
+            && error.contains("imm-20"),
         "{error}"
     );
     let _ = std::fs::remove_file(turned);
@@ -702,7 +702,7 @@ fn a_bundle_without_the_default_donors_starts() {
     let fresh = gst::ElementFactory::make("facecompose").build().unwrap();
     let embedded = fresh.property::<String>("identities");
     assert!(
-        embedded.starts_with("generic,") && embedded.contains("einstein"),
+        embedded.starts_with("generic,") && embedded.contains("imm-20"),
         "{embedded}"
     );
     // The default donors are the embedded bundle's, and the element starts with them.
@@ -1368,7 +1368,8 @@ fn the_sharp_resampling_keeps_the_faces_detail() {
 }
 
 /// `texture` reaches the drawing: talking-face frames through the element (RGBx, the
-/// whole donor `einstein`) with his bare face's texture and without. With it the cheeks
+/// whole donor `einstein`, in a bundle of one's own that adds him to the default one)
+/// with his bare face's texture and without. With it the cheeks
 /// get his skin's folds (measured: their luma departs from the run without by 4.3 grey
 /// levels on average), their colour stays the frame's (the mean within 3 levels), and
 /// pixels far from the face are the same bytes.
@@ -1378,10 +1379,16 @@ fn a_texture_brings_the_donors_skin_and_keeps_the_frames_colour() {
     let (caps, buffers) = common::decode(&common::talking_face(&data), "format=RGBx", 1000, 30);
     let info = gst_video::VideoInfo::from_caps(&caps).unwrap();
     let (stride, width) = (info.stride()[0] as usize, info.width() as usize);
+    let model =
+        std::env::temp_dir().join(format!("facecompose-einstein-{}.fcb", std::process::id()));
+    common::with_einstein(common::default_bundle(), &data)
+        .save(&model)
+        .unwrap();
+    let model_path = model.display().to_string();
     let runs: Vec<Vec<_>> = ["", "bare-face"]
         .iter()
         .map(|t| {
-            let mut props = vec![("donor", "einstein")];
+            let mut props = vec![("model", model_path.as_str()), ("donor", "einstein")];
             props.extend((!t.is_empty()).then_some(("texture", *t)));
             let mut h = harness(&props);
             h.set_src_caps(caps.clone());
@@ -1425,6 +1432,7 @@ fn a_texture_brings_the_donors_skin_and_keeps_the_frames_colour() {
             );
         }
     }
+    let _ = std::fs::remove_file(&model);
     assert!(frames >= 25, "{frames} of 30 frames tracked both ways");
     let departure = departure / n as f64;
     let colour = [0, 1, 2].map(|c| (mean[1][c] - mean[0][c]) / n as f64);
@@ -1463,7 +1471,7 @@ fn every_writable_property_reads_back() {
             match name {
                 "model" => "/some/bundle.fcb",
                 "identity" => "generic",
-                _ => "einstein",
+                _ => "imm-20",
             }
             .to_value()
         } else if name == "overlay" {

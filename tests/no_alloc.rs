@@ -135,7 +135,7 @@ fn face_track_steps_allocate_nothing() {
     let cases = [
         ("franck", DEFAULT_DONORS, [false; 5]),
         ("generic", DEFAULT_DONORS, [false; 5]),
-        ("generic", ["einstein"; 5], [true; 5]),
+        ("generic", ["imm-20"; 5], [true; 5]),
     ];
     for (identity, donors, texture) in cases {
         let mut face = common::face_track_with(&b, identity, donors, texture);

@@ -53,7 +53,8 @@ fn stats(img: &[u8], at: impl Fn(usize, usize) -> bool) -> (f64, f64, usize) {
 /// the face's outline, and the eyes' openings are left as they were.
 #[test]
 fn a_donor_texture_brings_its_detail_and_keeps_the_frames_light() {
-    let bundle = common::default_bundle();
+    let data = require_data!();
+    let bundle = common::with_einstein(common::default_bundle(), &data);
     let shape = face_shape(&bundle);
     let donor = bundle.identity("einstein").unwrap();
     let texture = DonorTexture::new(&bundle, donor, &[Component::BareFace]).unwrap();
@@ -144,7 +145,8 @@ fn a_donor_texture_brings_its_detail_and_keeps_the_frames_light() {
 /// channel is left alone.
 #[test]
 fn a_donor_texture_keeps_the_frames_colour() {
-    let bundle = common::default_bundle();
+    let data = require_data!();
+    let bundle = common::with_einstein(common::default_bundle(), &data);
     let shape = face_shape(&bundle);
     let donor = bundle.identity("einstein").unwrap();
     let texture = DonorTexture::new(&bundle, donor, &[Component::Nose]).unwrap();
@@ -190,7 +192,7 @@ fn a_donor_texture_keeps_the_frames_colour() {
 fn planes_drawn_together_take_the_same_bytes_as_one_by_one() {
     let bundle = common::default_bundle();
     let shape = face_shape(&bundle);
-    let donor = bundle.identity("einstein").unwrap();
+    let donor = bundle.identity("imm-20").unwrap();
     let texture = DonorTexture::new(&bundle, donor, &Component::ALL).unwrap();
     // Two half-resolution planes with light from opposite sides, as U and V.
     let (w, h) = (W / 2, H / 2);
