@@ -145,13 +145,7 @@ fn a_jittered_cascade_reads_turned_faces() {
             .map(|(i, (truth, pyramid))| {
                 let views: Vec<_> = pyramid.octaves.iter().map(|o| o.view()).collect();
                 let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
-                let turn = Similarity::new(1.0, (sign * degrees).to_radians(), 0.0, 0.0);
-                let t = turn.apply(c);
-                let turn = Similarity {
-                    tx: (c.x - t.x) as f64,
-                    ty: (c.y - t.y) as f64,
-                    ..turn
-                };
+                let turn = Similarity::about(c, 1.0, (sign * degrees).to_radians(), (0.0, 0.0));
                 r.predict_into(&views, &box_of(truth).compose(&turn), &mut ws, &mut shape);
                 normalized_error(&bundle.scheme, &shape, truth)
             })

@@ -81,14 +81,7 @@ impl Jitter {
         let s = 1.0 + uniform(self.scale) as f64;
         let (dx, dy) = (uniform(self.shift) * width, uniform(self.shift) * width);
         let gain = 1.0 + uniform(self.contrast);
-        // p ↦ center + s R (p − center) + (dx, dy)
-        let turn = Similarity::new(s, angle, 0.0, 0.0);
-        let c = turn.apply(center);
-        let moved = Similarity {
-            tx: (center.x - c.x + dx) as f64,
-            ty: (center.y - c.y + dy) as f64,
-            ..turn
-        };
+        let moved = Similarity::about(center, s, angle, (dx as f64, dy as f64));
         (moved, gain)
     }
 }
@@ -551,18 +544,11 @@ impl ShapeRegressor {
         let lo = self.mean.iter().fold(f32::MAX, |m, p| m.min(p.x));
         let hi = self.mean.iter().fold(f32::MIN, |m, p| m.max(p.x));
         let (width, c) = ((hi - lo) as f64, super::shape::centroid(&self.mean));
-        let (cx, cy) = (c.x as f64, c.y as f64);
         let mut start = std::mem::take(&mut ws.start);
         for &(dx, dy, ds) in near {
             // The box moved by (dx, dy) widths and scaled by 1 + ds about the mean's
             // center, in the box frame.
-            let s = 1.0 + ds;
-            let moved = Similarity {
-                a: s,
-                b: 0.0,
-                tx: cx - s * cx + dx * width,
-                ty: cy - s * cy + dy * width,
-            };
+            let moved = Similarity::about(c, 1.0 + ds, 0.0, (dx * width, dy * width));
             self.predict_symmetric_into(pyramid, &pose.compose(&moved), mirror, ws, &mut start);
             for (o, p) in out.iter_mut().zip(&start) {
                 *o += *p;
@@ -985,14 +971,13 @@ pub fn train(
     scales.sort_by(f32::total_cmp);
     let scale = scales[scales.len() / 2];
 
-    // Training instances: (image, residual = truth − estimate in coefficients), a start
-    // the mean or another image's truth.
+    // Training instances, `r` an image (instance `q` of image `q / r`): residual = truth −
+    // estimate in coefficients, a start the mean or another image's truth.
     let mut rng = Rng(o.seed);
-    let mut image_of = Vec::with_capacity(n_img * r);
-    let mut residual = Vec::with_capacity(n_img * r * k);
+    let n = n_img * r;
+    let mut residual = Vec::with_capacity(n * k);
     for i in 0..n_img {
         for j in 0..r {
-            image_of.push(i);
             let start = if j == 0 {
                 None
             } else {
@@ -1010,7 +995,6 @@ pub fn train(
             );
         }
     }
-    let n = image_of.len();
     let lo = mean.iter().fold(Vec2::splat(f32::MAX), |m, p| m.min(*p));
     let hi = mean.iter().fold(Vec2::splat(f32::MIN), |m, p| m.max(*p));
     let width = (hi.x - lo.x).max(1e-6);

@@ -38,6 +38,18 @@ impl Similarity {
         }
     }
 
+    /// `p ↦ center + scale · R(angle) (p − center) + shift`: a turn and scaling about
+    /// `center`, then a shift.
+    pub fn about(center: Vec2, scale: f64, angle: f64, shift: (f64, f64)) -> Similarity {
+        let t = Similarity::new(scale, angle, 0.0, 0.0);
+        let (cx, cy) = (center.x as f64, center.y as f64);
+        Similarity {
+            tx: cx - (t.a * cx - t.b * cy) + shift.0,
+            ty: cy - (t.b * cx + t.a * cy) + shift.1,
+            ..t
+        }
+    }
+
     #[inline]
     pub fn apply(&self, p: Vec2) -> Vec2 {
         let (x, y) = (p.x as f64, p.y as f64);
