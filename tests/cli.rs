@@ -334,6 +334,10 @@ fn build_refuses_what_it_cannot_train() {
         ("stages = 50\ntrees = 1000", "must be at most 20000 trees"),
         ("shrinkage = 0", "regression.shrinkage = 0 is out of range"),
         (
+            "subsample = 1.5",
+            "regression.subsample = 1.5 is out of range: must be in (0, 1]",
+        ),
+        (
             "depth = 8\ncandidates = 40",
             "regression.candidates × 2^(depth − 1) = 5120 is out of range: must be at most 2560",
         ),

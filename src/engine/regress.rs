@@ -39,6 +39,12 @@ pub struct RegressionOptions {
     pub oversampling: usize,
     /// Fraction of a leaf's mean residual that the leaf stores (learning rate).
     pub shrinkage: f32,
+    /// Fraction of the training images whose instances each tree is grown on (its
+    /// splits chosen and its leaves fitted), drawn anew for every tree; the tree then
+    /// moves every instance's estimate. Below 1 each tree sees other faces (stochastic
+    /// gradient boosting: the trees learn less of any one face) and is grown in that
+    /// fraction of the time.
+    pub subsample: f32,
     /// Pairs of feature points farther apart than this fraction of the mean shape's width
     /// are rarely chosen: the chance of a pair is `exp(−distance / (locality · width))`.
     pub locality: f32,
@@ -97,6 +103,7 @@ impl Default for RegressionOptions {
             thresholds: Thresholds::Best,
             oversampling: 10,
             shrinkage: 0.1,
+            subsample: 1.0,
             locality: 0.1,
             variance: 0.995,
             mirror: true,
@@ -1004,6 +1011,10 @@ pub fn train(
     let mut stages = Vec::with_capacity(o.stages);
     let mut report = Vec::new();
     let mut grey = vec![0.0f32; n * p];
+    // The instances each tree is grown on, drawn by image from their own random stream
+    // (without subsampling the cascade is the one trained before).
+    let mut subsample =
+        (o.subsample < 1.0).then(|| (Rng(o.seed ^ 0x50b5_a3f1_e0d6_7c29), Vec::with_capacity(n)));
     for _ in 0..o.stages {
         // Feature points uniform over the mean shape's box, anchored at the nearest
         // landmark.
@@ -1055,8 +1066,25 @@ pub fn train(
                 },
             );
         for _ in 0..o.trees {
-            let (splits, leaves) =
-                fit_tree(&grey, &mut residual, n, p, k, &points, width, o, &mut rng);
+            if let Some((rng, members)) = &mut subsample {
+                members.clear();
+                for i in 0..n_img {
+                    if rng.unit() < o.subsample {
+                        members.extend((i * r..(i + 1) * r).map(|q| q as u32));
+                    }
+                }
+            }
+            let members = subsample.as_ref().map(|(_, m)| m.as_slice());
+            let (splits, leaves) = fit_tree(
+                &grey,
+                &mut residual,
+                members,
+                (n, p, k),
+                &points,
+                width,
+                o,
+                &mut rng,
+            );
             debug_assert_eq!(splits.len(), n_splits);
             debug_assert_eq!(leaves.len(), n_leaves * k);
             stage.splits.extend(splits);
@@ -1123,6 +1151,8 @@ struct Level<'a> {
     residual: &'a [f32],
     /// Each instance's node (breadth-first index).
     node: &'a [u32],
+    /// The instances the tree is grown on (in order), or `None` for all.
+    members: Option<&'a [u32]>,
     /// The level's first node and its node count.
     first: usize,
     count: usize,
@@ -1142,7 +1172,7 @@ impl Level<'_> {
         add: impl Fn(&mut [f32], usize, &[f32], &[f32]) + Sync,
     ) -> Vec<f32> {
         let (k, p) = (self.k, self.p);
-        let n = self.node.len();
+        let n = self.members.map_or(self.node.len(), |m| m.len());
         // Fixed pieces, whatever the threads, added in order: the sums' last bits do not
         // depend on how the work was shared out.
         let pieces = ACCUMULATE_PIECES
@@ -1152,7 +1182,8 @@ impl Level<'_> {
             .into_par_iter()
             .map(|j| {
                 let mut acc = vec![0.0f32; width];
-                for i in j * n / pieces..(j + 1) * n / pieces {
+                for m in j * n / pieces..(j + 1) * n / pieces {
+                    let i = self.members.map_or(m, |ms| ms[m] as usize);
                     let nd = self.node[i] as usize - self.first;
                     let r = &self.residual[i * k..(i + 1) * k];
                     let g = &self.grey[i * p..(i + 1) * p];
@@ -1293,14 +1324,14 @@ fn split_score(left: &[f32], total: &[f32]) -> f32 {
 }
 
 /// Grows one tree on the residuals (N × K) from the grey levels (N × P), level by level,
-/// subtracts its leaves from the residuals, and returns its splits and leaves.
+/// on the instances `members` (all of them for `None`), subtracts its leaves from every
+/// instance's residual, and returns its splits and leaves.
 #[allow(clippy::too_many_arguments)]
 fn fit_tree(
     grey: &[f32],
     residual: &mut [f32],
-    n: usize,
-    p: usize,
-    k: usize,
+    members: Option<&[u32]>,
+    (n, p, k): (usize, usize, usize),
     points: &[Vec2],
     width: f32,
     o: &RegressionOptions,
@@ -1319,6 +1350,7 @@ fn fit_tree(
             grey,
             residual,
             node: &node,
+            members,
             first,
             count,
             cands: &cands,
@@ -1342,7 +1374,9 @@ fn fit_tree(
     let first_leaf = splits.len();
     let mut leaves = vec![0.0f32; n_leaves * k];
     let mut counts = vec![0.0f32; n_leaves];
-    for i in 0..n {
+    let grown = members.map_or(n, |m| m.len());
+    for m in 0..grown {
+        let i = members.map_or(m, |ms| ms[m] as usize);
         let leaf = node[i] as usize - first_leaf;
         counts[leaf] += 1.0;
         for (t, v) in leaves[leaf * k..(leaf + 1) * k]
@@ -1407,6 +1441,7 @@ mod tests {
             grey: &grey,
             residual: &residual,
             node: &node,
+            members: None,
             first: 0,
             count: 1,
             cands: &cands,
@@ -1444,6 +1479,41 @@ mod tests {
         assert_eq!(purity(best), 1.0);
     }
 
+    /// A tree grown on some of the instances fits its leaves to theirs alone and moves
+    /// every instance by them: the members' residuals +1, the others' −1 (over all of
+    /// them a leaf's mean would be near 0), one level, shrinkage 1.
+    #[test]
+    fn a_subsampled_tree_fits_its_members_and_moves_everyone() {
+        let (n, p, k) = (400, 2, 1);
+        let mut rng = Rng(5);
+        let grey: Vec<f32> = (0..n * p).map(|_| rng.unit() * 255.0).collect();
+        let mut residual: Vec<f32> = (0..n)
+            .map(|i| if i % 2 == 0 { 1.0 } else { -1.0 })
+            .collect();
+        let members: Vec<u32> = (0..n as u32).step_by(2).collect();
+        let o = RegressionOptions {
+            depth: 1,
+            candidates: 4,
+            shrinkage: 1.0,
+            ..RegressionOptions::default()
+        };
+        let points = [Vec2::ZERO, Vec2::new(1.0, 0.0)];
+        let (_, leaves) = fit_tree(
+            &grey,
+            &mut residual,
+            Some(&members),
+            (n, p, k),
+            &points,
+            1.0,
+            &o,
+            &mut rng,
+        );
+        assert_eq!(leaves, [1.0, 1.0]);
+        for (i, r) in residual.iter().enumerate() {
+            assert_eq!(*r, if i % 2 == 0 { 0.0 } else { -2.0 }, "instance {i}");
+        }
+    }
+
     /// A level's sums are the same bits on one thread and on three: the split scores
     /// compare them, and a near tie must not fall with the threads' timing (a bundle
     /// built twice is the same bundle).
@@ -1471,6 +1541,7 @@ mod tests {
             grey: &grey,
             residual: &residual,
             node: &node,
+            members: None,
             first: 3,
             count,
             cands: &cands,

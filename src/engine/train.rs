@@ -258,6 +258,11 @@ fn check_regression(r: &RegressionOptions) -> Result<(), TrainError> {
         "must be in (0, 1]",
     )?;
     unit("regression.variance", r.variance, "must be in (0, 1]")?;
+    unit(
+        "regression.subsample",
+        r.subsample as f64,
+        "must be in (0, 1]",
+    )?;
     let jitter = [
         (
             "regression.jitter.rotation",
