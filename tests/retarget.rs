@@ -37,7 +37,8 @@ fn no_donor_leaves_the_shape_alone() {
 /// The tracked identity's own neutral (its mean) takes a single-photo donor's mean in
 /// every component (`einstein`, added as the trainer adds a person): ΔF = 0 in eq. 7, so
 /// eq. 8 gives `S^new_0`, placed by the donor's bare face: the whole shape is the donor's
-/// mean free of pose up to the tracked similarity.
+/// mean free of pose up to the tracked similarity, but for the upper nose bridge, which
+/// the tracked face places against the donor's eyes (`the_bridge_follows_the_eyes`).
 #[test]
 fn a_neutral_face_takes_the_donors_mean_shape() {
     let data = require_data!();
@@ -61,7 +62,15 @@ fn a_neutral_face_takes_the_donors_mean_shape() {
         *p += *d;
     }
     let e = Similarity::align(&mean, &out).apply_all(&mean);
-    let err = max_distance(&e, &out);
+    let bridge = b.scheme.bridge.clone().unwrap();
+    let placed: Vec<usize> = std::iter::once(bridge.top).chain(bridge.ridge).collect();
+    let err = e
+        .iter()
+        .zip(&out)
+        .enumerate()
+        .filter(|(i, _)| !placed.contains(i))
+        .map(|(_, (a, b))| a.distance(*b))
+        .fold(0.0f32, f32::max);
     // Not exact: a component's mean is the mean of its centered points, which is not
     // the centered mean shape's component when the similarity varies across photos.
     assert!(
