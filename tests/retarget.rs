@@ -8,6 +8,7 @@ use facecompose::engine::scheme::Component;
 use facecompose::engine::shape::{Similarity, pose_free};
 
 use common::max_distance;
+use glam::Vec2;
 
 fn bundle() -> Bundle {
     Bundle::from_bytes(include_bytes!("../models/default.fcb")).unwrap()
@@ -64,13 +65,13 @@ fn a_neutral_face_takes_the_donors_mean_shape() {
     let e = Similarity::align(&mean, &out).apply_all(&mean);
     let bridge = b.scheme.bridge.clone().unwrap();
     let placed: Vec<usize> = std::iter::once(bridge.top).chain(bridge.ridge).collect();
-    let err = e
-        .iter()
-        .zip(&out)
-        .enumerate()
-        .filter(|(i, _)| !placed.contains(i))
-        .map(|(_, (a, b))| a.distance(*b))
-        .fold(0.0f32, f32::max);
+    let kept = |s: &[Vec2]| -> Vec<Vec2> {
+        (0..s.len())
+            .filter(|i| !placed.contains(i))
+            .map(|i| s[i])
+            .collect()
+    };
+    let err = max_distance(&kept(&e), &kept(&out));
     // Not exact: a component's mean is the mean of its centered points, which is not
     // the centered mean shape's component when the similarity varies across photos.
     assert!(

@@ -42,8 +42,9 @@ pub struct RegressionOptions {
     /// Fraction of the training images whose instances each tree is grown on (its
     /// splits chosen and its leaves fitted), drawn anew for every tree; the tree then
     /// moves every instance's estimate. Below 1 each tree sees other faces (stochastic
-    /// gradient boosting: the trees learn less of any one face) and is grown in that
-    /// fraction of the time.
+    /// gradient boosting: the trees learn less of any one face), and its split search
+    /// takes that fraction of the time (0.5 trained the default manifest in 57 CPU-minutes
+    /// against 95: the features' reading and every instance's move stay whole).
     pub subsample: f32,
     /// Pairs of feature points farther apart than this fraction of the mean shape's width
     /// are rarely chosen: the chance of a pair is `exp(−distance / (locality · width))`.
