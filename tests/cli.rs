@@ -338,6 +338,14 @@ fn build_refuses_what_it_cannot_train() {
             "regression.subsample = 1.5 is out of range: must be in (0, 1]",
         ),
         (
+            "[options.regression.morph]\ncopies = 9",
+            "regression.morph.copies = 9 is out of range: must be 0 to 8",
+        ),
+        (
+            "[options.regression.morph]\ntoward = 1.5",
+            "regression.morph.toward = 1.5 is out of range: must be 0 to 1",
+        ),
+        (
             "depth = 8\ncandidates = 40",
             "regression.candidates × 2^(depth − 1) = 5120 is out of range: must be at most 2560",
         ),

@@ -16,6 +16,7 @@ pub(crate) mod half;
 pub mod image;
 pub mod mesh;
 pub mod model;
+pub mod morph;
 pub(crate) mod parallel;
 pub mod pca;
 pub mod plausibility;

@@ -16,6 +16,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::image::{ImageView, octave_for_ratio};
+use super::morph::Morph;
 use super::pca::pca;
 use super::shape::Similarity;
 
@@ -57,6 +58,9 @@ pub struct RegressionOptions {
     /// Each training instance's box frame moved at random (see [`Jitter`]): the trees
     /// read every face at many poses, not one.
     pub jitter: Jitter,
+    /// Each training image (and mirror image) also warped toward other training faces'
+    /// shapes (see [`super::morph`]): its copies are training images of their own.
+    pub morph: Morph,
     pub seed: u64,
 }
 
@@ -109,6 +113,7 @@ impl Default for RegressionOptions {
             variance: 0.995,
             mirror: true,
             jitter: Jitter::default(),
+            morph: Morph::default(),
             seed: 0x5eed_face,
         }
     }
@@ -229,9 +234,13 @@ pub const CHECK_STARTS: Starts = Starts {
 };
 
 /// A small deterministic generator (SplitMix64): training is reproducible.
-struct Rng(u64);
+pub(super) struct Rng(u64);
 
 impl Rng {
+    pub(super) fn new(seed: u64) -> Rng {
+        Rng(seed)
+    }
+
     fn next(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
         let mut z = self.0;
@@ -240,12 +249,12 @@ impl Rng {
         z ^ (z >> 31)
     }
 
-    fn below(&mut self, n: usize) -> usize {
+    pub(super) fn below(&mut self, n: usize) -> usize {
         (self.next() % n.max(1) as u64) as usize
     }
 
     /// Uniform in [0, 1).
-    fn unit(&mut self) -> f32 {
+    pub(super) fn unit(&mut self) -> f32 {
         (self.next() >> 40) as f32 / (1u64 << 24) as f32
     }
 }

@@ -14,6 +14,7 @@ use super::mesh::{Mesh, MeshError};
 use super::model::{
     Aam, AppearanceLevel, Bundle, ComponentAsm, GENERIC, Identity, ShapeModel, level_scale,
 };
+use super::morph::{Face, morph_faces};
 use super::pca::{LinearModel, extend_orthonormal, pca};
 use super::regress::{
     RegressionOptions, RegressionReport, RegressionSample, ShapeRegressor, Thresholds,
@@ -263,6 +264,20 @@ fn check_regression(r: &RegressionOptions) -> Result<(), TrainError> {
         r.subsample as f64,
         "must be in (0, 1]",
     )?;
+    count(
+        "regression.morph.copies",
+        r.morph.copies,
+        0,
+        8,
+        "must be 0 to 8",
+    )?;
+    if !(0.0..=1.0).contains(&r.morph.toward) {
+        return bad(
+            "regression.morph.toward",
+            r.morph.toward.to_string(),
+            "must be 0 to 1 (the other face's shape)",
+        );
+    }
     let jitter = [
         (
             "regression.jitter.rotation",
@@ -625,12 +640,13 @@ fn mirror_sample(s: &Prepared, face: &FaceBox, mirror: &[usize]) -> Mirrored {
 }
 
 /// Trains the box → shape regressor on the detected samples, each laid in its box's frame
-/// (and on their mirror images, when the options and the scheme allow).
+/// (and on their mirror images, when the options and the scheme allow, and on the warped
+/// copies of both that `o.morph` asks for; `reference` is the bundle's reference shape).
 fn learn_regressor(
     scheme: &Scheme,
     samples: &[Prepared],
     found: &[(usize, FaceBox)],
-    box_to_pose: &BoxToPose,
+    (box_to_pose, reference): (&BoxToPose, &[Vec2]),
     o: &RegressionOptions,
     progress: &dyn Progress,
 ) -> Option<(ShapeRegressor, RegressionReport)> {
@@ -641,18 +657,40 @@ fn learn_regressor(
             .collect(),
         _ => Vec::new(),
     };
-    let inputs: Vec<RegressionSample> = found
+    // Every face so far, with its detector box: the images, then their mirror images.
+    let bases: Vec<(&Pyramid, &[Vec2], FaceBox)> = found
         .iter()
-        .map(|&(i, b)| RegressionSample {
-            pyramid: samples[i].grey.octaves.iter().map(|o| o.view()).collect(),
-            pose: box_to_pose.pose(&b),
-            truth: samples[i].image_shape,
+        .map(|&(i, b)| (&samples[i].grey, samples[i].image_shape, b))
+        .chain(mirrored.iter().map(|m| (&m.grey, &m.shape[..], m.face)))
+        .collect();
+    let faces: Vec<Face> = bases
+        .iter()
+        .map(|&(grey, shape, _)| Face {
+            grey: &grey.octaves[0],
+            shape,
         })
-        .chain(mirrored.iter().map(|m| RegressionSample {
-            pyramid: m.grey.octaves.iter().map(|o| o.view()).collect(),
-            pose: box_to_pose.pose(&m.face),
-            truth: &m.shape,
-        }))
+        .collect();
+    let morphed: Vec<(Pyramid, Vec<Vec2>, FaceBox)> =
+        morph_faces(&faces, reference, &o.morph, o.seed)
+            .into_par_iter()
+            .map(|m| {
+                let octaves = bases[m.from].0.octaves.len();
+                (Pyramid::new(m.grey, octaves), m.shape, bases[m.from].2)
+            })
+            .collect();
+    let inputs: Vec<RegressionSample> = bases
+        .iter()
+        .map(|&(grey, shape, face)| (grey, shape, face))
+        .chain(
+            morphed
+                .iter()
+                .map(|(grey, shape, face)| (grey, &shape[..], *face)),
+        )
+        .map(|(grey, truth, face)| RegressionSample {
+            pyramid: grey.octaves.iter().map(|o| o.view()).collect(),
+            pose: box_to_pose.pose(&face),
+            truth,
+        })
         .collect();
     progress.stage("box → shape regressor", (o.stages * o.trees) as u64);
     super::regress::train(&inputs, o, &|| progress.advance(1))
@@ -741,7 +779,9 @@ pub fn train(
     let found = detect_samples(generic_set, step, progress);
     let box_to_pose = learn_box_to_pose(generic_set, &found, &gpa.mean);
     let regression = match (&o.regression, &box_to_pose) {
-        (Some(ro), Some(b2p)) => learn_regressor(scheme, generic_set, &found, b2p, ro, progress),
+        (Some(ro), Some(b2p)) => {
+            learn_regressor(scheme, generic_set, &found, (b2p, &gpa.mean), ro, progress)
+        }
         _ => None,
     };
     if o.regression.is_some() && regression.is_none() {
