@@ -6,7 +6,12 @@
 //! face data at ../shared/data (or $FACECOMPOSE_DATA).
 //!
 //!     cargo bench --bench element
+//!     cargo bench --bench element -- '1920x1080 (I420|RGBx) generic$'
+//!
+//! A filter (criterion's, a regular expression over `element/NAME`) sets up only the
+//! cases it selects: a run of one case decodes and acquires nothing else.
 
+use std::cell::OnceCell;
 use std::time::{Duration, Instant};
 
 use criterion::measurement::WallTime;
@@ -24,18 +29,118 @@ fn faces_of(b: &gst::BufferRef) -> usize {
         .count()
 }
 
+/// The cases that criterion's command line selects, as criterion selects them: its
+/// filter (the first argument that is not an option or an option's value) a regular
+/// expression over `element/NAME`, or with `--exact` the whole id; without a filter,
+/// every case. The cases it leaves out are not set up (no decoding, no acquisition), so
+/// that a filtered run, and an instruction count of one, holds that case's frames only.
+struct Selection {
+    filter: Option<regex::Regex>,
+    exact: Option<String>,
+}
+
+impl Selection {
+    fn from_args() -> Selection {
+        // Criterion's options that take a value.
+        const VALUED: [&str; 15] = [
+            "--color",
+            "--save-baseline",
+            "--baseline",
+            "--baseline-lenient",
+            "--load-baseline",
+            "--sample-size",
+            "--warm-up-time",
+            "--measurement-time",
+            "--nresamples",
+            "--noise-threshold",
+            "--confidence-level",
+            "--significance-level",
+            "--profile-time",
+            "--plotting-backend",
+            "--output-format",
+        ];
+        let args: Vec<String> = std::env::args().skip(1).collect();
+        let exact = args.iter().any(|a| a == "--exact");
+        let mut free = None;
+        let mut i = 0;
+        while i < args.len() {
+            let a = &args[i];
+            if VALUED.contains(&a.as_str())
+                || (a.len() == 2 && ["-c", "-s", "-b"].contains(&a.as_str()))
+            {
+                i += 2;
+                continue;
+            }
+            if !a.starts_with('-') {
+                free = Some(a.clone());
+                break;
+            }
+            i += 1;
+        }
+        match free {
+            Some(f) if exact => Selection {
+                filter: None,
+                exact: Some(f),
+            },
+            Some(f) => Selection {
+                // A filter criterion cannot parse selects nothing there either.
+                filter: Some(regex::Regex::new(&f).unwrap_or_else(|_| {
+                    regex::Regex::new("^$").expect("an empty pattern is valid")
+                })),
+                exact: None,
+            },
+            None => Selection {
+                filter: None,
+                exact: None,
+            },
+        }
+    }
+
+    fn wants(&self, name: &str) -> bool {
+        let id = format!("element/{name}");
+        match (&self.filter, &self.exact) {
+            (_, Some(e)) => *e == id,
+            (Some(r), None) => r.is_match(&id),
+            (None, None) => true,
+        }
+    }
+}
+
+/// A case's caps and frames, decoded on first use: a size and format whose cases are all
+/// left out is not decoded.
+struct Frames<F> {
+    decoded: OnceCell<(gst::Caps, Vec<gst::Buffer>)>,
+    decode: F,
+}
+
+impl<F: Fn() -> (gst::Caps, Vec<gst::Buffer>)> Frames<F> {
+    fn new(decode: F) -> Frames<F> {
+        Frames {
+            decoded: OnceCell::new(),
+            decode,
+        }
+    }
+
+    fn get(&self) -> &(gst::Caps, Vec<gst::Buffer>) {
+        self.decoded.get_or_init(&self.decode)
+    }
+}
+
 /// Times `frames` (in ping-pong order, so that the motion stays continuous) through a
 /// facecompose with `properties` (name and value, as gst-launch-1.0 takes them),
 /// counting only frames whose output and the one before have `faces` tracked faces;
 /// after a lost face, frames are pushed untimed until it is found again.
 fn bench_frames(
     group: &mut BenchmarkGroup<WallTime>,
-    name: &str,
-    caps: &gst::Caps,
-    frames: &[gst::Buffer],
+    (selection, name): (&Selection, &str),
+    input: &Frames<impl Fn() -> (gst::Caps, Vec<gst::Buffer>)>,
     properties: &[(&str, &str)],
     faces: usize,
 ) {
+    if !selection.wants(name) {
+        return;
+    }
+    let (caps, frames) = input.get();
     let mut harness = Harness::new("facecompose");
     let element = harness.element().expect("element");
     for (name, value) in properties {
@@ -131,6 +236,7 @@ fn bench(c: &mut Criterion) {
         return;
     };
     let video = common::talking_face(&data);
+    let selection = Selection::from_args();
     let mut group = c.benchmark_group("element");
     group.measurement_time(Duration::from_secs(5));
     for (w, h) in [(640, 480), (1280, 720), (1920, 1080)] {
@@ -138,25 +244,33 @@ fn bench(c: &mut Criterion) {
             // Square pixels, the 5:4 picture letterboxed: without them the scaler keeps
             // its shape with a 45:64 pixel aspect at 16:9 sizes, and every face is 42 %
             // wider than it is (a face no camera gives; a person's own AAM loses it).
-            let (caps, frames) = common::decode(
-                &video,
-                &format!("format={format},width={w},height={h},pixel-aspect-ratio=1/1"),
-                0,
-                100,
-            );
+            let input = Frames::new(|| {
+                common::decode(
+                    &video,
+                    &format!("format={format},width={w},height={h},pixel-aspect-ratio=1/1"),
+                    0,
+                    100,
+                )
+            });
             for identity in ["franck", "generic"] {
                 let name = format!("{w}x{h} {format} {identity}");
                 let one = [("identity", identity), ("threads", "1")];
-                bench_frames(&mut group, &name, &caps, &frames, &one, 1);
+                bench_frames(&mut group, (&selection, &name), &input, &one, 1);
                 if w == 1920 {
                     // The same with the helper thread: its gain, or its cost.
                     let two = [("identity", identity), ("threads", "2")];
                     let name_two = format!("{name} threads=2");
-                    bench_frames(&mut group, &name_two, &caps, &frames, &two, 1);
+                    bench_frames(&mut group, (&selection, &name_two), &input, &two, 1);
                     // The same with bilinear samples: what the sharp resampling costs.
                     let bilinear = [one[0], one[1], ("resampling", "bilinear")];
                     let name_bilinear = format!("{name} resampling=bilinear");
-                    bench_frames(&mut group, &name_bilinear, &caps, &frames, &bilinear, 1);
+                    bench_frames(
+                        &mut group,
+                        (&selection, &name_bilinear),
+                        &input,
+                        &bilinear,
+                        1,
+                    );
                 }
                 if identity == "generic" && w != 1280 {
                     // A whole donor, and the same drawing her texture on every
@@ -164,25 +278,24 @@ fn bench(c: &mut Criterion) {
                     let donor = [one[0], one[1], ("donor", "imm-20")];
                     bench_frames(
                         &mut group,
-                        &format!("{name} donor=imm-20"),
-                        &caps,
-                        &frames,
+                        (&selection, &format!("{name} donor=imm-20")),
+                        &input,
                         &donor,
                         1,
                     );
                     let all = "left-eye+right-eye+nose+mouth+bare-face";
                     let texture = [donor[0], donor[1], donor[2], ("texture", all)];
                     let name_texture = format!("{name} donor=imm-20 texture=all");
-                    bench_frames(&mut group, &name_texture, &caps, &frames, &texture, 1);
+                    bench_frames(&mut group, (&selection, &name_texture), &input, &texture, 1);
                 }
             }
         }
     }
     for n in [1, 2, 4] {
-        let (caps, frames) = common::capture(&common::faces_grid(&data, n), 0, 100);
+        let input = Frames::new(|| common::capture(&common::faces_grid(&data, n), 0, 100));
         let name = format!("640x480 I420 {n} faces");
         let auto = [("identity", "auto"), ("threads", "1")];
-        bench_frames(&mut group, &name, &caps, &frames, &auto, n);
+        bench_frames(&mut group, (&selection, &name), &input, &auto, n);
     }
     group.finish();
 }
