@@ -34,18 +34,22 @@ fn faces_of(b: &gst::BufferRef) -> usize {
 /// expression over `element/NAME`, or with `--exact` the whole id; without a filter,
 /// every case. The cases it leaves out are not set up (no decoding, no acquisition), so
 /// that a filtered run, and an instruction count of one, holds that case's frames only.
-struct Selection {
-    filter: Option<regex::Regex>,
-    exact: Option<String>,
+enum Selection {
+    All,
+    Matching(regex::Regex),
+    Exact(String),
 }
 
 impl Selection {
     fn from_args() -> Selection {
         // Criterion's options that take a value.
-        const VALUED: [&str; 15] = [
+        const VALUED: [&str; 18] = [
             "--color",
+            "-c",
             "--save-baseline",
+            "-s",
             "--baseline",
+            "-b",
             "--baseline-lenient",
             "--load-baseline",
             "--sample-size",
@@ -60,48 +64,37 @@ impl Selection {
             "--output-format",
         ];
         let args: Vec<String> = std::env::args().skip(1).collect();
-        let exact = args.iter().any(|a| a == "--exact");
         let mut free = None;
         let mut i = 0;
         while i < args.len() {
-            let a = &args[i];
-            if VALUED.contains(&a.as_str())
-                || (a.len() == 2 && ["-c", "-s", "-b"].contains(&a.as_str()))
-            {
+            let a = args[i].as_str();
+            if VALUED.contains(&a) {
                 i += 2;
-                continue;
-            }
-            if !a.starts_with('-') {
-                free = Some(a.clone());
+            } else if a.starts_with('-') {
+                i += 1;
+            } else {
+                free = Some(a.to_string());
                 break;
             }
-            i += 1;
         }
         match free {
-            Some(f) if exact => Selection {
-                filter: None,
-                exact: Some(f),
-            },
-            Some(f) => Selection {
-                // A filter criterion cannot parse selects nothing there either.
-                filter: Some(regex::Regex::new(&f).unwrap_or_else(|_| {
+            None => Selection::All,
+            Some(f) if args.iter().any(|a| a == "--exact") => Selection::Exact(f),
+            // A filter criterion cannot parse selects nothing there either.
+            Some(f) => {
+                Selection::Matching(regex::Regex::new(&f).unwrap_or_else(|_| {
                     regex::Regex::new("^$").expect("an empty pattern is valid")
-                })),
-                exact: None,
-            },
-            None => Selection {
-                filter: None,
-                exact: None,
-            },
+                }))
+            }
         }
     }
 
     fn wants(&self, name: &str) -> bool {
         let id = format!("element/{name}");
-        match (&self.filter, &self.exact) {
-            (_, Some(e)) => *e == id,
-            (Some(r), None) => r.is_match(&id),
-            (None, None) => true,
+        match self {
+            Selection::All => true,
+            Selection::Matching(r) => r.is_match(&id),
+            Selection::Exact(e) => *e == id,
         }
     }
 }

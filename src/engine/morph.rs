@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use super::compose::Compositor;
 use super::image::OwnedImage;
 use super::shape::Similarity;
+use super::train::normalize;
 use super::warp::Plane;
 
 /// How many warped copies of each training image the regressor is also trained on, and
@@ -66,8 +67,8 @@ pub fn morph_faces(faces: &[Face], reference: &[Vec2], morph: &Morph, seed: u64)
     let aligned: Vec<(Vec<Vec2>, Similarity)> = faces
         .par_iter()
         .map(|f| {
-            let to_reference = Similarity::align(f.shape, reference);
-            (to_reference.apply_all(f.shape), to_reference.inverse())
+            let (aligned, to_reference) = normalize(f.shape, reference);
+            (aligned, to_reference.inverse())
         })
         .collect();
     // The draws first, in order, so that the copies do not depend on the threads.

@@ -271,14 +271,13 @@ fn check_regression(r: &RegressionOptions) -> Result<(), TrainError> {
         8,
         "must be 0 to 8",
     )?;
-    if !(0.0..=1.0).contains(&r.morph.toward) {
-        return bad(
+    let ranged = [
+        (
             "regression.morph.toward",
-            r.morph.toward.to_string(),
+            r.morph.toward,
+            1.0,
             "must be 0 to 1 (the other face's shape)",
-        );
-    }
-    let jitter = [
+        ),
         (
             "regression.jitter.rotation",
             r.jitter.rotation,
@@ -304,7 +303,7 @@ fn check_regression(r: &RegressionOptions) -> Result<(), TrainError> {
             "must be 0 to 0.5",
         ),
     ];
-    for (name, v, hi, why) in jitter {
+    for (name, v, hi, why) in ranged {
         if !(0.0..=hi).contains(&v) {
             return bad(name, v.to_string(), why);
         }
@@ -680,7 +679,7 @@ fn learn_regressor(
             .collect();
     let inputs: Vec<RegressionSample> = bases
         .iter()
-        .map(|&(grey, shape, face)| (grey, shape, face))
+        .copied()
         .chain(
             morphed
                 .iter()
