@@ -9,6 +9,11 @@
 //! appearance then comes with more than one shape, and the trees cannot learn a face's
 //! shape from what its pixels are rather than from where its features lie; and the
 //! regressor sees faces whose components have moved as the element moves them.
+//!
+//! With `mix`, each group of points (the caller's: the eyes, the nose, the mouth, the
+//! bare face) goes toward a face of its own, by a fraction of its own: a copy is then a
+//! mix of components from different people, as the element's composition is, and the
+//! trees cannot learn one component's shape from another's.
 
 use glam::Vec2;
 use rayon::prelude::*;
@@ -22,12 +27,14 @@ use super::warp::Plane;
 
 /// How many warped copies of each training image the regressor is also trained on, and
 /// how far toward another face's shape each goes (a fraction drawn uniform in
-/// `[0, toward]`: 0 is the face itself, 1 the other face's geometry).
+/// `[0, toward]`: 0 is the face itself, 1 the other face's geometry); `mix`: each group
+/// of points toward a face and by a fraction of its own.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Morph {
     pub copies: usize,
     pub toward: f32,
+    pub mix: bool,
 }
 
 impl Default for Morph {
@@ -35,6 +42,7 @@ impl Default for Morph {
         Morph {
             copies: 0,
             toward: 0.5,
+            mix: false,
         }
     }
 }
@@ -54,12 +62,33 @@ pub struct Morphed {
 
 /// `morph.copies` warped copies of each of `faces` (`reference`: the bundle's reference
 /// shape, which the compositor's ring is laid from), each toward another face drawn at
-/// random; `seed` makes the draws reproducible. Empty when no copies are asked for, with
-/// fewer than two faces, or where the reference cannot be meshed.
-pub fn morph_faces(faces: &[Face], reference: &[Vec2], morph: &Morph, seed: u64) -> Vec<Morphed> {
+/// random, or with `morph.mix` each of `groups` (point indices; together every point)
+/// toward its own; `seed` makes the draws reproducible. Empty when no copies are asked
+/// for, with fewer than two faces, or where the reference cannot be meshed.
+pub fn morph_faces(
+    faces: &[Face],
+    reference: &[Vec2],
+    groups: &[&[usize]],
+    morph: &Morph,
+    seed: u64,
+) -> Vec<Morphed> {
     if morph.copies == 0 || faces.len() < 2 {
         return Vec::new();
     }
+    // Each point's group: one for the whole face unless mixed.
+    let mut group = vec![0usize; reference.len()];
+    let n_groups = if morph.mix {
+        for (g, points) in groups.iter().enumerate() {
+            for &k in points.iter() {
+                if let Some(at) = group.get_mut(k) {
+                    *at = g;
+                }
+            }
+        }
+        groups.len().max(1)
+    } else {
+        1
+    };
     let Ok(compositor) = Compositor::new(reference) else {
         return Vec::new();
     };
@@ -76,35 +105,45 @@ pub fn morph_faces(faces: &[Face], reference: &[Vec2], morph: &Morph, seed: u64)
     let mut draws = Vec::with_capacity(faces.len() * morph.copies);
     for i in 0..faces.len() {
         for _ in 0..morph.copies {
-            let mut other = rng.below(faces.len() - 1);
-            if other >= i {
-                other += 1;
-            }
-            draws.push((i, other, rng.unit() * morph.toward));
+            let toward: Vec<(usize, f32)> = (0..n_groups)
+                .map(|_| {
+                    let mut other = rng.below(faces.len() - 1);
+                    if other >= i {
+                        other += 1;
+                    }
+                    (other, rng.unit() * morph.toward)
+                })
+                .collect();
+            draws.push((i, toward));
         }
     }
     draws
         .par_iter()
         .map_init(
             || compositor.clone(),
-            |compositor, &(i, other, t)| {
-                let face = &faces[i];
-                let (own, back) = &aligned[i];
-                let toward = &aligned[other].0;
+            |compositor, (i, toward)| {
+                let face = &faces[*i];
+                let (own, back) = &aligned[*i];
                 // The face's own points moved by the aligned difference, in its pixels
                 // (the back similarity's linear part: what is not geometry stays).
                 let mut shape: Vec<Vec2> = face
                     .shape
                     .iter()
-                    .zip(own.iter().zip(toward))
-                    .map(|(&p, (&a, &b))| p + back.apply(a + t * (b - a)) - back.apply(a))
+                    .zip(own)
+                    .zip(&group)
+                    .enumerate()
+                    .map(|(k, ((&p, &a), &g))| {
+                        let (other, t) = toward[g];
+                        let b = aligned[other].0[k];
+                        p + back.apply(a + t * (b - a)) - back.apply(a)
+                    })
                     .collect();
                 let mut grey = face.grey.clone();
                 let (w, h) = (grey.width(), grey.height());
                 compositor.prepare(face.shape, &mut shape);
                 compositor.warp(&mut Plane::grey(grey.data_mut(), w, h));
                 Morphed {
-                    from: i,
+                    from: *i,
                     grey,
                     shape,
                 }
@@ -124,6 +163,14 @@ mod tests {
             .collect()
     }
 
+    /// The grid as a face's landmarks in a 200 × 200 image.
+    fn grid_face(reference: &[Vec2]) -> Vec<Vec2> {
+        reference
+            .iter()
+            .map(|p| Vec2::new(100.0, 100.0) + 80.0 * *p)
+            .collect()
+    }
+
     /// A face with a dark dot at its middle point, the other face's middle point further
     /// right and down: each warped copy's dot lies at its new landmark, which moved toward
     /// the other's; a copy toward the face itself is the face.
@@ -131,10 +178,7 @@ mod tests {
     fn a_morphed_face_shows_its_new_shape_in_its_pixels() {
         let reference = grid();
         let (w, h) = (200usize, 200usize);
-        let a: Vec<Vec2> = reference
-            .iter()
-            .map(|p| Vec2::new(100.0, 100.0) + 80.0 * *p)
-            .collect();
+        let a = grid_face(&reference);
         let mut b = a.clone();
         b[12] += Vec2::new(8.0, 5.0);
         let mut grey = OwnedImage::new(w, h, 1);
@@ -158,8 +202,9 @@ mod tests {
         let full = Morph {
             copies: 4,
             toward: 1.0,
+            mix: false,
         };
-        let copies = morph_faces(&faces, &reference, &full, 7);
+        let copies = morph_faces(&faces, &reference, &[], &full, 7);
         assert_eq!(copies.len(), 8);
         let mut furthest = 0.0f32;
         for c in copies.iter().filter(|c| c.from == 0) {
@@ -181,8 +226,9 @@ mod tests {
         let none = Morph {
             copies: 1,
             toward: 0.0,
+            mix: false,
         };
-        let same = morph_faces(&faces, &reference, &none, 7);
+        let same = morph_faces(&faces, &reference, &[], &none, 7);
         assert_eq!(same[0].grey.data(), grey.data());
         assert!(
             same[0]
@@ -191,6 +237,62 @@ mod tests {
                 .zip(&a)
                 .all(|(p, q)| (*p - *q).length() < 1e-3)
         );
-        assert!(morph_faces(&faces, &reference, &Morph::default(), 7).is_empty());
+        assert!(morph_faces(&faces, &reference, &[], &Morph::default(), 7).is_empty());
+    }
+
+    /// Two points of different groups, each moved in the other face: a whole-face copy
+    /// moves both by one fraction of their way, a mixed copy each group by its own.
+    #[test]
+    fn a_mixed_copy_moves_each_group_by_its_own_fraction() {
+        let reference = grid();
+        let (w, h) = (200usize, 200usize);
+        let a = grid_face(&reference);
+        let mut b = a.clone();
+        b[6] += Vec2::new(0.0, 6.0);
+        b[18] += Vec2::new(0.0, -6.0);
+        let grey = OwnedImage::new(w, h, 1);
+        let faces = [
+            Face {
+                grey: &grey,
+                shape: &a,
+            },
+            Face {
+                grey: &grey,
+                shape: &b,
+            },
+        ];
+        let upper: Vec<usize> = (0..13).collect();
+        let lower: Vec<usize> = (13..25).collect();
+        let groups = [&upper[..], &lower[..]];
+        // Each copy's fractions of point 6's and point 18's ways (vertical moves).
+        let fractions = |mix: bool| -> Vec<(f32, f32)> {
+            let morph = Morph {
+                copies: 8,
+                toward: 1.0,
+                mix,
+            };
+            morph_faces(&faces, &reference, &groups, &morph, 11)
+                .iter()
+                .filter(|c| c.from == 0)
+                .map(|c| {
+                    let f = |k: usize| (c.shape[k].y - a[k].y) / (b[k].y - a[k].y);
+                    (f(6), f(18))
+                })
+                .collect()
+        };
+        let whole = fractions(false);
+        assert_eq!(whole.len(), 8);
+        for (f6, f18) in &whole {
+            assert!((f6 - f18).abs() < 0.02, "one fraction: {f6} and {f18}");
+        }
+        let mixed = fractions(true);
+        let apart = mixed
+            .iter()
+            .map(|(f6, f18)| (f6 - f18).abs())
+            .fold(0.0, f32::max);
+        assert!(apart > 0.2, "the groups moved together: {mixed:?}");
+        for (f6, f18) in &mixed {
+            assert!((-0.02..=1.02).contains(f6) && (-0.02..=1.02).contains(f18));
+        }
     }
 }

@@ -669,8 +669,21 @@ fn learn_regressor(
             shape,
         })
         .collect();
+    // A mixed copy's groups: the eyes (one person's pair, as the element's eyes donor
+    // gives), the nose, the mouth and the bare face.
+    let eyes = [
+        scheme.points(Component::LeftEye),
+        scheme.points(Component::RightEye),
+    ]
+    .concat();
+    let groups = [
+        &eyes[..],
+        scheme.points(Component::Nose),
+        scheme.points(Component::Mouth),
+        scheme.points(Component::BareFace),
+    ];
     let morphed: Vec<(Pyramid, Vec<Vec2>, FaceBox)> =
-        morph_faces(&faces, reference, &o.morph, o.seed)
+        morph_faces(&faces, reference, &groups, &o.morph, o.seed)
             .into_par_iter()
             .map(|m| {
                 let octaves = bases[m.from].0.octaves.len();
