@@ -1,7 +1,7 @@
 //! 1280×720 and 1920×1080 transcodes (decode, scale, [facecompose], H.264 encode, MP4
 //! mux) of 300 talking-face frames, without facecompose, with it (by default on the
-//! streaming thread alone) and with it at `threads=2`,
-//! alternating in the same run: wall times (median of 5 runs each) and their ratios.
+//! streaming thread alone) and with it at `threads=2`, alternating in the same run:
+//! wall times (median of the rounds) and the median of each round's ratios.
 //! Needs the face data at ../shared/data (or $FACECOMPOSE_DATA).
 //!
 //!     cargo bench --bench transcode
@@ -44,6 +44,9 @@ fn run(video: &std::path::Path, element: &str, (width, height): (u32, u32)) -> f
     t
 }
 
+/// Rounds of the three transcodes, each size.
+const ROUNDS: usize = 7;
+
 fn main() {
     common::init_gst();
     let Some(data) = common::bench_data() else {
@@ -55,24 +58,33 @@ fn main() {
         v[v.len() / 2]
     };
     for size in [(1280, 720), (1920, 1080)] {
+        // Each round runs the three one after the other, and each ratio is taken within
+        // its round: a load that comes and goes over the minutes of the run then moves
+        // a round's three together, not one side of the ratio.
         let (mut without, mut with, mut two) = (Vec::new(), Vec::new(), Vec::new());
-        for _ in 0..5 {
-            without.push(run(&video, "", size));
-            with.push(run(&video, "facecompose", size));
-            two.push(run(&video, "facecompose threads=2", size));
+        let (mut ratio, mut ratio_two) = (Vec::new(), Vec::new());
+        for _ in 0..ROUNDS {
+            let a = run(&video, "", size);
+            let b = run(&video, "facecompose", size);
+            let c = run(&video, "facecompose threads=2", size);
+            ratio.push(b / a);
+            ratio_two.push(c / a);
+            without.push(a);
+            with.push(b);
+            two.push(c);
         }
         let (a, b, c) = (median(without), median(with), median(two));
         println!(
-            "{}x{} transcode of 300 frames: without facecompose {:.2} s ({:.1} frames/s), with {:.2} s ({:.1} frames/s), ratio {:.2}; with threads=2 {:.2} s, ratio {:.2}",
+            "{}x{} transcode of 300 frames, median of {ROUNDS} rounds: without facecompose {:.2} s ({:.1} frames/s), with {:.2} s ({:.1} frames/s), with threads=2 {:.2} s; ratio within a round, median {:.3} (threads=2 {:.3})",
             size.0,
             size.1,
             a,
             300.0 / a,
             b,
             300.0 / b,
-            b / a,
             c,
-            c / a
+            median(ratio),
+            median(ratio_two)
         );
     }
 }
